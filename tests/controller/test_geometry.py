@@ -1,0 +1,34 @@
+import numpy as np
+import pytest
+
+from reachsteer.controller.geometry import VH_FEATURES, QH_FEATURES, h_ellipse, to_obstacle_frame, vh_features
+
+
+def test_h_sign_follows_definition_1():
+    assert h_ellipse(0.0, 0.0, 8.0, 5.0) == pytest.approx(1.0)
+    assert h_ellipse(8.0, 0.0, 8.0, 5.0) == pytest.approx(0.0)
+    assert h_ellipse(0.0, 5.0, 8.0, 5.0) == pytest.approx(0.0)
+    assert h_ellipse(-23.0, 0.0, 8.0, 5.0) < 0.0
+
+
+def test_obstacle_frame_rotation_round_trip():
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(50, 6)) * [20, 20, 1, 5, 1, 0.5]
+    c = rng.normal(size=(50, 2)) * 20
+    psi = rng.uniform(-np.pi, np.pi, size=50)
+    rel = to_obstacle_frame(x, c, psi)
+    # distance to the centre and body velocities are frame-invariant
+    np.testing.assert_allclose(np.hypot(rel[:, 0], rel[:, 1]), np.hypot(*(x[:, :2] - c).T))
+    np.testing.assert_allclose(rel[:, 3:], x[:, 3:])
+    # a point on the rotated major axis lands on the x axis
+    on_axis = np.column_stack([c[:, 0] + 3 * np.cos(psi), c[:, 1] + 3 * np.sin(psi), psi, *np.zeros((3, 50))])
+    rel_axis = to_obstacle_frame(on_axis, c, psi)
+    np.testing.assert_allclose(rel_axis[:, :3], np.column_stack([np.full(50, 3.0), np.zeros(50), np.zeros(50)]), atol=1e-12)
+
+
+def test_feature_vector_order():
+    x = np.array([1.0, 2.0, 0.1, 12.5, 0.2, 0.05])
+    f = vh_features(x, [11.0, 2.0], 0.0, 8.0, 5.0)
+    assert f.shape == (len(VH_FEATURES),)
+    np.testing.assert_allclose(f, [-10.0, 0.0, 0.1, 12.5, 0.2, 0.05, 8.0, 5.0])
+    assert QH_FEATURES[: len(VH_FEATURES)] == VH_FEATURES
