@@ -193,7 +193,10 @@ class CanCodec:
 
             dbc_path = default_dbc_path()
         self.dbc_path = Path(dbc_path)
-        db = cantools.database.load_file(str(self.dbc_path), database_format="dbc", strict=True)
+        try:
+            db = cantools.database.load_file(str(self.dbc_path), database_format="dbc", strict=True)
+        except (OSError, cantools.database.UnsupportedDatabaseFormatError) as exc:
+            raise DbcContractError(f"{self.dbc_path}: {exc}") from exc
         nodes = {n.name for n in db.nodes}
         if node not in nodes:
             raise DbcContractError(f"node {node!r} is not defined in {self.dbc_path} (nodes: {sorted(nodes)})")
@@ -286,9 +289,9 @@ class CanCodec:
             missing = sorted(spec.signals.keys() - values.keys())
             unknown = sorted(values.keys() - spec.signals.keys())
             raise SignalSetError(f"{name}: missing signals {missing}, unknown signals {unknown}")
-        if counter is None:
+        sequenced = counter is None
+        if sequenced:
             counter = self._tx_counter[name]
-            self._tx_counter[name] = e2e.next_counter(counter)
         elif not (isinstance(counter, int) and 0 <= counter < e2e.COUNTER_MODULO):
             raise ValueError(f"{name}: alive counter must be an int in 0..15, got {counter!r}")
         raw: dict[str, int] = {"crc": 0, "counter": counter}
@@ -313,4 +316,6 @@ class CanCodec:
             raw[sig_name] = r
         data = bytearray(spec._dbc.encode(raw, scaling=False, padding=False, strict=False))
         data[e2e.CRC_BYTE] = e2e.frame_crc(spec._crc_start, data)
+        if sequenced:  # only a frame actually produced consumes a counter value
+            self._tx_counter[name] = e2e.next_counter(counter)
         return can.Message(arbitration_id=spec.frame_id, is_extended_id=False, dlc=FRAME_LENGTH, data=data)

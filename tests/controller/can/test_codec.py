@@ -1,0 +1,266 @@
+import math
+
+import can
+import cantools
+import pytest
+from hypothesis import given, settings, strategies as st
+
+from reachsteer.controller.can import (
+    CanCodec,
+    CanFrameError,
+    CrcError,
+    DlcError,
+    FrameTypeError,
+    NotFiniteError,
+    SignalRangeError,
+    SignalSetError,
+    UnknownFrameError,
+)
+from reachsteer.resources import dbc_path
+from tests.controller.can.frames import NOMINAL, crc8_sae_j1850_bitwise
+
+DB = cantools.database.load_file(str(dbc_path()), strict=True)
+NAMES = sorted(m.name for m in DB.messages)
+PAYLOAD = {m.name: [s for s in m.signals if s.name not in ("crc", "counter")] for m in DB.messages}
+
+
+def raw_limits(s) -> tuple[int, int]:
+    return math.ceil(s.minimum / s.scale - 1e-6), math.floor(s.maximum / s.scale + 1e-6)
+
+
+def raw_strategy(name: str):
+    return st.fixed_dictionaries(
+        {
+            s.name: st.sampled_from(sorted(s.choices)) if s.choices else st.integers(*raw_limits(s))
+            for s in PAYLOAD[name]
+        }
+    )
+
+
+def physical(name: str, raw: dict[str, int]) -> dict[str, float]:
+    return {s.name: raw[s.name] * s.scale + s.offset for s in PAYLOAD[name]}
+
+
+def assemble(name: str, raw: dict[str, int], counter: int) -> bytes:
+    """Independent reference: Intel bit placement from the DBC's start/length, then the E2E CRC."""
+    m = DB.get_message_by_name(name)
+    word = counter << 8
+    for s in PAYLOAD[name]:
+        word |= (raw[s.name] & ((1 << s.length) - 1)) << s.start
+    frame = bytearray(word.to_bytes(8, "little"))
+    data_id = m.dbc.attributes["E2E_DataID"].value
+    frame[0] = crc8_sae_j1850_bitwise(data_id.to_bytes(2, "little") + bytes(frame[1:]))
+    return bytes(frame)
+
+
+def with_raw(name: str, overrides: dict[str, int], counter: int = 0) -> can.Message:
+    """A frame with a correct CRC but arbitrary raw values (possibly outside the DBC range)."""
+    base = {s.name: round((NOMINAL[name][s.name] - s.offset) / s.scale) for s in PAYLOAD[name]}
+    base.update(overrides)
+    m = DB.get_message_by_name(name)
+    return can.Message(arbitration_id=m.frame_id, is_extended_id=False, data=assemble(name, base, counter))
+
+
+@pytest.fixture
+def codec() -> CanCodec:
+    return CanCodec()
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.sampled_from(NAMES).flatmap(lambda n: st.tuples(st.just(n), raw_strategy(n), st.integers(0, 15))))
+def test_encode_matches_independent_bit_layout_and_decodes_back(case):
+    name, raw, counter = case
+    codec = CanCodec()
+    msg = codec.encode(name, physical(name, raw), counter=counter)
+    assert bytes(msg.data) == assemble(name, raw, counter)
+    assert (msg.arbitration_id, msg.is_extended_id, msg.dlc) == (DB.get_message_by_name(name).frame_id, False, 8)
+    decoded = codec.decode(msg)
+    assert decoded.name == name and decoded.counter == counter
+    for s in PAYLOAD[name]:
+        assert decoded.values[s.name] == pytest.approx(raw[s.name] * s.scale + s.offset, abs=1e-9)
+    # and cantools' own decoder reads the same physical values
+    reference = DB.decode_message(msg.arbitration_id, msg.data, decode_choices=False)
+    for k, v in decoded.values.items():
+        assert v == pytest.approx(reference[k], abs=1e-9)
+
+
+def si_strategy(name: str):
+    def one(s):
+        if s.choices:
+            return st.sampled_from(sorted(s.choices))
+        if s.scale == 1 and s.offset == 0:
+            return st.integers(int(s.minimum), int(s.maximum))
+        return st.floats(s.minimum, s.maximum, allow_nan=False)
+
+    return st.fixed_dictionaries({s.name: one(s) for s in PAYLOAD[name]})
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.sampled_from(NAMES).flatmap(lambda n: st.tuples(st.just(n), si_strategy(n))))
+def test_si_round_trip_within_half_a_resolution_step(case):
+    name, values = case
+    codec = CanCodec()
+    decoded = codec.decode(codec.encode(name, values))
+    for s in PAYLOAD[name]:
+        assert abs(decoded.values[s.name] - values[s.name]) <= s.scale / 2 + 1e-9, s.name
+        if s.scale == 1 and s.offset == 0:
+            assert isinstance(decoded.values[s.name], int)
+
+
+def test_values_on_the_dbc_limits_are_accepted(codec):
+    values = dict(NOMINAL["INS_Motion"], yaw_rad=math.pi, vx_mps=-40.0, vy_mps=5.0, yaw_rate_radps=-2.0)
+    decoded = codec.decode(codec.encode("INS_Motion", values))
+    assert decoded.values["yaw_rad"] == pytest.approx(3.1416)
+    assert decoded.values["vx_mps"] == pytest.approx(-40.0)
+
+
+def test_alive_counter_advances_per_message_and_wraps(codec):
+    counters = [codec.encode("INS_Pose", NOMINAL["INS_Pose"]).data[1] & 0xF for _ in range(18)]
+    assert counters == list(range(16)) + [0, 1]
+    # another message and another codec keep their own sequences
+    assert codec.encode("DRIVER_Input", NOMINAL["DRIVER_Input"]).data[1] & 0xF == 0
+    assert CanCodec().encode("INS_Pose", NOMINAL["INS_Pose"]).data[1] & 0xF == 0
+    # an explicit counter (fault injection) leaves the sequence alone
+    assert codec.encode("INS_Pose", NOMINAL["INS_Pose"], counter=9).data[1] & 0xF == 9
+    assert codec.encode("INS_Pose", NOMINAL["INS_Pose"]).data[1] & 0xF == 2
+
+
+@pytest.mark.parametrize("bad", [-1, 16, 3.0, "3"])
+def test_explicit_counter_must_be_4_bit_int(codec, bad):
+    with pytest.raises(ValueError, match="alive counter"):
+        codec.encode("INS_Pose", NOMINAL["INS_Pose"], counter=bad)
+
+
+# -- receive errors ---------------------------------------------------------------------
+
+
+def test_unknown_id_is_not_an_error_of_any_message(codec):
+    assert codec.lookup(0x7FF) is None
+    assert codec.lookup(0x110).name == "INS_Pose"
+    with pytest.raises(UnknownFrameError, match="0x7FF"):
+        codec.decode(can.Message(arbitration_id=0x7FF, is_extended_id=False, data=bytes(8)))
+
+
+@pytest.mark.parametrize("dlc", range(8))
+def test_wrong_dlc(codec, dlc):
+    good = codec.encode("INS_Pose", NOMINAL["INS_Pose"])
+    msg = can.Message(arbitration_id=good.arbitration_id, is_extended_id=False, data=good.data[:dlc])
+    with pytest.raises(DlcError, match=rf"INS_Pose: DLC {dlc}"):
+        codec.decode(msg)
+
+
+@pytest.mark.parametrize(
+    ("flags", "kind"),
+    [
+        ({"is_extended_id": True}, "extended-ID"),
+        ({"is_remote_frame": True, "is_extended_id": False}, "remote"),
+        ({"is_fd": True, "is_extended_id": False}, "CAN FD"),
+    ],
+)
+def test_wrong_frame_type(codec, flags, kind):
+    good = codec.encode("DRIVER_Input", NOMINAL["DRIVER_Input"])
+    msg = can.Message(arbitration_id=good.arbitration_id, data=good.data, **flags)
+    with pytest.raises(FrameTypeError, match=f"DRIVER_Input: {kind}"):
+        codec.decode(msg)
+
+
+def test_error_frame(codec):
+    # an error frame's ID is an error class: 0x0A0 must not be read as REACHSTEER_Command
+    msg = can.Message(arbitration_id=0x0A0, is_error_frame=True, is_extended_id=False, data=bytes(8))
+    with pytest.raises(FrameTypeError, match="error frame"):
+        codec.decode(msg)
+
+
+@pytest.mark.parametrize("bit", range(64))
+def test_any_single_bit_flip_fails_the_crc(codec, bit):
+    data = bytearray(codec.encode("SBW_Feedback", NOMINAL["SBW_Feedback"]).data)
+    data[bit // 8] ^= 1 << (bit % 8)
+    with pytest.raises(CrcError, match="SBW_Feedback.crc"):
+        codec.decode(can.Message(arbitration_id=0x0B0, is_extended_id=False, data=data))
+
+
+def test_frame_under_another_id_fails_the_crc(codec):
+    data = codec.encode("PERCEPTION_ObstacleCentre", NOMINAL["PERCEPTION_ObstacleCentre"]).data
+    with pytest.raises(CrcError, match="PERCEPTION_ObstacleShape"):
+        codec.decode(can.Message(arbitration_id=0x131, is_extended_id=False, data=data))
+
+
+@pytest.mark.parametrize(
+    ("name", "signal", "raw"),
+    [
+        ("INS_Pose", "x_m", 500_001),  # 5000.01 m: fits the 20 bits, outside [-5000, 5000]
+        ("INS_Pose", "y_m", -500_001),
+        ("INS_Motion", "yaw_rad", 31_417),
+        ("INS_Motion", "vx_mps", -4001),
+        ("DRIVER_Input", "torque_d_nm", 25_001),
+        ("DRIVER_Input", "delta_d_rad", -8001),
+        ("PERCEPTION_ObstacleShape", "obstacle_a_m", 4001),
+        ("SBW_Feedback", "sbw_status", 5),  # not a defined enumeration value
+        ("REACHSTEER_Command", "gamma", 1001),
+    ],
+)
+def test_out_of_range_raw_value_with_good_crc(codec, name, signal, raw):
+    with pytest.raises(SignalRangeError, match=rf"{name}\.{signal}: raw {raw}"):
+        codec.decode(with_raw(name, {signal: raw}))
+
+
+@settings(max_examples=500, deadline=None)
+@given(
+    st.one_of(st.integers(0, 0x7FF), st.sampled_from([0x0A0, 0x0B0, 0x110, 0x111, 0x120, 0x130, 0x131, 0x140, 0x300, 0x301])),
+    st.binary(max_size=8),
+    st.booleans(),
+    st.booleans(),
+)
+def test_random_frames_raise_only_contract_errors(arbitration_id, data, extended, remote):
+    codec = CanCodec()
+    msg = can.Message(arbitration_id=arbitration_id, is_extended_id=extended, is_remote_frame=remote, data=data)
+    try:
+        decoded = codec.decode(msg)
+    except (CanFrameError, UnknownFrameError):
+        return
+    # accepted: a classic data frame whose CRC matched and whose values are in range
+    assert not extended and not remote and len(data) == 8
+    spec = codec.lookup(arbitration_id)
+    for name, value in decoded.values.items():
+        s = spec.signals[name]
+        assert s.minimum - 1e-9 <= value <= s.maximum + 1e-9
+
+
+# -- encode errors ----------------------------------------------------------------------
+
+
+def test_encode_unknown_name(codec):
+    with pytest.raises(UnknownFrameError, match="INS_Posee"):
+        codec.encode("INS_Posee", {})
+
+
+def test_encode_missing_and_unknown_signals(codec):
+    with pytest.raises(SignalSetError, match=r"missing signals \['y_m'\], unknown signals \['z_m'\]"):
+        codec.encode("INS_Pose", {"x_m": 1.0, "z_m": 2.0})
+
+
+@pytest.mark.parametrize("value", [math.nan, math.inf, -math.inf])
+def test_encode_not_finite(codec, value):
+    with pytest.raises(NotFiniteError, match="REACHSTEER_Authority.v_h"):
+        codec.encode("REACHSTEER_Authority", dict(NOMINAL["REACHSTEER_Authority"], v_h=value), saturate=True)
+
+
+def test_encode_out_of_range_and_not_a_number(codec):
+    with pytest.raises(SignalRangeError, match="REACHSTEER_Command.delta_f_cmd_rad"):
+        codec.encode("REACHSTEER_Command", dict(NOMINAL["REACHSTEER_Command"], delta_f_cmd_rad=0.81))
+    with pytest.raises(SignalRangeError, match="REACHSTEER_Status.mode: 7"):
+        codec.encode("REACHSTEER_Status", dict(NOMINAL["REACHSTEER_Status"], mode=7), saturate=True)
+    with pytest.raises(SignalRangeError, match="not a number"):
+        codec.encode("REACHSTEER_Command", dict(NOMINAL["REACHSTEER_Command"], gamma="high"))
+
+
+def test_encode_saturates_telemetry_on_request(codec):
+    msg = codec.encode("REACHSTEER_Authority", dict(NOMINAL["REACHSTEER_Authority"], v_h=-1e6, q_h_driver=900.0), saturate=True)
+    values = codec.decode(msg).values
+    assert values["v_h"] == pytest.approx(-320.0) and values["q_h_driver"] == pytest.approx(320.0)
+
+
+def test_encode_leaves_the_counter_alone_when_it_fails(codec):
+    with pytest.raises(SignalRangeError):
+        codec.encode("INS_Pose", {"x_m": 1e5, "y_m": 0.0})
+    assert codec.encode("INS_Pose", NOMINAL["INS_Pose"]).data[1] & 0xF == 0
