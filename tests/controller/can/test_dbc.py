@@ -146,6 +146,13 @@ def test_loader_refuses_a_dbc_that_breaks_the_contract(tmp_path, old, new, compl
         CanCodec(_variant(tmp_path, old, new))
 
 
+def test_loader_refuses_float_signals(tmp_path):
+    path = _variant(tmp_path, 'SG_ enable_request : 12|1@1+ (1,0) [0|1]', 'SG_ enable_request : 16|32@1- (1,0) [0|1]')
+    path.write_text(path.read_text() + "SIG_VALTYPE_ 320 enable_request : 1;\n")
+    with pytest.raises(DbcContractError, match="OPERATOR_Arming.enable_request: IEEE float"):
+        CanCodec(path)
+
+
 def test_missing_file_is_refused(tmp_path):
     with pytest.raises(DbcContractError, match="nope.dbc"):
         CanCodec(tmp_path / "nope.dbc")

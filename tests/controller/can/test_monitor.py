@@ -1,0 +1,347 @@
+import math
+import uuid
+
+import can
+import numpy as np
+import pytest
+from hypothesis import given, settings, strategies as st
+from pydantic import ValidationError
+
+from reachsteer.controller.can import CanCodec, InputMonitor, MonitorConfig, RxFault, UnknownFrameError
+from tests.controller.can.frames import INPUTS, NOMINAL
+from tests.controller.can.test_codec import with_raw
+
+CYCLE_S = {
+    "INS_Pose": 0.01, "INS_Motion": 0.01, "DRIVER_Input": 0.01, "SBW_Feedback": 0.01,
+    "PERCEPTION_ObstacleCentre": 0.05, "PERCEPTION_ObstacleShape": 0.05, "OPERATOR_Arming": 0.1,
+}
+
+
+class Rig:
+    """A vehicle-side encoder feeding the controller's monitor, with an explicit clock."""
+
+    def __init__(self, **config) -> None:
+        self.vehicle = CanCodec()
+        self.config = MonitorConfig(**config)
+        self.monitor = InputMonitor(CanCodec(), self.config)
+        self.now_s = 100.0
+
+    def frame(self, name: str, counter: int | None = None, **values) -> can.Message:
+        return self.vehicle.encode(name, dict(NOMINAL[name], **values), counter=counter)
+
+    def send(self, name: str, counter: int | None = None, dt_s: float = 0.0, **values) -> RxFault | None:
+        self.now_s += dt_s
+        return self.monitor.rx(self.frame(name, counter, **values), self.now_s)
+
+    def make_valid(self, name: str) -> None:
+        for _ in range(self.config.recovery_frames):
+            assert self.send(name, dt_s=CYCLE_S[name]) is RxFault.NONE
+        assert self.monitor.valid(name)
+
+
+def test_monitors_the_inputs_the_dbc_gives_the_controller():
+    assert set(InputMonitor(CanCodec()).names) == set(INPUTS)
+
+
+def test_valid_after_recovery_frames_at_start():
+    rig = Rig(recovery_frames=3)
+    assert not rig.monitor.valid("INS_Pose") and rig.monitor.fault("INS_Pose") is RxFault.NO_DATA
+    assert rig.monitor.values("INS_Pose") is None
+    for i in range(3):
+        assert not rig.monitor.valid("INS_Pose")
+        assert rig.send("INS_Pose", dt_s=0.01, x_m=float(i)) is RxFault.NONE
+        assert rig.monitor.values("INS_Pose")["x_m"] == pytest.approx(float(i))
+    assert rig.monitor.valid("INS_Pose") and rig.monitor.fault("INS_Pose") is RxFault.NONE
+
+
+def test_values_are_read_only_and_replaced_whole():
+    rig = Rig()
+    rig.make_valid("DRIVER_Input")
+    before = rig.monitor.values("DRIVER_Input")
+    with pytest.raises(TypeError):
+        before["torque_d_nm"] = 0.0
+    rig.send("DRIVER_Input", dt_s=0.01, torque_d_nm=-300.0)
+    after = rig.monitor.values("DRIVER_Input")
+    assert after is not before and before["torque_d_nm"] == pytest.approx(150.0)
+    assert after == {"delta_d_rad": pytest.approx(0.01), "torque_d_nm": pytest.approx(-300.0)}
+
+
+def _corrupt_crc(msg: can.Message) -> can.Message:
+    data = bytearray(msg.data)
+    data[3] ^= 0x10
+    return can.Message(arbitration_id=msg.arbitration_id, is_extended_id=False, data=data)
+
+
+# each bad frame: (how to build it from the rig, expected fault, text the detail must name)
+BAD_FRAMES = {
+    "dlc": (lambda r: can.Message(arbitration_id=0x111, is_extended_id=False, data=r.frame("INS_Motion").data[:6]), RxFault.DLC, "DLC 6"),
+    "extended": (lambda r: can.Message(arbitration_id=0x111, is_extended_id=True, data=r.frame("INS_Motion").data), RxFault.FRAME_TYPE, "extended"),
+    "remote": (lambda r: can.Message(arbitration_id=0x111, is_extended_id=False, is_remote_frame=True, dlc=8), RxFault.FRAME_TYPE, "remote"),
+    "crc": (lambda r: _corrupt_crc(r.frame("INS_Motion")), RxFault.CRC, "INS_Motion.crc"),
+    "range": (lambda r: with_raw("INS_Motion", {"vx_mps": 4095}, counter=r.next_counter()), RxFault.RANGE, "INS_Motion.vx_mps"),
+    "plausibility": (lambda r: r.frame("INS_Motion", vx_mps=35.0, yaw_rate_radps=1.5), RxFault.PLAUSIBILITY, "INS_Motion.yaw_rate_radps"),
+    "repeat": (lambda r: r.frame("INS_Motion", counter=r.last_counter()), RxFault.COUNTER_REPEAT, "INS_Motion.counter"),
+    "jump": (lambda r: r.frame("INS_Motion", counter=(r.last_counter() + 3) % 16), RxFault.COUNTER_JUMP, "INS_Motion.counter"),
+}
+
+
+class MotionRig(Rig):
+    def last_counter(self) -> int:
+        return (self.vehicle._tx_counter["INS_Motion"] - 1) % 16
+
+    def next_counter(self) -> int:
+        return self.vehicle._tx_counter["INS_Motion"]
+
+
+@pytest.mark.parametrize("kind", sorted(BAD_FRAMES))
+def test_a_rejected_frame_changes_no_values(kind):
+    build, fault, detail = BAD_FRAMES[kind]
+    rig = MotionRig()
+    rig.make_valid("INS_Motion")
+    before = rig.monitor.values("INS_Motion")
+    before_copy = dict(before)
+    rig.now_s += 0.01
+    assert rig.monitor.rx(build(rig), rig.now_s) is fault
+    assert rig.monitor.values("INS_Motion") is before and dict(before) == before_copy
+    status = rig.monitor.status("INS_Motion")
+    assert status.last_reject is fault and detail in status.last_reject_detail
+    assert status.rejected_count == 1 and status.last_accept_s == pytest.approx(rig.now_s - 0.01)
+    assert status.valid  # one bad frame alone does not invalidate the message
+
+
+def test_counter_resynchronises_after_a_jump():
+    rig = Rig()
+    rig.make_valid("SBW_Feedback")
+    assert rig.send("SBW_Feedback", counter=9, dt_s=0.01) is RxFault.COUNTER_JUMP
+    assert rig.send("SBW_Feedback", counter=10, dt_s=0.01) is RxFault.NONE
+
+
+def test_counter_is_tracked_over_authentic_frames_that_fail_later_checks():
+    rig = MotionRig()
+    rig.make_valid("INS_Motion")
+    assert rig.monitor.rx(with_raw("INS_Motion", {"vx_mps": 4095}, counter=rig.next_counter()), rig.now_s) is RxFault.RANGE
+    rig.vehicle._tx_counter["INS_Motion"] += 1  # the vehicle did send that counter value
+    assert rig.send("INS_Motion", dt_s=0.01) is RxFault.NONE
+
+
+def test_a_corrupted_frame_counts_as_lost():
+    rig = Rig()
+    rig.make_valid("DRIVER_Input")
+    assert rig.monitor.rx(_corrupt_crc(rig.frame("DRIVER_Input")), rig.now_s) is RxFault.CRC
+    assert rig.send("DRIVER_Input", dt_s=0.01) is RxFault.COUNTER_JUMP
+    assert rig.monitor.status("DRIVER_Input").counter_errors == 1
+
+
+def test_several_counter_errors_invalidate_until_good_again():
+    rig = Rig(counter_error_limit=3, recovery_frames=4)
+    rig.make_valid("DRIVER_Input")
+    stuck = rig.vehicle._tx_counter["DRIVER_Input"]
+    rig.send("DRIVER_Input", counter=stuck, dt_s=0.01)
+    for expected_errors in (1, 2):  # a stuck sender repeats its counter
+        assert rig.send("DRIVER_Input", counter=stuck, dt_s=0.01) is RxFault.COUNTER_REPEAT
+        assert rig.monitor.valid("DRIVER_Input") and rig.monitor.status("DRIVER_Input").counter_errors == expected_errors
+    assert rig.send("DRIVER_Input", counter=stuck, dt_s=0.01) is RxFault.COUNTER_REPEAT
+    assert not rig.monitor.valid("DRIVER_Input") and rig.monitor.fault("DRIVER_Input") is RxFault.COUNTER_LIMIT
+    rig.vehicle._tx_counter["DRIVER_Input"] = (stuck + 1) % 16
+    for _ in range(3):
+        assert rig.send("DRIVER_Input", dt_s=0.01) is RxFault.NONE
+        assert not rig.monitor.valid("DRIVER_Input")
+    # a bad frame during recovery restarts it
+    assert rig.monitor.rx(_corrupt_crc(rig.frame("DRIVER_Input", counter=0)), rig.now_s) is RxFault.CRC
+    for _ in range(3):
+        rig.send("DRIVER_Input", dt_s=0.01)
+    assert not rig.monitor.valid("DRIVER_Input")
+    assert rig.send("DRIVER_Input", dt_s=0.01) is RxFault.NONE
+    assert rig.monitor.valid("DRIVER_Input") and rig.monitor.status("DRIVER_Input").counter_errors == 0
+
+
+def test_sparse_counter_errors_are_forgiven():
+    """Each accepted frame forgives one counter error: an occasional lost frame never invalidates."""
+    rig = Rig(counter_error_limit=2)
+    rig.make_valid("INS_Pose")
+    for _ in range(20):
+        skip = (rig.vehicle._tx_counter["INS_Pose"] + 1) % 16
+        assert rig.send("INS_Pose", counter=skip, dt_s=0.01) is RxFault.COUNTER_JUMP
+        rig.vehicle._tx_counter["INS_Pose"] = (skip + 1) % 16
+        assert rig.send("INS_Pose", dt_s=0.01) is RxFault.NONE
+        assert rig.monitor.valid("INS_Pose")
+
+
+@pytest.mark.parametrize("name", INPUTS)
+@pytest.mark.parametrize("timeout_cycles", [1, 3, 5])
+def test_timeout_triggers_exactly_when_configured(name, timeout_cycles):
+    rig = Rig(timeout_cycles=timeout_cycles)
+    rig.make_valid(name)
+    deadline = rig.monitor.status(name).last_accept_s + CYCLE_S[name] * timeout_cycles
+    rig.monitor.tick(deadline)
+    assert rig.monitor.valid(name)
+    rig.monitor.tick(float(np.nextafter(deadline, math.inf)))
+    assert not rig.monitor.valid(name) and rig.monitor.fault(name) is RxFault.TIMEOUT
+    assert rig.monitor.values(name) is not None  # stale values stay readable; validity says not to use them
+
+
+def test_timeout_is_applied_on_the_late_frame_itself_and_forgets_the_counter():
+    rig = Rig(timeout_cycles=2, recovery_frames=2)
+    rig.make_valid("SBW_Feedback")
+    # after the gap, any counter is accepted as the start of a new sequence
+    assert rig.send("SBW_Feedback", counter=11, dt_s=0.5) is RxFault.NONE
+    assert not rig.monitor.valid("SBW_Feedback") and rig.monitor.fault("SBW_Feedback") is RxFault.TIMEOUT
+    rig.vehicle._tx_counter["SBW_Feedback"] = 12
+    assert rig.send("SBW_Feedback", dt_s=0.01) is RxFault.NONE
+    assert rig.monitor.valid("SBW_Feedback")
+
+
+def test_only_accepted_frames_keep_a_message_alive():
+    rig = Rig(timeout_cycles=3)
+    rig.make_valid("INS_Motion")
+    for _ in range(5):  # rejected frames keep arriving on time
+        rig.now_s += 0.01
+        rig.monitor.rx(_corrupt_crc(rig.frame("INS_Motion")), rig.now_s)
+        rig.monitor.tick(rig.now_s)
+    assert rig.monitor.fault("INS_Motion") is RxFault.TIMEOUT
+
+
+def test_obstacle_plausibility():
+    rig = Rig(min_obstacle_semi_axis_m=0.2)
+    assert rig.send("PERCEPTION_ObstacleShape", obstacle_a_m=4.0, obstacle_b_m=5.0) is RxFault.PLAUSIBILITY
+    assert "a = 4 m < b = 5 m" in rig.monitor.status("PERCEPTION_ObstacleShape").last_reject_detail
+    assert rig.send("PERCEPTION_ObstacleShape", obstacle_a_m=4.0, obstacle_b_m=0.1) is RxFault.PLAUSIBILITY
+    # "no obstacle": shape signals carry no meaning
+    assert rig.send("PERCEPTION_ObstacleShape", obstacle_a_m=0.0, obstacle_b_m=0.0, obstacle_valid=0) is RxFault.NONE
+    assert rig.send("PERCEPTION_ObstacleShape", obstacle_a_m=5.0, obstacle_b_m=5.0) is RxFault.NONE  # a circle
+
+
+def test_lateral_acceleration_plausibility_follows_the_config():
+    rig = Rig(max_lateral_accel_mps2=10.0)
+    assert rig.send("INS_Motion", vx_mps=20.0, yaw_rate_radps=0.49) is RxFault.NONE
+    assert rig.send("INS_Motion", vx_mps=-20.0, yaw_rate_radps=0.51) is RxFault.PLAUSIBILITY
+
+
+def test_unknown_ids_and_error_frames_are_ignored():
+    rig = Rig()
+    rig.make_valid("INS_Pose")
+    before = rig.monitor.status("INS_Pose")
+    for arbitration_id in (0x7FF, 0x000, 0x111 + 0x400):
+        assert rig.monitor.rx(can.Message(arbitration_id=arbitration_id, is_extended_id=False, data=bytes(8)), rig.now_s) is None
+    assert rig.monitor.rx(can.Message(arbitration_id=0x110, is_error_frame=True, data=bytes(8)), rig.now_s) is None
+    assert rig.monitor.ignored_count == 4 and rig.monitor.status("INS_Pose") == before
+
+
+def test_a_foreign_frame_with_the_controllers_own_id_is_a_conflict():
+    rig = Rig()
+    command = rig.vehicle.encode("REACHSTEER_Command", NOMINAL["REACHSTEER_Command"])
+    assert rig.monitor.rx(command, rig.now_s) is RxFault.TX_ID_CONFLICT
+    assert rig.monitor.tx_conflict_count == 1
+    # an error frame whose error class equals the command ID is not one
+    assert rig.monitor.rx(can.Message(arbitration_id=0x0A0, is_error_frame=True, data=bytes(8)), rig.now_s) is None
+
+
+def test_monitor_choice_of_messages_is_checked():
+    codec = CanCodec()
+    with pytest.raises(UnknownFrameError, match="INS_Nope"):
+        InputMonitor(codec, messages=["INS_Nope"])
+    with pytest.raises(ValueError, match="REACHSTEER_Command is sent by REACHSTEER"):
+        InputMonitor(codec, messages=["REACHSTEER_Command"])
+    sbw_side = InputMonitor(CanCodec(node="SBW"))  # the simulator's SbW checks the command
+    assert sbw_side.names == ("REACHSTEER_Command",)
+    with pytest.raises(ValueError, match="INS_Pose does not list SBW"):
+        InputMonitor(CanCodec(node="SBW"), messages=["INS_Pose"])
+
+
+@pytest.mark.parametrize(
+    ("field", "value"),
+    [
+        ("timeout_cycles", 0),
+        ("counter_error_limit", 0),
+        ("recovery_frames", 0),
+        ("max_lateral_accel_mps2", -1.0),
+        ("min_obstacle_semi_axis_m", 0.0),
+        ("timeout_cycles", "many"),
+    ],
+)
+def test_config_errors_name_the_field(field, value):
+    with pytest.raises(ValidationError, match=field):
+        MonitorConfig(**{field: value})
+
+
+def test_config_refuses_unknown_fields():
+    with pytest.raises(ValidationError, match="timeout_cycle"):
+        MonitorConfig(timeout_cycle=3)
+
+
+def _replay(events):
+    rig = Rig()
+    log = []
+    for t, msg in events:
+        log.append(rig.monitor.rx(msg, t))
+        rig.monitor.tick(t)
+    return log, [rig.monitor.status(n) for n in rig.monitor.names]
+
+
+def test_replay_is_deterministic():
+    vehicle = CanCodec()
+    rng = np.random.default_rng(3)
+    events = []
+    t = 0.0
+    for _ in range(400):
+        t += float(rng.uniform(0.0, 0.02))
+        name = INPUTS[int(rng.integers(len(INPUTS)))]
+        counter = int(rng.integers(16)) if rng.random() < 0.1 else None
+        events.append((t, vehicle.encode(name, NOMINAL[name], counter=counter)))
+    assert _replay(events) == _replay(events)
+
+
+frame_event = st.one_of(
+    st.tuples(st.just("good"), st.sampled_from(INPUTS), st.floats(-1.0, 1.0)),
+    st.tuples(st.just("counter"), st.sampled_from(INPUTS), st.integers(0, 15)),
+    st.tuples(
+        st.just("junk"),
+        st.sampled_from([0x0A0, 0x0B0, 0x110, 0x111, 0x120, 0x130, 0x131, 0x140, 0x300, 0x7FF, 0x123]),
+        st.binary(max_size=8),
+    ),
+)
+
+
+@settings(max_examples=150, deadline=None)
+@given(st.lists(st.tuples(frame_event, st.floats(0.0, 0.08)), max_size=60))
+def test_random_traffic_never_raises_and_values_change_only_on_accept(events):
+    rig = Rig()
+    specs = rig.monitor.codec.messages
+    for (kind, what, arg), dt_s in events:
+        rig.now_s += dt_s
+        if kind == "good":
+            scaled = {k: v * (1.0 + 0.1 * arg) if isinstance(v, float) else v for k, v in NOMINAL[what].items()}
+            msg = rig.vehicle.encode(what, scaled)
+        elif kind == "counter":
+            msg = rig.vehicle.encode(what, NOMINAL[what], counter=arg)
+        else:
+            msg = can.Message(arbitration_id=what, is_extended_id=False, data=arg)
+        before = {n: rig.monitor.values(n) for n in rig.monitor.names}
+        result = rig.monitor.rx(msg, rig.now_s)
+        rig.monitor.tick(rig.now_s)
+        for n in rig.monitor.names:
+            changed = rig.monitor.values(n) is not before[n]
+            assert changed == (result is RxFault.NONE and specs[n].frame_id == msg.arbitration_id)
+            values = rig.monitor.values(n)
+            if rig.monitor.valid(n):
+                assert values is not None
+                assert all(specs[n].signals[k].minimum - 1e-9 <= v <= specs[n].signals[k].maximum + 1e-9 for k, v in values.items())
+                assert rig.now_s <= rig.monitor.status(n).last_accept_s + CYCLE_S[n] * rig.config.timeout_cycles
+
+
+def test_end_to_end_over_a_virtual_bus():
+    channel = f"reachsteer-test-{uuid.uuid4().hex}"
+    vehicle = CanCodec()
+    monitor = InputMonitor(CanCodec())
+    with can.Bus(interface="virtual", channel=channel) as ecu, can.Bus(interface="virtual", channel=channel) as controller:
+        for tick in range(12):
+            for name in INPUTS:
+                ecu.send(vehicle.encode(name, NOMINAL[name]))
+            ecu.send(can.Message(arbitration_id=0x5FF, is_extended_id=False, data=b"\x01\x02"))  # foreign traffic
+            now_s = tick * 0.01
+            while (msg := controller.recv(timeout=0.0)) is not None:
+                monitor.rx(msg, now_s)
+            monitor.tick(now_s)
+    assert all(monitor.valid(n) for n in INPUTS)
+    assert monitor.values("PERCEPTION_ObstacleShape")["obstacle_a_m"] == pytest.approx(8.0)
+    assert monitor.ignored_count == 12
