@@ -1,0 +1,100 @@
+"""Human-machine authority allocation (paper eqs 8-11).
+
+One implementation, imported by the runtime loop and by training, so both compute
+gamma identically. All functions are pure and broadcast over numpy arrays.
+
+Sign convention: V_h < 0 is safe and more negative is safer; V_h > 0 is the CARS.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+F64 = NDArray[np.float64]
+
+
+class AuthorityParams(BaseModel):
+    """Parameters of eqs 8-10 and the intervention trigger. The paper gives no values;
+    the defaults place the interesting range of V_h at [-15, 0] as in its section V.A."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    alpha_caa: float = Field(0.2, gt=0.0, description="eq 8 sensitivity of CAA to V_h [1/value]")
+    c_caa: float = Field(15.0, ge=0.0, description="eq 8 offset: CAA = 1 at V_h = -c_caa")
+    k_cai1: float = Field(10.0, gt=0.0, description="eq 10 steepness of s_CAI")
+    k_cai2: float = Field(0.5, ge=0.0, le=1.0, description="eq 10 CAI at which s_CAI = 0.5")
+    k_caa1: float = Field(10.0, gt=0.0, description="eq 10 steepness of s_CAA")
+    k_caa2: float = Field(0.5, ge=0.0, le=1.0, description="eq 10 CAA at which s_CAA = 0.5")
+    gamma_min: float = Field(0.1, ge=0.0, le=1.0, description="eq 10 floor of the machine weight while intervening")
+    vh_activation: float = Field(
+        -10.0, le=0.0, description="V_h above which the machine intervenes (paper Table I triggers at -10)"
+    )
+    vh_epsilon: float = Field(
+        1e-3, gt=0.0, description="|V_h| below which CAI is taken as 0: the ratio of eq 9 is meaningless at the CARS boundary"
+    )
+
+    @model_validator(mode="after")
+    def _activation_inside_caa_range(self) -> "AuthorityParams":
+        if self.vh_activation < -self.c_caa:
+            raise ValueError(
+                f"vh_activation ({self.vh_activation}) must be >= -c_caa ({-self.c_caa}): "
+                "below -c_caa eq 8 is clamped to CAA = 1 and intervention could never depend on it"
+            )
+        return self
+
+
+def caa(vh: ArrayLike, p: AuthorityParams) -> F64:
+    """Collision-avoidance ability, eq 8, in (0, 1].
+
+    The denominator 1 + alpha*(V_h + C) reaches 0 at V_h = -C - 1/alpha and goes negative
+    beyond; V_h + C is clamped at 0 so CAA stays in (0, 1] and is monotone non-increasing in V_h.
+    """
+    v = np.asarray(vh, dtype=np.float64)
+    return 1.0 / (1.0 + p.alpha_caa * np.maximum(v + p.c_caa, 0.0))
+
+
+def cai(qh_driver: ArrayLike, vh: ArrayLike, p: AuthorityParams) -> F64:
+    """Collision-avoidance insight, eq 9: Q_h(x, u_d) / V_h(x), clipped to [0, 1].
+
+    0 when the driver's action is itself unsafe (Q_h > 0), when the state is in or at the
+    CARS (V_h > -epsilon, where no driver action has insight left), or on non-finite input.
+    Learned networks can give Q_h slightly below V_h (= min Q_h); the ratio then exceeds 1 and is clipped.
+    """
+    q = np.asarray(qh_driver, dtype=np.float64)
+    v = np.asarray(vh, dtype=np.float64)
+    defined = (v < -p.vh_epsilon) & (q <= 0.0) & np.isfinite(q)
+    ratio = np.divide(q, v, out=np.zeros(np.broadcast_shapes(q.shape, v.shape)), where=defined)
+    return np.clip(ratio, 0.0, 1.0)
+
+
+def _sigmoid(z: F64) -> F64:
+    return 0.5 * (1.0 + np.tanh(0.5 * z))  # = 1/(1+exp(-z)) without overflow
+
+
+def gamma(cai_value: ArrayLike, caa_value: ArrayLike, p: AuthorityParams) -> F64:
+    """Machine weight, eq 10: max(gamma_min, (1 - s_CAI)(1 - s_CAA)). Falls as insight or ability rise."""
+    s_cai = _sigmoid(p.k_cai1 * (np.asarray(cai_value, dtype=np.float64) - p.k_cai2))
+    s_caa = _sigmoid(p.k_caa1 * (np.asarray(caa_value, dtype=np.float64) - p.k_caa2))
+    return np.maximum(p.gamma_min, (1.0 - s_cai) * (1.0 - s_caa))
+
+
+def blend(gamma_value: ArrayLike, u_m: ArrayLike, u_d: ArrayLike) -> F64:
+    """Final command, eq 11: u_f = gamma*u_m + (1 - gamma)*u_d.
+
+    gamma broadcasts against the leading dims of u; give gamma[..., None] for u[..., k].
+    """
+    g = np.asarray(gamma_value, dtype=np.float64)
+    return g * np.asarray(u_m, dtype=np.float64) + (1.0 - g) * np.asarray(u_d, dtype=np.float64)
+
+
+def allocate(vh: ArrayLike, qh_driver: ArrayLike, p: AuthorityParams) -> tuple[F64, F64, F64]:
+    """(CAA, CAI, gamma) for the current state. gamma is 0 (the driver alone) while
+    V_h <= vh_activation, and follows eq 10 above it; non-finite V_h gives gamma 0, the
+    caller's fault handling decides what happens then."""
+    v = np.asarray(vh, dtype=np.float64)
+    a = caa(v, p)
+    i = cai(qh_driver, v, p)
+    g = np.where(np.isfinite(v) & (v > p.vh_activation), gamma(i, a, p), 0.0)
+    return a, i, g

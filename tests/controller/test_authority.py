@@ -1,0 +1,90 @@
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+from pydantic import ValidationError
+
+from reachsteer.controller.authority import AuthorityParams, allocate, blend, caa, cai, gamma
+
+P = AuthorityParams()
+finite = st.floats(-1e6, 1e6, allow_nan=False)
+
+
+def test_caa_matches_eq8_in_its_range():
+    for vh in (-15.0, -10.0, -3.0, 0.0, 2.0):
+        expected = 1.0 / (1.0 + P.alpha_caa * (vh + P.c_caa))
+        assert caa(vh, P) == pytest.approx(expected)
+
+
+def test_caa_denominator_is_clamped_below_minus_c():
+    # eq 8's denominator would vanish at V_h = -C - 1/alpha; the clamp keeps CAA = 1 there and beyond
+    assert caa(-P.c_caa - 1.0 / P.alpha_caa, P) == 1.0
+    assert caa(-1e9, P) == 1.0
+
+
+@given(finite, finite)
+def test_caa_bounded_and_monotone(v1, v2):
+    lo, hi = sorted((v1, v2))
+    a_lo, a_hi = caa(lo, P), caa(hi, P)
+    assert 0.0 < a_hi <= a_lo <= 1.0
+
+
+def test_cai_eq9_ratio_and_edges():
+    assert cai(-5.0, -10.0, P) == pytest.approx(0.5)
+    assert cai(-10.0, -10.0, P) == pytest.approx(1.0)
+    assert cai(0.5, -10.0, P) == 0.0  # Q_h > 0: the driver's action leads into collision
+    assert cai(-1.0, 0.0, P) == 0.0  # at the CARS boundary
+    assert cai(-1.0, 2.0, P) == 0.0  # inside the CARS
+    assert cai(-1.0, -P.vh_epsilon / 2, P) == 0.0  # V_h near 0: ratio undefined
+    assert cai(-12.0, -10.0, P) == 1.0  # learned Q slightly below V: clipped
+    assert cai(float("nan"), -10.0, P) == 0.0
+
+
+@given(finite, finite)
+def test_cai_always_in_unit_interval(q, v):
+    c = cai(q, v, P)
+    assert 0.0 <= c <= 1.0
+
+
+@given(st.floats(0, 1), st.floats(0, 1), st.floats(0, 1), st.floats(0, 1))
+def test_gamma_bounded_and_decreasing_in_insight_and_ability(i1, i2, a1, a2):
+    (i_lo, i_hi), (a_lo, a_hi) = sorted((i1, i2)), sorted((a1, a2))
+    g = gamma(i_lo, a_lo, P)
+    assert P.gamma_min <= g <= 1.0
+    assert gamma(i_hi, a_lo, P) <= g + 1e-12
+    assert gamma(i_lo, a_hi, P) <= g + 1e-12
+
+
+def test_gamma_eq10_value():
+    s = lambda z: 1.0 / (1.0 + math.exp(-z))  # noqa: E731 - reference sigmoid as printed in the paper
+    i, a = 0.3, 0.4
+    expected = max(P.gamma_min, (1 - s(P.k_cai1 * (i - P.k_cai2))) * (1 - s(P.k_caa1 * (a - P.k_caa2))))
+    assert gamma(i, a, P) == pytest.approx(expected, rel=1e-12)
+
+
+@given(st.floats(0, 1), finite, finite)
+def test_blend_is_convex_combination(g, um, ud):
+    uf = blend(g, um, ud)
+    assert min(um, ud) - 1e-6 * (abs(um) + abs(ud)) <= uf <= max(um, ud) + 1e-6 * (abs(um) + abs(ud))
+
+
+def test_blend_vector_actions():
+    uf = blend(np.array([0.0, 1.0])[:, None], np.array([[1.0, 100.0]] * 2), np.array([[0.0, -100.0]] * 2))
+    np.testing.assert_allclose(uf, [[0.0, -100.0], [1.0, 100.0]])
+
+
+def test_allocate_no_intervention_below_activation():
+    _, _, g = allocate(np.array([-20.0, -10.0, -9.9, 1.0, np.nan]), np.array([-20.0, -9.0, -9.0, 2.0, -1.0]), P)
+    assert g[0] == 0.0 and g[1] == 0.0 and g[4] == 0.0
+    assert g[2] >= P.gamma_min and g[3] == pytest.approx(gamma(0.0, caa(1.0, P), P))
+
+
+def test_params_validation_names_the_field():
+    with pytest.raises(ValidationError, match="gamma_min"):
+        AuthorityParams(gamma_min=1.5)
+    with pytest.raises(ValidationError, match="vh_activation"):
+        AuthorityParams(vh_activation=-20.0, c_caa=15.0)
+    with pytest.raises(ValidationError, match="extra"):
+        AuthorityParams(gama_min=0.1)
