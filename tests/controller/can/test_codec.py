@@ -21,6 +21,7 @@ from tests.controller.can.frames import NOMINAL, crc8_sae_j1850_bitwise
 
 DB = cantools.database.load_file(str(dbc_path()), strict=True)
 NAMES = sorted(m.name for m in DB.messages)
+SHARED = CanCodec()  # for property tests: decoding is stateless, explicit counters leave the sequence alone
 PAYLOAD = {m.name: [s for s in m.signals if s.name not in ("crc", "counter")] for m in DB.messages}
 
 
@@ -70,7 +71,7 @@ def codec() -> CanCodec:
 @given(st.sampled_from(NAMES).flatmap(lambda n: st.tuples(st.just(n), raw_strategy(n), st.integers(0, 15))))
 def test_encode_matches_independent_bit_layout_and_decodes_back(case):
     name, raw, counter = case
-    codec = CanCodec()
+    codec = SHARED
     msg = codec.encode(name, physical(name, raw), counter=counter)
     assert bytes(msg.data) == assemble(name, raw, counter)
     assert (msg.arbitration_id, msg.is_extended_id, msg.dlc) == (DB.get_message_by_name(name).frame_id, False, 8)
@@ -99,7 +100,7 @@ def si_strategy(name: str):
 @given(st.sampled_from(NAMES).flatmap(lambda n: st.tuples(st.just(n), si_strategy(n))))
 def test_si_round_trip_within_half_a_resolution_step(case):
     name, values = case
-    codec = CanCodec()
+    codec = SHARED
     decoded = codec.decode(codec.encode(name, values))
     for s in PAYLOAD[name]:
         assert abs(decoded.values[s.name] - values[s.name]) <= s.scale / 2 + 1e-9, s.name
@@ -212,7 +213,7 @@ def test_out_of_range_raw_value_with_good_crc(codec, name, signal, raw):
     st.booleans(),
 )
 def test_random_frames_raise_only_contract_errors(arbitration_id, data, extended, remote):
-    codec = CanCodec()
+    codec = SHARED
     msg = can.Message(arbitration_id=arbitration_id, is_extended_id=extended, is_remote_frame=remote, data=data)
     try:
         decoded = codec.decode(msg)
