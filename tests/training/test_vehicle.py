@@ -87,7 +87,7 @@ def test_linear_yaw_rate_gain_matches_bicycle_model(v_mps: float, mu: float) -> 
 
 
 @pytest.mark.parametrize("mu", [0.75, 0.9])
-@pytest.mark.parametrize("delta_rad", [0.2, 0.3])
+@pytest.mark.parametrize("delta_rad", [0.25, 0.35])
 def test_large_steer_saturates_near_mu_g(mu: float, delta_rad: float) -> None:
     """Step steer well past the neutral-steer angle at mu*g (L*mu*g/v^2 = 0.13-0.16 rad), coasting."""
     x0 = np.array([0.0, 0.0, 0.0, 12.5, 0.0, 0.0])
@@ -112,22 +112,34 @@ def test_full_braking_distance(mu: float) -> None:
 # ---------------------------------------------------------------- integration quality
 
 
-def swerve(t: float, _x: np.ndarray) -> np.ndarray:
-    """Double lane change: a 2 s full sine of steer, then back to straight; light braking later."""
-    delta = 0.06 * math.sin(2 * math.pi * (t - 0.5) / 2.0) if 0.5 <= t < 2.5 else 0.0
-    torque = -800.0 if t >= 3.5 else resistance_torque_nm(12.5)
-    return np.array([delta, torque])
+def swerve(amplitude_rad: float) -> Callable[[float, np.ndarray], np.ndarray]:
+    """Lane change: one 2 s sine period of steer, then straight, braking from 3.5 s."""
+
+    def control(t: float, _x: np.ndarray) -> np.ndarray:
+        delta = amplitude_rad * math.sin(math.pi * (t - 0.5)) if 0.5 <= t < 2.5 else 0.0
+        torque = -800.0 if t >= 3.5 else resistance_torque_nm(12.5)
+        return np.array([delta, torque])
+
+    return control
 
 
-def test_halving_dt_changes_swerve_by_less_than_one_percent() -> None:
+@pytest.mark.parametrize("mu", [0.75, 0.9])
+@pytest.mark.parametrize("amplitude_rad", [0.15, 0.2])
+def test_halving_dt_changes_swerve_by_less_than_one_percent(amplitude_rad: float, mu: float) -> None:
+    """The input is sampled at each step's midpoint, so both runs see the same continuous
+    steer; sampling at the step start would add a dt/2 hold delay that is not the model's."""
+    control = swerve(amplitude_rad)
     x0 = np.array([0.0, 0.0, 0.0, 12.5, 0.0, 0.0])
-    _, coarse = simulate(x0, swerve, 0.01, 6.0)
-    _, fine = simulate(x0, swerve, 0.005, 6.0)
+    _, coarse = simulate(x0, lambda t, x: control(t + 0.005, x), 0.01, 6.0, mu)
+    _, fine = simulate(x0, lambda t, x: control(t + 0.0025, x), 0.005, 6.0, mu)
     fine = fine[::2]
+    _, accel = derivatives(fine[:-1], np.stack([control(t + 0.005, None) for t in np.arange(600) * 0.01]), P, mu)
+    assert np.abs(accel[:, 1]).max() > 0.65 * mu * G  # well into the nonlinear tire range
     lateral_extent = np.abs(fine[:, 1]).max()
-    assert lateral_extent > 2.0  # the manoeuvre really swerves
-    assert np.abs(np.max(np.abs(derivatives(fine, np.zeros(2), P)[1][:, 1]))) < 0.9 * 0.85 * G
-    for col, scale in ((0, fine[-1, 0]), (1, lateral_extent), (2, np.abs(fine[:, 2]).max()), (5, np.abs(fine[:, 5]).max())):
+    assert lateral_extent > 3.5
+    scales = {0: fine[-1, 0], 1: lateral_extent, 2: np.abs(fine[:, 2]).max(), 3: 12.5, 4: np.abs(fine[:, 4]).max(),
+              5: np.abs(fine[:, 5]).max()}
+    for col, scale in scales.items():
         assert np.abs(coarse[:, col] - fine[:, col]).max() < 0.01 * scale, col
 
 
@@ -135,10 +147,12 @@ def test_mirrored_steering_mirrors_trajectory() -> None:
     x0 = np.array([0.0, 0.0, 0.0, 12.5, 0.1, 0.02])
     x0_m = x0 * [1, -1, -1, 1, -1, -1]
 
-    def mirrored(t: float, x: np.ndarray) -> np.ndarray:
-        return swerve(t, x) * [-1, 1]
+    control = swerve(0.15)
 
-    _, xs = simulate(x0, swerve, 0.01, 6.0)
+    def mirrored(t: float, x: np.ndarray) -> np.ndarray:
+        return control(t, x) * [-1, 1]
+
+    _, xs = simulate(x0, control, 0.01, 6.0)
     _, xs_m = simulate(x0_m, mirrored, 0.01, 6.0)
     np.testing.assert_allclose(xs_m, xs * [1, -1, -1, 1, -1, -1], atol=1e-9)
 
@@ -160,8 +174,11 @@ def test_small_step_steer_follows_linear_bicycle_without_oscillation() -> None:
     assert np.abs(np.diff(r)).sum() <= 1.02 * np.abs(np.diff(r_ref)).sum()
 
 
-@pytest.mark.parametrize("v_mps,delta_rad", [(12.5, 0.1), (12.5, 0.3), (3.0, 0.3), (0.3, 0.4)])
+@pytest.mark.parametrize("v_mps,delta_rad", [(12.5, 0.1), (12.5, 0.35), (3.0, 0.3), (0.3, 0.4)])
 def test_step_steer_no_numerical_oscillation(v_mps: float, delta_rad: float) -> None:
+    """10 ms against 1 ms steps: no extra variation (a numerical oscillation would add its
+    amplitude twice per half-cycle) and the same response. At 0.3 m/s the tire lag (~3 ms) is
+    shorter than one step, so only the settled part is compared there."""
     x0 = np.array([0.0, 0.0, 0.0, v_mps, 0.0, 0.0])
 
     def control(_t: float, _x: np.ndarray) -> np.ndarray:
@@ -170,11 +187,13 @@ def test_step_steer_no_numerical_oscillation(v_mps: float, delta_rad: float) -> 
     _, coarse = simulate(x0, control, 0.01, 3.0)
     _, fine = simulate(x0, control, 0.001, 3.0)
     fine = fine[::10]
+    compare_from = 0 if v_mps >= 3.0 else 50
     for col in (4, 5):
         tv_coarse = np.abs(np.diff(coarse[:, col])).sum()
         tv_fine = np.abs(np.diff(fine[:, col])).sum()
-        assert tv_coarse <= 1.05 * tv_fine + 1e-9, col
-        assert np.abs(coarse[:, col] - fine[:, col]).max() <= 0.05 * np.abs(fine[:, col]).max() + 1e-9, col
+        assert tv_coarse <= 1.05 * tv_fine, col
+        deviation = np.abs(coarse[compare_from:, col] - fine[compare_from:, col]).max()
+        assert deviation <= 0.03 * np.abs(fine[:, col]).max(), col
 
 
 # ---------------------------------------------------------------- standstill and braking

@@ -22,6 +22,15 @@ def mf_fraction(z: float, c: float, e: float) -> float:
 
 
 @numba.njit(cache=True)
+def mf_fraction_and_slope(z: float, c: float, e: float) -> tuple[float, float]:
+    """mf_fraction(z) and its derivative with respect to z (negative past the peak)."""
+    g = (1.0 - e) * z + e * math.atan(z)
+    theta = c * math.atan(g)
+    dg = (1.0 - e) + e / (1.0 + z * z)
+    return math.sin(theta), c * math.cos(theta) * dg / (1.0 + g * g)
+
+
+@numba.njit(cache=True)
 def mf_inverse_rising(f: float, c: float, e: float) -> float:
     """Normalised slip z >= 0 on the rising branch with mf_fraction(z) = f, for 0 <= f <= 1.
 

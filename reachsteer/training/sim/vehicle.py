@@ -30,7 +30,7 @@ import numba
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from reachsteer.training.sim.tire import mf_fraction, mf_inverse_rising, peak_z
+from reachsteer.training.sim.tire import mf_fraction_and_slope, mf_inverse_rising, peak_z
 
 STATE_DIM = 6
 INPUT_DIM = 2
@@ -265,9 +265,11 @@ def _forces(vx, vy, r, delta, torque, mu, p, wheel):  # noqa: ANN001, ANN202 - n
         ky_norm = ky_coeff * max(1.0 - p[_P_KYDEG] * (fz - fz0) / fz0, 0.2)
         b = ky_norm / (cy * mu)
         ellipse = math.sqrt(max(1.0 - (fx / fmax) ** 2, 0.0)) if fmax > 0.0 else 0.0
-        fy = fmax * mf_fraction(b * alpha, cy, ey) * ellipse
-        k_sec = fy / alpha if abs(alpha) > 1e-9 else ky_norm * fz * ellipse
-        c_lat = k_sec / u_reg
+        frac, slope = mf_fraction_and_slope(b * alpha, cy, ey)
+        fy = fmax * frac * ellipse
+        # tangent cornering stiffness, N/rad; past the peak it is negative and the
+        # (then non-stiff) saturated force is left to the explicit part
+        c_lat = max(fmax * ellipse * slope * b, 0.0) / u_reg
 
         fxb = ci * fx - si * fy
         fyb = si * fx + ci * fy
@@ -313,16 +315,22 @@ def _step_kernel(x, u, mu, p, dt_s, n_sub, out):  # noqa: ANN001, ANN202 - numba
             f0 = h * (fx / m + r * vy)
             f1 = h * (fy / m - r * vx)
             f2 = h * mz / iz
-            # linearly implicit Euler: (I - h*J) dv = h*f, J = -diag(1/m, 1/m, 1/Iz) D + body-frame terms
-            a00 = 1.0 + h * d00 / m
-            a01 = h * (d01 / m - r)
-            a02 = h * (d02 / m - vy)
-            a10 = h * (d01 / m + r)
-            a11 = 1.0 + h * d11 / m
-            a12 = h * (d12 / m + vx)
-            a20 = h * d02 / iz
-            a21 = h * d12 / iz
-            a22 = 1.0 + h * d22 / iz
+            # Linearly implicit theta step: (I - theta*h*J) dv = h*f, J = -diag(1/m, 1/m, 1/Iz) D
+            # + body-frame terms. theta = 1/2 (second order) unless the stiffest mode (bounded
+            # by the trace) has h*lambda > 2, then the smallest theta that keeps every mode's
+            # amplification in [0, 1): no sign flips, no numerical oscillation.
+            h_lam = h * (d00 / m + d11 / m + d22 / iz)
+            th = 1.0 - 1.0 / h_lam if h_lam > 2.0 else 0.5
+            th *= h
+            a00 = 1.0 + th * d00 / m
+            a01 = th * (d01 / m - r)
+            a02 = th * (d02 / m - vy)
+            a10 = th * (d01 / m + r)
+            a11 = 1.0 + th * d11 / m
+            a12 = th * (d12 / m + vx)
+            a20 = th * d02 / iz
+            a21 = th * d12 / iz
+            a22 = 1.0 + th * d22 / iz
             c00 = a11 * a22 - a12 * a21
             c01 = a02 * a21 - a01 * a22
             c02 = a01 * a12 - a02 * a11
