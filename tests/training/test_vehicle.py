@@ -325,3 +325,25 @@ def test_bad_params_name_the_field() -> None:
         dataclasses.replace(P, brake_front_share=1.5)
     with pytest.raises(ValueError, match="lateral_shape_c"):
         VehicleParams(lateral_shape_c=float("nan"))
+
+
+def test_advance_nb_serves_other_numba_kernels() -> None:
+    import numba
+
+    from reachsteer.training.sim.vehicle import WHEEL_ROWS, advance_nb, substeps
+
+    @numba.njit
+    def rollout(x0, u, mu, p, dt_s, n_sub, n_steps):  # noqa: ANN001, ANN202
+        x = x0.copy()
+        wheel = np.empty((WHEEL_ROWS, 4))
+        for _ in range(n_steps):
+            advance_nb(x, u[0], u[1], mu, p, dt_s, n_sub, wheel, x)
+        return x
+
+    x0 = np.array([0.0, 0.0, 0.0, 12.5, 0.0, 0.0])
+    u = np.array([0.05, -1000.0])
+    expected = x0
+    for _ in range(50):
+        expected = step(expected, u, P, 0.02, 0.8)
+    got = rollout(x0, u, 0.8, P.packed, 0.02, substeps(P, 0.02), 50)
+    np.testing.assert_array_equal(got, expected)

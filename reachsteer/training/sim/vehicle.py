@@ -160,7 +160,7 @@ assert _PACKED_FIELDS[_P_G] == "gravity_mps2" and _PACKED_FIELDS[_P_KX] == "slip
 # Rows of the per-wheel scratch the force routine fills: normal load, slip angle,
 # longitudinal and lateral tire force (wheel frame), wheel-plane speed.
 _W_FZ, _W_ALPHA, _W_FX, _W_FY, _W_VL = range(5)
-_W_ROWS = 5
+WHEEL_ROWS = 5
 
 
 @numba.njit(cache=True)
@@ -294,74 +294,82 @@ def _forces(vx, vy, r, delta, torque, mu, p, wheel):  # noqa: ANN001, ANN202 - n
 
 
 @numba.njit(cache=True)
-def _step_kernel(x, u, mu, p, dt_s, n_sub, out):  # noqa: ANN001, ANN202 - numba kernel
+def advance_nb(x_in, delta, torque, mu, p, dt_s, n_sub, wheel, x_out):  # noqa: ANN001, ANN201 - numba kernel
+    """One vehicle, one step, for use inside other numba kernels (e.g. a fused driver loop).
+
+    x_in, x_out: float64[6] (may be the same array); p: VehicleParams.packed; n_sub from
+    substeps(params, dt_s); wheel: float64[WHEEL_ROWS, 4] scratch, reusable across calls.
+    Inputs are not validated here: `step` is the checked entry point.
+    """
     m = p[_P_M]
     iz = p[_P_IZ]
     h = dt_s / n_sub
-    wheel = np.empty((_W_ROWS, 4))
+    px = x_in[0]
+    py = x_in[1]
+    yaw = x_in[2]
+    vx = x_in[3]
+    vy = x_in[4]
+    r = x_in[5]
+    for _ in range(n_sub):
+        fx, fy, mz, d00, d01, d02, d11, d12, d22 = _forces(vx, vy, r, delta, torque, mu, p, wheel)
+        f0 = h * (fx / m + r * vy)
+        f1 = h * (fy / m - r * vx)
+        f2 = h * mz / iz
+        # Linearly implicit theta step: (I - theta*h*J) dv = h*f, J = -diag(1/m, 1/m, 1/Iz) D
+        # + body-frame terms. theta = 1/2 (second order) unless the stiffest mode (bounded
+        # by the trace) has h*lambda > 2, then the smallest theta that keeps every mode's
+        # amplification in [0, 1): no sign flips, no numerical oscillation.
+        h_lam = h * (d00 / m + d11 / m + d22 / iz)
+        th = 1.0 - 1.0 / h_lam if h_lam > 2.0 else 0.5
+        th *= h
+        a00 = 1.0 + th * d00 / m
+        a01 = th * (d01 / m - r)
+        a02 = th * (d02 / m - vy)
+        a10 = th * (d01 / m + r)
+        a11 = 1.0 + th * d11 / m
+        a12 = th * (d12 / m + vx)
+        a20 = th * d02 / iz
+        a21 = th * d12 / iz
+        a22 = 1.0 + th * d22 / iz
+        c00 = a11 * a22 - a12 * a21
+        c01 = a02 * a21 - a01 * a22
+        c02 = a01 * a12 - a02 * a11
+        inv_det = 1.0 / (a00 * c00 + a10 * c01 + a20 * c02)
+        vx_new = vx + (c00 * f0 + c01 * f1 + c02 * f2) * inv_det
+        vy_new = vy + ((a12 * a20 - a10 * a22) * f0 + (a00 * a22 - a02 * a20) * f1 + (a02 * a10 - a00 * a12) * f2) * inv_det
+        r_new = r + ((a10 * a21 - a11 * a20) * f0 + (a01 * a20 - a00 * a21) * f1 + (a00 * a11 - a01 * a10) * f2) * inv_det
+        if not torque > 0.0 and vx * vx_new < 0.0:
+            vx_new = 0.0  # without drive nothing reverses the travel direction
+        # flush speeds far below any physical meaning: exact standstill, no denormals
+        vx_new = vx_new if abs(vx_new) > 1e-9 else 0.0
+        vy_new = vy_new if abs(vy_new) > 1e-9 else 0.0
+        r_new = r_new if abs(r_new) > 1e-9 else 0.0
+        yaw_new = yaw + 0.5 * h * (r + r_new)
+        yaw_mid = 0.5 * (yaw + yaw_new)
+        vx_mid = 0.5 * (vx + vx_new)
+        vy_mid = 0.5 * (vy + vy_new)
+        c = math.cos(yaw_mid)
+        s = math.sin(yaw_mid)
+        px += h * (vx_mid * c - vy_mid * s)
+        py += h * (vx_mid * s + vy_mid * c)
+        yaw = yaw_new
+        vx = vx_new
+        vy = vy_new
+        r = r_new
+    x_out[0] = px
+    x_out[1] = py
+    x_out[2] = yaw
+    x_out[3] = vx
+    x_out[4] = vy
+    x_out[5] = r
+
+
+@numba.njit(cache=True)
+def _step_kernel(x, u, mu, p, dt_s, n_sub, out):  # noqa: ANN001, ANN202 - numba kernel
+    wheel = np.empty((WHEEL_ROWS, 4))
     n_mu = mu.shape[0]
     for k in range(x.shape[0]):
-        px = x[k, 0]
-        py = x[k, 1]
-        yaw = x[k, 2]
-        vx = x[k, 3]
-        vy = x[k, 4]
-        r = x[k, 5]
-        delta = u[k, 0]
-        torque = u[k, 1]
-        mu_k = mu[k if n_mu > 1 else 0]
-        for _ in range(n_sub):
-            fx, fy, mz, d00, d01, d02, d11, d12, d22 = _forces(vx, vy, r, delta, torque, mu_k, p, wheel)
-            f0 = h * (fx / m + r * vy)
-            f1 = h * (fy / m - r * vx)
-            f2 = h * mz / iz
-            # Linearly implicit theta step: (I - theta*h*J) dv = h*f, J = -diag(1/m, 1/m, 1/Iz) D
-            # + body-frame terms. theta = 1/2 (second order) unless the stiffest mode (bounded
-            # by the trace) has h*lambda > 2, then the smallest theta that keeps every mode's
-            # amplification in [0, 1): no sign flips, no numerical oscillation.
-            h_lam = h * (d00 / m + d11 / m + d22 / iz)
-            th = 1.0 - 1.0 / h_lam if h_lam > 2.0 else 0.5
-            th *= h
-            a00 = 1.0 + th * d00 / m
-            a01 = th * (d01 / m - r)
-            a02 = th * (d02 / m - vy)
-            a10 = th * (d01 / m + r)
-            a11 = 1.0 + th * d11 / m
-            a12 = th * (d12 / m + vx)
-            a20 = th * d02 / iz
-            a21 = th * d12 / iz
-            a22 = 1.0 + th * d22 / iz
-            c00 = a11 * a22 - a12 * a21
-            c01 = a02 * a21 - a01 * a22
-            c02 = a01 * a12 - a02 * a11
-            inv_det = 1.0 / (a00 * c00 + a10 * c01 + a20 * c02)
-            vx_new = vx + (c00 * f0 + c01 * f1 + c02 * f2) * inv_det
-            vy_new = vy + ((a12 * a20 - a10 * a22) * f0 + (a00 * a22 - a02 * a20) * f1 + (a02 * a10 - a00 * a12) * f2) * inv_det
-            r_new = r + ((a10 * a21 - a11 * a20) * f0 + (a01 * a20 - a00 * a21) * f1 + (a00 * a11 - a01 * a10) * f2) * inv_det
-            if not torque > 0.0 and vx * vx_new < 0.0:
-                vx_new = 0.0  # without drive nothing reverses the travel direction
-            # flush speeds far below any physical meaning: exact standstill, no denormals
-            vx_new = vx_new if abs(vx_new) > 1e-9 else 0.0
-            vy_new = vy_new if abs(vy_new) > 1e-9 else 0.0
-            r_new = r_new if abs(r_new) > 1e-9 else 0.0
-            yaw_new = yaw + 0.5 * h * (r + r_new)
-            yaw_mid = 0.5 * (yaw + yaw_new)
-            vx_mid = 0.5 * (vx + vx_new)
-            vy_mid = 0.5 * (vy + vy_new)
-            c = math.cos(yaw_mid)
-            s = math.sin(yaw_mid)
-            px += h * (vx_mid * c - vy_mid * s)
-            py += h * (vx_mid * s + vy_mid * c)
-            yaw = yaw_new
-            vx = vx_new
-            vy = vy_new
-            r = r_new
-        out[k, 0] = px
-        out[k, 1] = py
-        out[k, 2] = yaw
-        out[k, 3] = vx
-        out[k, 4] = vy
-        out[k, 5] = r
+        advance_nb(x[k], u[k, 0], u[k, 1], mu[k if n_mu > 1 else 0], p, dt_s, n_sub, wheel, out[k])
 
 
 @numba.njit(cache=True)
@@ -424,6 +432,11 @@ def _prepare(x: ArrayLike, u: ArrayLike, params: VehicleParams, mu: ArrayLike | 
     return _Batch(lead, xf, uf, muf)
 
 
+def substeps(params: VehicleParams, dt_s: float) -> int:
+    """Number of equal sub-steps `step` splits dt_s into (each <= params.max_substep_s)."""
+    return max(1, math.ceil(dt_s / params.max_substep_s - 1e-9))
+
+
 def step(
     x: ArrayLike, u: ArrayLike, params: VehicleParams, dt_s: float, mu: ArrayLike | None = None
 ) -> NDArray[np.float64]:
@@ -437,7 +450,7 @@ def step(
     if not (math.isfinite(dt) and dt > 0.0):
         raise ValueError(f"dt_s must be finite and > 0, got {dt_s!r}")
     batch = _prepare(x, u, params, mu)
-    n_sub = max(1, math.ceil(dt / params.max_substep_s - 1e-9))
+    n_sub = substeps(params, dt)
     out = np.empty_like(batch.x)
     _step_kernel(batch.x, batch.u, batch.mu, params.packed, dt, n_sub, out)
     return out.reshape(batch.lead + (STATE_DIM,))
@@ -454,7 +467,7 @@ def derivatives(
     n = batch.x.shape[0]
     xdot = np.empty((n, STATE_DIM))
     accel = np.empty((n, 2))
-    wheels = np.empty((n, _W_ROWS, 4))
+    wheels = np.empty((n, WHEEL_ROWS, 4))
     _derivative_kernel(batch.x, batch.u, batch.mu, params.packed, xdot, accel, wheels)
     return xdot.reshape(batch.lead + (STATE_DIM,)), accel.reshape(batch.lead + (2,))
 
@@ -481,7 +494,7 @@ def wheel_states(
     """
     batch = _prepare(x, u, params, mu)
     n = batch.x.shape[0]
-    wheels = np.empty((n, _W_ROWS, 4))
+    wheels = np.empty((n, WHEEL_ROWS, 4))
     _derivative_kernel(batch.x, batch.u, batch.mu, params.packed, np.empty((n, STATE_DIM)), np.empty((n, 2)), wheels)
     mu_w = np.broadcast_to(batch.mu.reshape(-1, 1), (n, 4))
     slip = _slip_ratio_kernel(wheels[:, _W_FX], wheels[:, _W_FZ], np.ascontiguousarray(mu_w), params.packed)
