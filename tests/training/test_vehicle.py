@@ -169,7 +169,7 @@ def test_small_step_steer_follows_linear_bicycle_without_oscillation() -> None:
     x0 = np.array([0.0, 0.0, 0.0, v, 0.0, 0.0])
     _, xs = simulate(x0, lambda _t, _x: np.array([delta, resistance_torque_nm(v)]), dt, 3.0)
     r, r_ref = xs[:, 5], ref[1]
-    assert np.abs(r - r_ref).max() < 0.05 * abs(r_ref[-1])
+    assert np.abs(r - r_ref).max() < 0.02 * abs(r_ref[-1])
     # no numerical oscillation: total variation no larger than the exact response's
     assert np.abs(np.diff(r)).sum() <= 1.02 * np.abs(np.diff(r_ref)).sum()
 

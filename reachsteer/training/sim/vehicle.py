@@ -14,9 +14,13 @@ Design (docs/vehicle.md has the reasoning and the parameter sources):
   sqrt(1 - (Fx/(mu*Fz))^2).
 - Static plus dynamic load transfer from the longitudinal demand and the centripetal
   acceleration r*vx (the state carries no acceleration, and roll dynamics lag it anyway).
-- Integration: linearly implicit Euler in (vy, r) with the tires' secant stiffness as the
-  Jacobian (stable at standstill and at 10 ms), explicit vx with a no-reversal rule for
-  brakes and resistances, trapezoidal pose update. eq 30 is the explicit limit of this.
+- Brakes and rolling resistance oppose each wheel's rolling direction, ramped in over
+  standstill_band_mps (continuous Coulomb friction): a braked car at rest stays at rest.
+- Integration: one linearly implicit theta-step per sub-step in (vx, vy, r), the Jacobian
+  from the tires' tangent cornering stiffness (clipped at 0 past the peak) and the brakes'
+  secant coefficient; theta = 1/2 (second order) except for modes stiffer than 2/h (low
+  speed), where theta rises just enough to keep them from flipping sign. Trapezoidal pose
+  update. eq 30 is the explicit Euler limit of this.
 """
 
 from __future__ import annotations
@@ -169,9 +173,9 @@ def _forces(vx, vy, r, delta, torque, mu, p, wheel):  # noqa: ANN001, ANN202 - n
 
     The one implementation of the forces: step, derivatives and wheel_states all call it.
     Fills wheel[_W_*, 0..3] (FL, FR, RL, RR). Returns (Fx, Fy, Mz, D00, D01, D02, D11, D12, D22):
-    D is the symmetric matrix with (Fx, Fy, Mz) ~ -D @ (vx, vy, r) for the dissipative forces
-    (tire side force, brakes, rolling resistance, drag), built from secant coefficients
-    (force / speed), so it is positive semi-definite; the step kernel uses it as the Jacobian.
+    D is the symmetric positive semi-definite matrix with d(Fx, Fy, Mz)/d(vx, vy, r) ~ -D for
+    the dissipative forces: tire side force (tangent stiffness, >= 0), brakes and rolling
+    resistance (secant: force / speed), drag. The step uses it as the Jacobian.
     """
     m = p[_P_M]
     la = p[_P_LA]
