@@ -235,6 +235,20 @@ def test_low_speed_braking_is_dissipative(vx: float, vy: float, r: float, delta:
     assert x_next[3] * vx >= 0.0 or vx == 0.0  # brakes never reverse the travel direction
 
 
+def test_drive_from_rest_is_traction_limited() -> None:
+    """Full drive torque on the rear axle: moves forward, straight, at most what the rear tires
+    carry (eta*mu times the rear load, which grows by m*a*h/L under acceleration)."""
+    mu = 0.8
+    _, xs = simulate(np.zeros(6), lambda _t, _x: np.array([0.0, P.max_drive_torque_nm]), 0.01, 2.0, mu)
+    ax = np.diff(xs[:, 3]) / 0.01
+    assert np.all(ax > 0.0)
+    a = P.abs_force_fraction * mu * G
+    # rear load with the transfer a*h/L: a_max solves a = eta*mu*g*(L_a + a*h/g)/L
+    a_rear = a * P.cg_to_front_axle_m / (P.wheelbase_m - a * P.cg_height_m / G)
+    assert ax.max() <= a_rear * 1.01
+    np.testing.assert_allclose(xs[:, [1, 2, 4, 5]], 0.0, atol=1e-12)
+
+
 # ---------------------------------------------------------------- API contract
 
 
@@ -294,7 +308,8 @@ def test_cornering_stiffness_properties_follow_static_load() -> None:
     # the model's small-slip axle force agrees with the advertised stiffness
     alpha = 1e-4
     vy = -math.tan(alpha) * 12.5  # pure side slip, no yaw: both axles see alpha
-    ws = wheel_states(np.array([0.0, 0.0, 0.0, 12.5, vy, 0.0]), np.array([0.0, 0.0]), P)
+    cruise = np.array([0.0, resistance_torque_nm(12.5)])  # no acceleration, no load transfer
+    ws = wheel_states(np.array([0.0, 0.0, 0.0, 12.5, vy, 0.0]), cruise, P)
     assert ws.lateral_force_n[:2].sum() / alpha == pytest.approx(P.cornering_stiffness_front_npr, rel=1e-3)
     assert ws.lateral_force_n[2:].sum() / alpha == pytest.approx(P.cornering_stiffness_rear_npr, rel=1e-3)
 

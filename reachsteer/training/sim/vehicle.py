@@ -12,8 +12,8 @@ Design (docs/vehicle.md has the reasoning and the parameter sources):
   (abs_force_fraction of the peak mu*Fz). The slip ratio that produces that force is eq 26/28
   inverted (`wheel_states`). Combined slip: friction ellipse, the lateral force is scaled by
   sqrt(1 - (Fx/(mu*Fz))^2).
-- Static plus dynamic load transfer from the longitudinal demand and the centripetal
-  acceleration r*vx (the state carries no acceleration, and roll dynamics lag it anyway).
+- Static plus dynamic load transfer: a_x as the fixed point of loads -> capped longitudinal
+  forces -> a_x, a_y = r*vx (the state carries no acceleration; roll dynamics lag the rest).
 - Brakes and rolling resistance oppose each wheel's rolling direction, ramped in over
   standstill_band_mps (continuous Coulomb friction): a braked car at rest stays at rest.
 - Integration: one linearly implicit theta-step per sub-step in (vx, vy, r), the Jacobian
@@ -162,9 +162,44 @@ _PACKED_FIELDS: tuple[str, ...] = tuple(f.name for f in dataclasses.fields(Vehic
 assert _PACKED_FIELDS[_P_G] == "gravity_mps2" and _PACKED_FIELDS[_P_KX] == "slip_stiffness_coeff"
 
 # Rows of the per-wheel scratch the force routine fills: normal load, slip angle,
-# longitudinal and lateral tire force (wheel frame), wheel-plane speed.
-_W_FZ, _W_ALPHA, _W_FX, _W_FY, _W_VL = range(5)
-WHEEL_ROWS = 5
+# longitudinal and lateral tire force (wheel frame), wheel-plane speed, and two
+# intermediates: drive-minus-brake force and the signed rolling-resistance coefficient.
+_W_FZ, _W_ALPHA, _W_FX, _W_FY, _W_VL, _W_FDRV, _W_RR = range(7)
+WHEEL_ROWS = 7
+_LOAD_ITERATIONS = 3  # fixed point a_x -> loads -> ABS-capped forces -> a_x contracts by ~0.15
+
+
+@numba.njit(cache=True)
+def _wheel_geometry(i, cd, sd, p):  # noqa: ANN001, ANN202 - numba kernel
+    """(x_i, y_i, cos, sin of the wheel angle, is_front) for wheel i in FL, FR, RL, RR."""
+    if i < 2:
+        half_track = 0.5 * p[_P_WF]
+        return p[_P_LA], half_track if i == 0 else -half_track, cd, sd, True
+    half_track = 0.5 * p[_P_WR]
+    return -p[_P_LB], half_track if i == 2 else -half_track, 1.0, 0.0, False
+
+
+@numba.njit(cache=True)
+def _wheel_load(i, ax, ay, p):  # noqa: ANN001, ANN202 - numba kernel
+    """Static plus transferred normal load of wheel i for body accelerations ax, ay.
+
+    Transfers are capped where a wheel would lift, so the four loads always sum to m*g.
+    """
+    m = p[_P_M]
+    g = p[_P_G]
+    wheelbase = p[_P_LA] + p[_P_LB]
+    h = p[_P_H]
+    fz_static_f = 0.5 * m * g * p[_P_LB] / wheelbase
+    fz_static_r = 0.5 * m * g * p[_P_LA] / wheelbase
+    dfz_long = min(max(0.5 * m * ax * h / wheelbase, -fz_static_f), fz_static_r)
+    if i < 2:
+        fz_axle = fz_static_f - dfz_long
+        dfz_lat = m * ay * h * p[_P_ROLLF] / p[_P_WF]
+    else:
+        fz_axle = fz_static_r + dfz_long
+        dfz_lat = m * ay * h * (1.0 - p[_P_ROLLF]) / p[_P_WR]
+    dfz_lat = min(max(dfz_lat, -fz_axle), fz_axle)
+    return fz_axle - dfz_lat if i % 2 == 0 else fz_axle + dfz_lat
 
 
 @numba.njit(cache=True)
@@ -178,11 +213,6 @@ def _forces(vx, vy, r, delta, torque, mu, p, wheel):  # noqa: ANN001, ANN202 - n
     resistance (secant: force / speed), drag. The step uses it as the Jacobian.
     """
     m = p[_P_M]
-    la = p[_P_LA]
-    lb = p[_P_LB]
-    wheelbase = la + lb
-    h = p[_P_H]
-    g = p[_P_G]
     rw = p[_P_RW]
     eta = p[_P_ABS]
     cy = p[_P_CY]
@@ -195,26 +225,35 @@ def _forces(vx, vy, r, delta, torque, mu, p, wheel):  # noqa: ANN001, ANN202 - n
     brake_nm = min(max(-torque, 0.0), p[_P_TBMAX])
     cd = math.cos(delta)
     sd = math.sin(delta)
-
-    # Load transfer from estimated accelerations: the longitudinal demand (capped at what
-    # the tires can carry) and the centripetal part r*vx of the lateral acceleration.
-    # Transfers are capped where a wheel would lift, so the four loads always sum to m*g.
-    a_cap = eta * mu * g
-    ax_est = (drive_nm - brake_nm * min(max(vx / band, -1.0), 1.0)) / (rw * m)
-    ax_est = min(max(ax_est, -a_cap), a_cap)
-    ay_est = min(max(r * vx, -mu * g), mu * g)
-    fz_static_f = 0.5 * m * g * lb / wheelbase
-    fz_static_r = 0.5 * m * g * la / wheelbase
-    dfz_long = 0.5 * m * ax_est * h / wheelbase
-    dfz_long = min(max(dfz_long, -fz_static_f), fz_static_r)
-    fz_axle_f = fz_static_f - dfz_long  # per wheel, before lateral transfer
-    fz_axle_r = fz_static_r + dfz_long
-    dfz_lat_f = m * ay_est * h * p[_P_ROLLF] / p[_P_WF]
-    dfz_lat_f = min(max(dfz_lat_f, -fz_axle_f), fz_axle_f)
-    dfz_lat_r = m * ay_est * h * (1.0 - p[_P_ROLLF]) / p[_P_WR]
-    dfz_lat_r = min(max(dfz_lat_r, -fz_axle_r), fz_axle_r)
-
     drag_coeff = 0.5 * p[_P_RHO] * p[_P_CDA] * abs(vx)
+
+    # Longitudinal demand per wheel: a quasi-static wheel passes its torque to the road; brake
+    # and rolling resistance oppose the rolling, ramped in over a small speed band (Coulomb
+    # friction made continuous at standstill).
+    for i in range(4):
+        xi, yi, ci, si, front = _wheel_geometry(i, cd, sd, p)
+        v_long = ci * vx + si * vy + (xi * si - yi * ci) * r
+        roll_dir = min(max(v_long / band, -1.0), 1.0)
+        drive_share = p[_P_DRIVEF] if front else 1.0 - p[_P_DRIVEF]
+        brake_share = p[_P_BRAKEF] if front else 1.0 - p[_P_BRAKEF]
+        wheel[_W_VL, i] = v_long
+        wheel[_W_FDRV, i] = 0.5 * (drive_nm * drive_share - brake_nm * brake_share * roll_dir) / rw
+        wheel[_W_RR, i] = p[_P_FRR] * roll_dir
+
+    # Load transfer: a_x from the ABS/TCS-capped longitudinal forces it itself shapes (fixed
+    # point), a_y = r*vx, the centripetal part (exact in steady cornering; the state carries
+    # no acceleration and roll dynamics lag the rest).
+    ay = min(max(r * vx, -mu * p[_P_G]), mu * p[_P_G])
+    ax = 0.0
+    for _ in range(_LOAD_ITERATIONS):
+        fx_total = -drag_coeff * vx
+        for i in range(4):
+            fz = _wheel_load(i, ax, ay, p)
+            cap = eta * mu * fz
+            fx_i = min(max(wheel[_W_FDRV, i] - wheel[_W_RR, i] * fz, -cap), cap)
+            fx_total += fx_i * (cd if i < 2 else 1.0)
+        ax = fx_total / m
+
     fx_sum = -drag_coeff * vx
     fy_sum = 0.0
     mz = 0.0
@@ -225,48 +264,25 @@ def _forces(vx, vy, r, delta, torque, mu, p, wheel):  # noqa: ANN001, ANN202 - n
     d12 = 0.0
     d22 = 0.0
     for i in range(4):
-        front = i < 2
-        left = i % 2 == 0
-        if front:
-            xi = la
-            yi = 0.5 * p[_P_WF] if left else -0.5 * p[_P_WF]
-            fz = fz_axle_f + (-dfz_lat_f if left else dfz_lat_f)
-            fz0 = fz_static_f
-            ky_coeff = p[_P_KYF]
-            ci = cd
-            si = sd
-            t_drive = drive_nm * 0.5 * p[_P_DRIVEF]
-            t_brake = brake_nm * 0.5 * p[_P_BRAKEF]
-        else:
-            xi = -lb
-            yi = 0.5 * p[_P_WR] if left else -0.5 * p[_P_WR]
-            fz = fz_axle_r + (-dfz_lat_r if left else dfz_lat_r)
-            fz0 = fz_static_r
-            ky_coeff = p[_P_KYR]
-            ci = 1.0
-            si = 0.0
-            t_drive = drive_nm * 0.5 * (1.0 - p[_P_DRIVEF])
-            t_brake = brake_nm * 0.5 * (1.0 - p[_P_BRAKEF])
-
+        xi, yi, ci, si, front = _wheel_geometry(i, cd, sd, p)
+        fz = _wheel_load(i, ax, ay, p)
+        fz0 = _wheel_load(i, 0.0, 0.0, p)
         # wheel-centre velocity in the wheel frame; (ci, si, lever_*) map (vx, vy, r) onto it
         lever_long = xi * si - yi * ci
         lever_lat = xi * ci + yi * si
-        v_long = ci * vx + si * vy + lever_long * r
+        v_long = wheel[_W_VL, i]
         v_lat = -si * vx + ci * vy + lever_lat * r
         u_reg = max(abs(v_long), vmin)
         alpha = -math.atan(v_lat / u_reg)
 
-        # longitudinal: quasi-static wheel; brake and rolling resistance oppose the rolling,
-        # ramped over a small speed band (Coulomb friction made continuous at standstill)
-        roll_dir = min(max(v_long / band, -1.0), 1.0)
-        demand = t_drive / rw - (t_brake / rw + p[_P_FRR] * fz) * roll_dir
         fmax = mu * fz
         cap = eta * fmax
-        fx = min(max(demand, -cap), cap)
-        c_long = abs(fx) / max(abs(v_long), band) if (t_drive == 0.0 and fx * v_long < 0.0) else 0.0
+        fx = min(max(wheel[_W_FDRV, i] - wheel[_W_RR, i] * fz, -cap), cap)
+        resistive = fx * v_long < 0.0 and not (drive_nm > 0.0 and wheel[_W_FDRV, i] > 0.0)
+        c_long = abs(fx) / max(abs(v_long), band) if resistive else 0.0
 
         # lateral: eqs 27/29 with B from the load-dependent cornering stiffness
-        ky_norm = ky_coeff * max(1.0 - p[_P_KYDEG] * (fz - fz0) / fz0, 0.2)
+        ky_norm = (p[_P_KYF] if front else p[_P_KYR]) * max(1.0 - p[_P_KYDEG] * (fz - fz0) / fz0, 0.2)
         b = ky_norm / (cy * mu)
         ellipse = math.sqrt(max(1.0 - (fx / fmax) ** 2, 0.0)) if fmax > 0.0 else 0.0
         frac, slope = mf_fraction_and_slope(b * alpha, cy, ey)
@@ -292,7 +308,6 @@ def _forces(vx, vy, r, delta, torque, mu, p, wheel):  # noqa: ANN001, ANN202 - n
         wheel[_W_ALPHA, i] = alpha
         wheel[_W_FX, i] = fx
         wheel[_W_FY, i] = fy
-        wheel[_W_VL, i] = v_long
 
     return fx_sum, fy_sum, mz, d00, d01, d02, d11, d12, d22
 
