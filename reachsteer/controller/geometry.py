@@ -25,6 +25,17 @@ VH_FEATURES: tuple[str, ...] = (
 )
 # Q_h takes the state features followed by the action u = [delta_f, total wheel torque].
 QH_FEATURES: tuple[str, ...] = VH_FEATURES + ("delta_f_rad", "torque_nm")
+# Policy input, the paper's eq 31 state s = [x, V_h, CAA, CAI, gamma, u_d, u_m]: the state
+# features, the authority quantities, the driver action and the machine action of the previous tick.
+POLICY_FEATURES: tuple[str, ...] = VH_FEATURES + (
+    "vh",
+    "caa",
+    "cai",
+    "gamma",
+    "delta_d_rad",
+    "torque_d_nm",
+    "u_m_prev_rad",
+)
 
 FEATURE_UNITS: dict[str, str] = {
     "x_rel_m": "m",
@@ -37,6 +48,13 @@ FEATURE_UNITS: dict[str, str] = {
     "obstacle_b_m": "m",
     "delta_f_rad": "rad",
     "torque_nm": "N*m",
+    "vh": "1",
+    "caa": "1",
+    "cai": "1",
+    "gamma": "1",
+    "delta_d_rad": "rad",
+    "torque_d_nm": "N*m",
+    "u_m_prev_rad": "rad",
 }
 
 

@@ -1,0 +1,156 @@
+"""The three ONNX networks (V_h, Q_h, policy), checked against the manifest and run
+with pre-allocated buffers so a tick allocates nothing.
+
+Every network takes one float32 tensor [N, n_features] in its role's feature order
+(`manifest.CONTRACTS`) and returns [N, 1]. Any mismatch between a file and the manifest
+raises `ManifestError` naming the file and the field: the service refuses to start.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import onnxruntime as ort
+from numpy.typing import NDArray
+
+from reachsteer.controller.manifest import (
+    CONTRACTS,
+    MANIFEST_NAME,
+    ROLES,
+    Manifest,
+    ManifestError,
+    NetworkEntry,
+    Role,
+    load_manifest,
+    sha256_file,
+)
+
+# Optional ONNX metadata key the export writes: the JSON list of input feature names.
+FEATURES_METADATA_KEY = "reachsteer.features"
+_PROBE_ROWS = 3
+
+
+def session_options() -> ort.SessionOptions:
+    """One thread, sequential: the loop owns its core, and a thread pool would only add jitter."""
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = 1
+    so.inter_op_num_threads = 1
+    so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    so.log_severity_level = 3
+    return so
+
+
+def _is_dynamic(dim: object) -> bool:
+    return not isinstance(dim, int) or dim <= 0
+
+
+class Batch:
+    """Fixed-size input/output buffers bound to a session: write `x` in place, call `run()`."""
+
+    def __init__(self, session: ort.InferenceSession, input_name: str, output_name: str, rows: int, n_features: int):
+        self._session = session
+        self.x: NDArray[np.float32] = np.zeros((rows, n_features), dtype=np.float32)
+        self._y2 = np.zeros((rows, 1), dtype=np.float32)
+        self.y: NDArray[np.float32] = self._y2[:, 0]
+        self._io = session.io_binding()
+        self._io.bind_cpu_input(input_name, self.x)
+        self._io.bind_output(output_name, "cpu", 0, np.float32, self._y2.shape, self._y2.ctypes.data)
+
+    def run(self) -> NDArray[np.float32]:
+        self._session.run_with_iobinding(self._io)
+        return self.y
+
+
+class Network:
+    """One checked ONNX network of a given role."""
+
+    def __init__(self, role: Role, path: Path, entry: NetworkEntry):
+        self.role = role
+        self.path = path
+        self.entry = entry
+        self.features = CONTRACTS[role].features
+        self.sha256 = entry.sha256
+        if not path.is_file():
+            raise ManifestError(path, f"{role}.file", "missing")
+        digest = sha256_file(path)
+        if digest != entry.sha256:
+            raise ManifestError(path, f"{role}.sha256", f"manifest says {entry.sha256}, file has {digest}")
+        try:
+            self.session = ort.InferenceSession(str(path), session_options(), providers=["CPUExecutionProvider"])
+        except Exception as e:  # onnxruntime raises several unrelated types for a bad file
+            raise ManifestError(path, f"{role}.file", f"onnxruntime cannot load it: {e}") from None
+        self._check_signature()
+        self._probe()
+
+    def _check_signature(self) -> None:
+        role, path, n = self.role, self.path, len(self.features)
+        inputs, outputs = self.session.get_inputs(), self.session.get_outputs()
+        if len(inputs) != 1:
+            raise ManifestError(path, f"{role}.input_name", f"the model has {len(inputs)} inputs, expected 1")
+        i = inputs[0]
+        if i.name != self.entry.input_name:
+            raise ManifestError(path, f"{role}.input_name", f"manifest says {self.entry.input_name!r}, model has {i.name!r}")
+        if i.type != "tensor(float)":
+            raise ManifestError(path, f"{role}.input_name", f"input type is {i.type}, expected tensor(float)")
+        if len(i.shape) != 2 or not _is_dynamic(i.shape[0]) or i.shape[1] != n:
+            raise ManifestError(path, f"{role}.inputs", f"input shape is {i.shape}, expected [N, {n}] with N dynamic")
+        if len(outputs) != 1:
+            raise ManifestError(path, f"{role}.output.name", f"the model has {len(outputs)} outputs, expected 1")
+        o = outputs[0]
+        if o.name != self.entry.output.name:
+            raise ManifestError(path, f"{role}.output.name", f"manifest says {self.entry.output.name!r}, model has {o.name!r}")
+        if o.type != "tensor(float)":
+            raise ManifestError(path, f"{role}.output.name", f"output type is {o.type}, expected tensor(float)")
+        meta = self.session.get_modelmeta().custom_metadata_map
+        if FEATURES_METADATA_KEY in meta:
+            try:
+                names = tuple(json.loads(meta[FEATURES_METADATA_KEY]))
+            except (json.JSONDecodeError, TypeError):
+                raise ManifestError(path, f"{role}.inputs", f"metadata {FEATURES_METADATA_KEY} is not a JSON list") from None
+            if names != self.features:
+                raise ManifestError(path, f"{role}.inputs", f"the model was exported for features {list(names)}, "
+                                    f"the runtime feeds {list(self.features)}")
+
+    def _probe(self) -> None:
+        # Static shapes can be symbolic; one run settles what the model really returns.
+        x = np.zeros((_PROBE_ROWS, len(self.features)), dtype=np.float32)
+        try:
+            (y,) = self.session.run(None, {self.entry.input_name: x})
+        except Exception as e:
+            raise ManifestError(self.path, f"{self.role}.file", f"a probe inference failed: {e}") from None
+        if np.shape(y) != (_PROBE_ROWS, 1):
+            raise ManifestError(self.path, f"{self.role}.output.name",
+                                f"returns shape {list(np.shape(y))} for {_PROBE_ROWS} rows, expected [{_PROBE_ROWS}, 1]")
+
+    def batch(self, rows: int) -> Batch:
+        return Batch(self.session, self.entry.input_name, self.entry.output.name, rows, len(self.features))
+
+
+@dataclass(frozen=True)
+class Models:
+    directory: Path
+    manifest: Manifest
+    vh: Network
+    qh: Network
+    policy: Network | None
+
+    def hashes(self) -> dict[str, str]:
+        return {n.role: n.sha256 for n in (self.vh, self.qh, self.policy) if n is not None}
+
+
+def load_models(models_dir: str | Path, require_policy: bool) -> Models:
+    """Load and check every network the manifest lists; the policy must be listed if required."""
+    models_dir = Path(models_dir)
+    manifest_path = models_dir / MANIFEST_NAME
+    manifest = load_manifest(manifest_path)
+    if require_policy and manifest.policy is None:
+        raise ManifestError(manifest_path, "policy", "missing, but the configured action source is the policy")
+    nets: dict[str, Network | None] = {}
+    for role in ROLES:
+        entry = manifest.entry(role)
+        nets[role] = None if entry is None else Network(role, models_dir / entry.file, entry)
+    return Models(models_dir, manifest, nets["vh"], nets["qh"], nets["policy"])  # type: ignore[arg-type]

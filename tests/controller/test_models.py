@@ -1,0 +1,160 @@
+"""Model loading: manifest checks (each mismatch names file and field) and inference with bound buffers."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import onnx
+import pytest
+
+from reachsteer.controller.geometry import POLICY_FEATURES, QH_FEATURES, VH_FEATURES
+from reachsteer.controller.manifest import MANIFEST_NAME, ManifestError, load_manifest
+from reachsteer.controller.models import load_models
+from tests.controller import onnx_models as om
+
+
+@pytest.fixture()
+def models_dir(tmp_path: Path) -> Path:
+    return om.write_default_models(tmp_path / "models")
+
+
+def _edit_manifest(d: Path, edit) -> None:
+    path = d / MANIFEST_NAME
+    raw = json.loads(path.read_text())
+    edit(raw)
+    path.write_text(json.dumps(raw))
+
+
+def _raises(d: Path, file_part: str, field: str, require_policy: bool = True) -> ManifestError:
+    with pytest.raises(ManifestError) as e:
+        load_models(d, require_policy=require_policy)
+    assert file_part in e.value.file, e.value
+    assert e.value.field == field, e.value
+    assert file_part in str(e.value) and field in str(e.value)
+    return e.value
+
+
+def test_outputs_match_the_analytic_reference(models_dir: Path) -> None:
+    m = load_models(models_dir, require_policy=True)
+    rng = np.random.default_rng(1)
+    s = rng.normal(size=(5, len(VH_FEATURES)))
+    delta = rng.normal(scale=0.1, size=5)
+
+    vb = m.vh.batch(5)
+    vb.x[:] = s
+    np.testing.assert_allclose(vb.run(), s @ om.W_VH + om.C_VH, rtol=1e-5, atol=1e-5)
+
+    qb = m.qh.batch(5)
+    qb.x[:, : len(VH_FEATURES)] = s
+    qb.x[:, QH_FEATURES.index("delta_f_rad")] = delta
+    want_q = s @ om.W_VH + om.C_VH + om.K_DELTA * (delta - s @ om.W_OPT) ** 2
+    np.testing.assert_allclose(qb.run(), want_q, rtol=1e-5, atol=1e-5)
+
+    pb = m.policy.batch(1)
+    p = rng.normal(size=len(POLICY_FEATURES))
+    pb.x[0] = p
+    np.testing.assert_allclose(pb.run()[0], p @ om.W_POL + om.C_POL, rtol=1e-5, atol=1e-6)
+
+
+def test_bound_buffers_are_reused_in_place(models_dir: Path) -> None:
+    b = load_models(models_dir, require_policy=False).vh.batch(1)
+    y = b.y
+    outs = []
+    for x_rel in (-10.0, -2.0, 3.0):
+        b.x[0, 0] = x_rel
+        assert b.run() is y
+        outs.append(float(y[0]))
+    np.testing.assert_allclose(outs, [om.W_VH[0] * v + om.C_VH for v in (-10.0, -2.0, 3.0)], rtol=1e-6)
+
+
+def test_manifest_round_trip_and_hashes(models_dir: Path) -> None:
+    m = load_models(models_dir, require_policy=True)
+    assert set(m.hashes()) == {"vh", "qh", "policy"}
+    assert m.manifest == load_manifest(models_dir / MANIFEST_NAME)
+    assert [f.name for f in m.manifest.qh.inputs] == list(QH_FEATURES)
+
+
+def test_policy_is_optional_only_when_not_required(tmp_path: Path) -> None:
+    d = om.write_default_models(tmp_path, with_policy=False)
+    assert load_models(d, require_policy=False).policy is None
+    _raises(d, MANIFEST_NAME, "policy", require_policy=True)
+
+
+def test_missing_file(models_dir: Path) -> None:
+    (models_dir / "qh.onnx").unlink()
+    _raises(models_dir, "qh.onnx", "qh.file")
+
+
+def test_missing_manifest(tmp_path: Path) -> None:
+    _raises(tmp_path, MANIFEST_NAME, "(file)")
+
+
+def test_hash_mismatch(models_dir: Path) -> None:
+    _edit_manifest(models_dir, lambda r: r["vh"].update(sha256="0" * 64))
+    e = _raises(models_dir, "vh.onnx", "vh.sha256")
+    assert "0" * 64 in e.problem
+
+
+def test_corrupt_file_with_matching_hash(models_dir: Path) -> None:
+    from reachsteer.controller.manifest import sha256_file
+
+    (models_dir / "policy.onnx").write_bytes(b"not an onnx model")
+    _edit_manifest(models_dir, lambda r: r["policy"].update(sha256=sha256_file(models_dir / "policy.onnx")))
+    _raises(models_dir, "policy.onnx", "policy.file")
+
+
+def test_feature_order_in_manifest(models_dir: Path) -> None:
+    def swap(r):
+        r["vh"]["inputs"][0], r["vh"]["inputs"][1] = r["vh"]["inputs"][1], r["vh"]["inputs"][0]
+    _edit_manifest(models_dir, swap)
+    _raises(models_dir, MANIFEST_NAME, "vh.inputs")
+
+
+def test_feature_unit_in_manifest(models_dir: Path) -> None:
+    _edit_manifest(models_dir, lambda r: r["qh"]["inputs"][3].update(unit="km/h"))
+    _raises(models_dir, MANIFEST_NAME, "qh.inputs[3].unit")
+
+
+def test_output_sign_in_manifest(models_dir: Path) -> None:
+    _edit_manifest(models_dir, lambda r: r["vh"]["output"].update(sign="negative_unsafe"))
+    _raises(models_dir, MANIFEST_NAME, "vh.output.sign")
+
+
+def test_schema_error_names_the_field(models_dir: Path) -> None:
+    _edit_manifest(models_dir, lambda r: r["qh"].pop("training"))
+    _raises(models_dir, MANIFEST_NAME, "qh.training")
+
+
+def _replace_model(d: Path, role: str, model: onnx.ModelProto) -> None:
+    from reachsteer.controller.manifest import sha256_file
+
+    onnx.save(model, d / f"{role}.onnx")
+    _edit_manifest(d, lambda r: r[role].update(sha256=sha256_file(d / f"{role}.onnx")))
+
+
+def test_model_exported_for_another_feature_order(models_dir: Path) -> None:
+    reordered = (VH_FEATURES[1], VH_FEATURES[0]) + VH_FEATURES[2:]
+    _replace_model(models_dir, "vh", om.linear(om.W_VH, om.C_VH, reordered))
+    _raises(models_dir, "vh.onnx", "vh.inputs")
+
+
+def test_wrong_input_width(models_dir: Path) -> None:
+    _replace_model(models_dir, "qh", om.linear(np.ones(len(VH_FEATURES)), 0.0))  # a V_h-shaped net as Q_h
+    _raises(models_dir, "qh.onnx", "qh.inputs")
+
+
+def test_wrong_input_name(models_dir: Path) -> None:
+    _replace_model(models_dir, "vh", om.linear(om.W_VH, om.C_VH, input_name="state"))
+    _raises(models_dir, "vh.onnx", "vh.input_name")
+
+
+def test_wrong_output_shape(models_dir: Path) -> None:
+    from onnx import helper
+
+    n = len(VH_FEATURES)
+    nodes = [helper.make_node("MatMul", ["x", "w"], ["y"])]
+    model = om._model(nodes, [om._const("w", np.ones((n, 2)))], n, None, n_out=2)
+    _replace_model(models_dir, "vh", model)
+    _raises(models_dir, "vh.onnx", "vh.output.name")
