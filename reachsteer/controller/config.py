@@ -1,0 +1,93 @@
+"""The service configuration: one TOML file, validated by pydantic; every error names its field.
+
+`[bus]` is handed to `can.Bus(**bus)` unchanged, so any python-can interface works
+(socketcan on the car; virtual or udp_multicast on a bench). See deploy/controller.toml.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+
+from reachsteer.controller.authority import AuthorityParams
+from reachsteer.controller.rt import RealtimeConfig
+
+
+class ConfigError(ValueError):
+    def __init__(self, file: str | Path, field: str, problem: str) -> None:
+        self.file, self.field, self.problem = str(file), field, problem
+        super().__init__(f"{file}: {field}: {problem}")
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class BusConfig(BaseModel):
+    """Keyword arguments of can.Bus; `interface` is required so nothing comes from ~/.canrc."""
+
+    model_config = ConfigDict(extra="allow", frozen=True)
+
+    interface: str = Field(min_length=1)
+    channel: str | int | None = None
+
+    def kwargs(self) -> dict[str, Any]:
+        return self.model_dump(exclude_none=True)
+
+
+class LoopConfig(_Section):
+    period_s: float = Field(0.01, gt=0.0, le=0.1, description="tick period = deadline of each command (10 ms in the paper)")
+
+
+class ModelsConfig(_Section):
+    dir: Path | None = Field(None, description="folder with manifest.json; default: the installed models/")
+    action_source: Literal["policy", "reachability"] = Field(
+        "policy",
+        description="machine action u_m: the RL policy, or the argmin of Q_h over the steering grid "
+        "(needs no policy; also the fallback when the policy's output is not finite)",
+    )
+
+
+class LoggingConfig(_Section):
+    level: Literal["debug", "info", "warning", "error"] = "info"
+    rate_limit_s: float = Field(1.0, ge=0.0, description="at most one record per kind of fault/event per interval")
+
+
+class ControllerConfig(_Section):
+    bus: BusConfig
+    loop: LoopConfig = LoopConfig()
+    models: ModelsConfig = ModelsConfig()
+    authority: AuthorityParams = AuthorityParams()
+    realtime: RealtimeConfig = RealtimeConfig()
+    logging: LoggingConfig = LoggingConfig()
+
+    @field_validator("bus", mode="before")
+    @classmethod
+    def _bus_is_a_table(cls, v: Any) -> Any:
+        if not isinstance(v, dict):
+            raise ValueError("must be a table of can.Bus keyword arguments")
+        return v
+
+
+def parse_config(raw: dict[str, Any], source: str | Path = "<config>") -> ControllerConfig:
+    try:
+        return ControllerConfig.model_validate(raw)
+    except ValidationError as e:
+        err = e.errors()[0]
+        field = ".".join(str(p) for p in err["loc"]) or "(root)"
+        more = f" (and {len(e.errors()) - 1} more)" if len(e.errors()) > 1 else ""
+        raise ConfigError(source, field, f"{err['msg']}{more}") from None
+
+
+def load_config(path: str | Path) -> ControllerConfig:
+    path = Path(path)
+    try:
+        raw = tomllib.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise ConfigError(path, "(file)", "missing") from None
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as e:
+        raise ConfigError(path, "(file)", f"not valid TOML: {e}") from None
+    return parse_config(raw, path)
