@@ -1,0 +1,126 @@
+"""The safety layer: between the learned parts (V_h, Q_h, policy, gamma) and the bus.
+
+One call per tick. Order: mode step (with the faults the service found) -> in ACTIVE
+only: CARS shield -> shaping from the measured angle -> final gate. Anything that
+goes wrong on the way makes this tick's command inactive, raises its fault bit and
+puts the mode machine in FAULT at once. It never raises on numeric input (NaN, inf,
+huge values); a Q_h callable that raises is a MODEL_ERROR.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+from reachsteer.controller.safety.config import SafetyConfig
+from reachsteer.controller.safety.faults import FaultFlags
+from reachsteer.controller.safety.gate import SafetyGate
+from reachsteer.controller.safety.limits import Envelope
+from reachsteer.controller.safety.modes import Mode, ModeMachine, ModeParams
+from reachsteer.controller.safety.shaping import CommandShaper
+from reachsteer.controller.safety.shield import CarsShield, QhBatch, ShieldParams
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class SafetyOutput:
+    mode: Mode
+    active: bool  # the command frame's active flag
+    command_angle_rad: float  # when inactive: the measured angle (0.0 if that is not finite)
+    target_angle_rad: float  # what the shaper aimed at: the blended target, or the shield's replacement
+    faults: FaultFlags  # this tick's bits, the faults latched since FAULT was entered, informational bits
+
+
+class SafetyLayer:
+    def __init__(
+        self,
+        envelope: Envelope,
+        mode_params: ModeParams,
+        shield_params: ShieldParams,
+        *,
+        shaper: CommandShaper | None = None,
+    ) -> None:
+        self.envelope = envelope
+        self._modes = ModeMachine(mode_params)
+        self._shield = CarsShield(shield_params) if shield_params.enabled else None
+        self._shaper = shaper if shaper is not None else CommandShaper(envelope)
+        self._gate = SafetyGate(envelope)
+        self._commanding = False  # the previous tick sent an active command
+
+    @classmethod
+    def from_config(cls, config: SafetyConfig, period_s: float) -> SafetyLayer:
+        return cls(Envelope(config.limits.build(), period_s), config.modes.build(), config.shield.build())
+
+    @property
+    def mode(self) -> Mode:
+        return self._modes.mode
+
+    @property
+    def shield_batch_size(self) -> int | None:
+        """Rows of the shield's one Q_h call per tick; None when the shield is disabled."""
+        return self._shield.batch_size if self._shield is not None else None
+
+    def update(
+        self,
+        *,
+        armed: bool,
+        intervene: bool,
+        faults: FaultFlags,
+        measured_angle_rad: float,
+        vx_mps: float,
+        target_angle_rad: float,
+        q_h: QhBatch | None = None,
+    ) -> SafetyOutput:
+        """One tick.
+
+        armed: operator enable request. intervene: V_h above the activation threshold.
+        faults: what the service found this tick (inputs, models, deadline, bus).
+        target_angle_rad: the blended u_f front-wheel angle. q_h: Q_h at the current
+        state for a batch of angles (required when the shield is enabled).
+        """
+        flags = FaultFlags(faults)
+        if not math.isfinite(target_angle_rad):
+            flags |= FaultFlags.NONFINITE_OUTPUT
+        bound = self.envelope.angle_bound_rad(vx_mps)
+        engage_ok = bound is not None and abs(measured_angle_rad) <= bound
+        mode = self._modes.step(armed=armed, intervene=intervene, faults=flags, engage_ok=engage_ok)
+
+        target = target_angle_rad
+        command: float | None = None
+        if mode is Mode.ACTIVE:
+            if not self._commanding:
+                self._shaper.reset(measured_angle_rad)
+            if self._shield is not None and bound is not None:
+                if q_h is None:
+                    flags |= FaultFlags.CONFIG
+                else:
+                    result = self._shield.apply(target, bound, q_h)
+                    if result.error:
+                        flags |= FaultFlags.MODEL_ERROR
+                    elif result.replaced:
+                        target = result.target_rad
+                        flags |= FaultFlags.SHIELD_ACTIVE
+            if flags & (FaultFlags.CONFIG | FaultFlags.MODEL_ERROR):
+                self._modes.force_fault(flags)
+            else:
+                command = self._shaper.step(target, vx_mps)
+                if command is None or not self._gate.check(command, vx_mps, measured_angle_rad):
+                    command = None
+                    flags |= FaultFlags.ENVELOPE_REJECT
+                    self._modes.force_fault(FaultFlags.ENVELOPE_REJECT)
+                    self._shaper.reset(measured_angle_rad)
+        elif mode is Mode.STANDBY and intervene:
+            flags |= FaultFlags.ENGAGE_BLOCKED  # armed and healthy: only the envelope kept it out of ACTIVE
+
+        self._commanding = command is not None
+        if command is None:
+            self._gate.release()
+            command_out = measured_angle_rad if math.isfinite(measured_angle_rad) else 0.0
+        else:
+            command_out = command
+        return SafetyOutput(
+            mode=self._modes.mode,
+            active=command is not None,
+            command_angle_rad=float(command_out),
+            target_angle_rad=float(target),
+            faults=flags | self._modes.latched,
+        )

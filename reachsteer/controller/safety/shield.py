@@ -1,0 +1,98 @@
+"""Runtime CARS shield: never send a target that Q_h says leads into the CARS when a better one exists.
+
+The paper enforces "never enter the CARS" only through training rewards. Here, each
+ACTIVE tick, Q_h is evaluated in one batch at the blended target and at a steering
+grid spanning the admissible angles at the current speed. If Q_h(x, u_f) exceeds the
+margin, the target becomes the least-unsafe grid angle (argmin Q_h; ties go to the
+angle nearest the blended target), unless the blended target is itself no worse.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+# Q_h at the current state and driver torque for a batch of front-wheel angles [rad]:
+# angles[n] -> Q_h[n] (or [n, 1]). The argument is a read-only view of the shield's
+# buffer, valid only during the call.
+QhBatch = Callable[[NDArray[np.float64]], ArrayLike]
+
+
+class ShieldConfig(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True, strict=True)
+
+    enabled: bool = True
+    q_margin: float = Field(
+        0.0, le=0.0, allow_inf_nan=False, description="act when Q_h(x, u_f) > q_margin; below 0 adds a buffer"
+    )
+    grid_points: int = Field(41, ge=3, le=1001, description="steering candidates over [-bound, bound]; odd")
+
+    @field_validator("grid_points")
+    @classmethod
+    def _odd(cls, n: int) -> int:
+        if n % 2 == 0:
+            raise ValueError("must be odd, so that straight ahead (0 rad) is a candidate")
+        return n
+
+    def build(self) -> ShieldParams:
+        return ShieldParams(**self.model_dump())
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class ShieldParams:
+    enabled: bool
+    q_margin: float
+    grid_points: int
+
+    def __post_init__(self) -> None:
+        ShieldConfig.model_validate(dataclasses.asdict(self))
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class ShieldResult:
+    target_rad: float  # the target to shape toward (the blended one unless replaced)
+    replaced: bool  # the shield replaced the blended target
+    error: bool  # Q_h raised, had the wrong size or was non-finite: nothing was decided
+    q_target: float  # Q_h(x, u_f) of the blended target (NaN on error)
+    q_best: float  # the smallest Q_h on the grid (NaN on error)
+
+
+class CarsShield:
+    def __init__(self, params: ShieldParams) -> None:
+        self.params = params
+        n = params.grid_points
+        self._unit_grid = np.linspace(-1.0, 1.0, n)
+        self._candidates = np.empty(n + 1)  # [blended target, grid...]
+        self._candidates_view = self._candidates.view()
+        self._candidates_view.flags.writeable = False
+
+    @property
+    def batch_size(self) -> int:
+        """Rows of the one Q_h call per tick (for pre-allocating the network input)."""
+        return self._candidates.shape[0]
+
+    def apply(self, target_rad: float, bound_rad: float, q_h: QhBatch) -> ShieldResult:
+        """One batched Q_h call; bound_rad is the envelope's angle bound at the current speed."""
+        cand = self._candidates
+        cand[0] = target_rad
+        np.multiply(self._unit_grid, bound_rad, out=cand[1:])
+        try:
+            q = np.asarray(q_h(self._candidates_view), dtype=np.float64).reshape(-1)
+        except Exception:  # any failure of the model call is a MODEL_ERROR, never a crash
+            return ShieldResult(target_rad, False, True, float("nan"), float("nan"))
+        if q.shape != cand.shape or not np.isfinite(q).all():
+            return ShieldResult(target_rad, False, True, float("nan"), float("nan"))
+        q_target = float(q[0])
+        grid_q = q[1:]
+        i = int(np.argmin(grid_q))
+        q_best = float(grid_q[i])
+        if q_target <= self.params.q_margin or q_best >= q_target:
+            return ShieldResult(target_rad, False, False, q_target, q_best)
+        ties = np.flatnonzero(grid_q == q_best)
+        if ties.size > 1:
+            i = int(ties[np.argmin(np.abs(cand[1:][ties] - target_rad))])
+        return ShieldResult(float(cand[1 + i]), True, False, q_target, q_best)
