@@ -13,7 +13,9 @@ from typing import Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from reachsteer.controller.authority import AuthorityParams
+from reachsteer.controller.can.monitor import MonitorConfig
 from reachsteer.controller.rt import RealtimeConfig
+from reachsteer.controller.safety.config import SafetyConfig
 
 
 class ConfigError(ValueError):
@@ -40,6 +42,9 @@ class BusConfig(BaseModel):
 
 class LoopConfig(_Section):
     period_s: float = Field(0.01, gt=0.0, le=0.1, description="tick period = deadline of each command (10 ms in the paper)")
+    max_frames_per_tick: int = Field(
+        512, ge=16, description="drain at most this many frames per tick, so a flooded bus cannot starve the loop"
+    )
 
 
 class ModelsConfig(_Section):
@@ -58,9 +63,12 @@ class LoggingConfig(_Section):
 
 class ControllerConfig(_Section):
     bus: BusConfig
+    dbc: Path | None = Field(None, description="the CAN contract; default: the installed dbc/reachsteer.dbc")
     loop: LoopConfig = LoopConfig()
     models: ModelsConfig = ModelsConfig()
     authority: AuthorityParams = AuthorityParams()
+    monitor: MonitorConfig = MonitorConfig()
+    safety: SafetyConfig = SafetyConfig()
     realtime: RealtimeConfig = RealtimeConfig()
     logging: LoggingConfig = LoggingConfig()
 

@@ -154,3 +154,52 @@ def load_models(models_dir: str | Path, require_policy: bool) -> Models:
         entry = manifest.entry(role)
         nets[role] = None if entry is None else Network(role, models_dir / entry.file, entry)
     return Models(models_dir, manifest, nets["vh"], nets["qh"], nets["policy"])  # type: ignore[arg-type]
+
+
+_N_STATE = len(CONTRACTS["vh"].features)
+_QH_DELTA = CONTRACTS["qh"].features.index("delta_f_rad")
+_QH_TORQUE = CONTRACTS["qh"].features.index("torque_nm")
+
+
+class Inference:
+    """Per-tick network calls on pre-allocated buffers: set the state once, then ask.
+
+    `qh_grid` is the `QhBatch` of the safety package's shield: Q_h at the current state and
+    driver torque for a batch of `grid_rows` front-wheel angles.
+    """
+
+    def __init__(self, models: Models, grid_rows: int) -> None:
+        self._vh = models.vh.batch(1)
+        self._qh_one = models.qh.batch(1)
+        self._qh_grid = models.qh.batch(grid_rows)
+        self._policy = models.policy.batch(1) if models.policy is not None else None
+        self.grid_rows = grid_rows
+
+    def set_state(self, state: NDArray[np.float64], torque_nm: float) -> None:
+        """state: the V_h features (VH_FEATURES order) of this tick; torque: the driver's."""
+        self._vh.x[0] = state
+        for b in (self._qh_one, self._qh_grid):
+            b.x[:, :_N_STATE] = state
+            b.x[:, _QH_TORQUE] = torque_nm
+        if self._policy is not None:
+            self._policy.x[0, :_N_STATE] = state
+
+    def vh(self) -> float:
+        return float(self._vh.run()[0])
+
+    def qh(self, delta_f_rad: float) -> float:
+        self._qh_one.x[0, _QH_DELTA] = delta_f_rad
+        return float(self._qh_one.run()[0])
+
+    def qh_grid(self, delta_f_rad: NDArray[np.float64]) -> NDArray[np.float32]:
+        self._qh_grid.x[:, _QH_DELTA] = delta_f_rad
+        return self._qh_grid.run()
+
+    def policy(self, vh: float, caa: float, cai: float, gamma: float,
+               delta_d_rad: float, torque_d_nm: float, u_m_prev_rad: float) -> float:
+        """u_m of the policy (eq 31 state); the buffer's first columns hold this tick's state."""
+        if self._policy is None:
+            raise RuntimeError("no policy network loaded")
+        row = self._policy.x[0]
+        row[_N_STATE:] = (vh, caa, cai, gamma, delta_d_rad, torque_d_nm, u_m_prev_rad)
+        return float(self._policy.run()[0])

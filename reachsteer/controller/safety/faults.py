@@ -21,12 +21,14 @@ class FaultFlags(IntFlag):
     ACTUATOR_FAULT = 1 << 6  # the steer-by-wire reports that it cannot follow a command
     SEND_ERROR = 1 << 7  # the bus raised on sending a controller frame
     CONFIG = 1 << 8  # the runtime lacks something the configuration requires (e.g. shield without Q_h)
+    INTERNAL_ERROR = 1 << 9  # an unexpected exception inside the tick (logged with its message)
     # Informational: reported, never a reason for FAULT.
+    POLICY_FALLBACK = 1 << 13  # the policy's output was not finite: u_m is the argmin of Q_h over the grid
     SHIELD_ACTIVE = 1 << 14  # the CARS shield replaced the blended target this tick
     ENGAGE_BLOCKED = 1 << 15  # intervention wanted, but the measured angle is outside the envelope
 
 
-INFORMATIONAL = FaultFlags.SHIELD_ACTIVE | FaultFlags.ENGAGE_BLOCKED
+INFORMATIONAL = FaultFlags.POLICY_FALLBACK | FaultFlags.SHIELD_ACTIVE | FaultFlags.ENGAGE_BLOCKED
 
 
 def fault_bits(flags: FaultFlags | int) -> FaultFlags:

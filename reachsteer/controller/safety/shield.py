@@ -75,8 +75,10 @@ class CarsShield:
         """Rows of the one Q_h call per tick (for pre-allocating the network input)."""
         return self._candidates.shape[0]
 
-    def apply(self, target_rad: float, bound_rad: float, q_h: QhBatch) -> ShieldResult:
-        """One batched Q_h call; bound_rad is the envelope's angle bound at the current speed."""
+    def least_unsafe(self, target_rad: float, bound_rad: float, q_h: QhBatch) -> ShieldResult:
+        """The grid angle with the smallest Q_h (ties: the one nearest target_rad), whatever
+        Q_h(x, target) is: the reachability-optimal action. The same one batched call as
+        `apply` (row 0 is target_rad, its Q_h is q_target); `replaced` is always False."""
         cand = self._candidates
         cand[0] = target_rad
         np.multiply(self._unit_grid, bound_rad, out=cand[1:])
@@ -86,13 +88,17 @@ class CarsShield:
             return ShieldResult(target_rad, False, True, float("nan"), float("nan"))
         if q.shape != cand.shape or not np.isfinite(q).all():
             return ShieldResult(target_rad, False, True, float("nan"), float("nan"))
-        q_target = float(q[0])
         grid_q = q[1:]
         i = int(np.argmin(grid_q))
         q_best = float(grid_q[i])
-        if q_target <= self.params.q_margin or q_best >= q_target:
-            return ShieldResult(target_rad, False, False, q_target, q_best)
         ties = np.flatnonzero(grid_q == q_best)
         if ties.size > 1:
             i = int(ties[np.argmin(np.abs(cand[1:][ties] - target_rad))])
-        return ShieldResult(float(cand[1 + i]), True, False, q_target, q_best)
+        return ShieldResult(float(cand[1 + i]), False, False, float(q[0]), q_best)
+
+    def apply(self, target_rad: float, bound_rad: float, q_h: QhBatch) -> ShieldResult:
+        """One batched Q_h call; bound_rad is the envelope's angle bound at the current speed."""
+        best = self.least_unsafe(target_rad, bound_rad, q_h)
+        if best.error or best.q_target <= self.params.q_margin or best.q_best >= best.q_target:
+            return ShieldResult(target_rad, False, best.error, best.q_target, best.q_best)
+        return dataclasses.replace(best, replaced=True)

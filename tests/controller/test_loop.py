@@ -1,0 +1,507 @@
+"""The 100 Hz loop on python-can's virtual bus: the computation against an independent
+reference, every input rule, faults, the envelope, own IDs only, fixed-rate timing."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any
+
+import can
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from reachsteer.controller.can import e2e
+from reachsteer.controller.config import parse_config
+from reachsteer.controller.loop import Controller, REQUIRED_INPUTS
+from reachsteer.controller.models import load_models
+from reachsteer.controller.safety import FaultFlags, Mode
+from tests.controller import onnx_models as om
+from tests.controller.vehicle import FakeClock, Rig, Vehicle
+
+RECOVERY = 5
+MAX_STEP = 0.8 * 0.01  # default max_rate_radps x period
+
+
+def deep_merge(base: dict, over: dict) -> dict:
+    out = dict(base)
+    for k, v in over.items():
+        out[k] = deep_merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def config(**over: Any):
+    base = {"bus": {"interface": "virtual", "channel": "unused"}, "safety": {"modes": {"recovery_ticks": RECOVERY}}}
+    return parse_config(deep_merge(base, over))
+
+
+@pytest.fixture(scope="module")
+def models(tmp_path_factory):
+    return load_models(om.write_default_models(tmp_path_factory.mktemp("models")), require_policy=True)
+
+
+@pytest.fixture()
+def rig(models):
+    r = Rig(models, config())
+    yield r
+    r.close()
+
+
+def make_rig(nets, **over) -> Rig:
+    return Rig(nets, config(**over))
+
+
+# -- an independent reference of eqs 8-11 with the analytic fixture networks ----------------
+
+
+def _sig(z: float) -> float:
+    return 1.0 / (1.0 + math.exp(-z))
+
+
+def reference(values: dict[str, dict[str, float]], p) -> dict[str, float]:
+    pose, mot, drv = values["INS_Pose"], values["INS_Motion"], values["DRIVER_Input"]
+    c, shp = values["PERCEPTION_ObstacleCentre"], values["PERCEPTION_ObstacleShape"]
+    dx, dy, psi = pose["x_m"] - c["obstacle_x_m"], pose["y_m"] - c["obstacle_y_m"], shp["obstacle_yaw_rad"]
+    s = np.array([math.cos(psi) * dx + math.sin(psi) * dy, -math.sin(psi) * dx + math.cos(psi) * dy,
+                  mot["yaw_rad"] - psi, mot["vx_mps"], mot["vy_mps"], mot["yaw_rate_radps"],
+                  shp["obstacle_a_m"], shp["obstacle_b_m"]])
+    vh = float(s @ om.W_VH + om.C_VH)
+    d_opt = float(s @ om.W_OPT)
+    qh = vh + om.K_DELTA * (drv["delta_d_rad"] - d_opt) ** 2
+    caa = 1.0 / (1.0 + p.alpha_caa * max(vh + p.c_caa, 0.0))
+    cai = min(max(qh / vh, 0.0), 1.0) if qh <= 0 and vh < 0 else 0.0
+    gamma = max(p.gamma_min, (1 - _sig(p.k_cai1 * (cai - p.k_cai2))) * (1 - _sig(p.k_caa1 * (caa - p.k_caa2))))
+    if vh <= p.vh_activation:
+        gamma = 0.0
+    u_m_policy = float(s[1] * om.W_POL[1] + om.C_POL)  # the fixture policy reads only y_rel
+    return {"vh": vh, "qh": qh, "caa": caa, "cai": cai, "gamma": gamma, "d_opt": d_opt, "u_m_policy": u_m_policy,
+            "s": s}
+
+
+def test_reaches_active_and_matches_the_reference(rig: Rig) -> None:
+    rig.vehicle.values["DRIVER_Input"]["delta_d_rad"] = 0.08
+    outs = rig.run(RECOVERY + 40)
+    ref = reference(rig.vehicle.values, rig.ctl.config.authority)
+    first_active = next(i for i, o in enumerate(outs) if o.mode is Mode.ACTIVE)
+    assert first_active == RECOVERY - 1  # the RECOVERY-th healthy tick
+    assert all(o.mode is Mode.OFF and not o.active for o in outs[:first_active])
+    out = outs[-1]
+    assert out.mode is Mode.ACTIVE and out.active and out.faults == FaultFlags.NONE
+    for key in ("vh", "caa", "cai", "gamma"):
+        assert getattr(out, key) == pytest.approx(ref[key], abs=2e-5), key
+    assert out.qh_driver == pytest.approx(ref["qh"], abs=2e-5)
+    assert out.u_m_rad == pytest.approx(ref["u_m_policy"], abs=1e-6)
+    u_f = ref["gamma"] * ref["u_m_policy"] + (1 - ref["gamma"]) * 0.08
+    assert out.target_angle_rad == pytest.approx(u_f, abs=2e-5)
+    assert out.command_angle_rad == pytest.approx(out.target_angle_rad, abs=1e-12)  # converged
+    # ... and on the bus, through the DBC scaling.
+    cmd = rig.decoded("REACHSTEER_Command")[-1]
+    assert cmd["cmd_active"] == 1 and cmd["delta_f_cmd_rad"] == pytest.approx(u_f, abs=1e-4)
+    assert cmd["gamma"] == pytest.approx(ref["gamma"], abs=1e-3)
+    auth = rig.decoded("REACHSTEER_Authority")[-1]
+    assert auth["v_h"] == pytest.approx(ref["vh"], abs=0.01) and auth["q_h_driver"] == pytest.approx(ref["qh"], abs=0.01)
+    assert auth["caa"] == pytest.approx(ref["caa"], abs=1e-3) and auth["cai"] == pytest.approx(ref["cai"], abs=1e-3)
+    status = rig.decoded("REACHSTEER_Status")[-1]
+    assert status["mode"] == int(Mode.ACTIVE) and status["fault_bits"] == 0 and status["overrun_count"] == 0
+
+
+def test_command_starts_from_the_measured_angle_and_respects_the_rate(rig: Rig) -> None:
+    rig.vehicle.values["SBW_Feedback"]["delta_f_actual_rad"] = -0.05
+    rig.vehicle.values["DRIVER_Input"]["delta_d_rad"] = 0.1
+    outs = rig.run(RECOVERY + 30)
+    active = [o for o in outs if o.active]
+    assert abs(active[0].command_angle_rad - -0.05) <= MAX_STEP + 1e-12
+    steps = np.diff([o.command_angle_rad for o in active])
+    assert np.all(np.abs(steps) <= MAX_STEP + 1e-12) and steps.max() > MAX_STEP * 0.99
+    inactive = [o for o in outs if not o.active]
+    assert all(o.command_angle_rad == -0.05 for o in inactive)  # inactive frames carry the measured angle
+
+
+def test_reachability_source_takes_the_argmin_of_qh(models) -> None:
+    r = make_rig(models, models={"action_source": "reachability"})
+    try:
+        out = r.run(RECOVERY + 5)[-1]
+        ref = reference(r.vehicle.values, r.ctl.config.authority)
+        bound = r.ctl.safety.envelope.angle_bound_rad(15.0)
+        spacing = 2 * bound / (r.ctl.config.safety.shield.grid_points - 1)
+        assert out.mode is Mode.ACTIVE
+        assert -bound <= out.u_m_rad <= bound
+        # Q_h is quadratic in delta: the grid angle nearest delta* (clipped to the envelope) is its argmin
+        assert abs(out.u_m_rad - np.clip(ref["d_opt"], -bound, bound)) <= spacing / 2 + 1e-9
+        assert not out.faults & FaultFlags.POLICY_FALLBACK
+    finally:
+        r.close()
+
+
+def test_reachability_source_needs_no_policy(tmp_path: Path) -> None:
+    m = load_models(om.write_default_models(tmp_path, with_policy=False), require_policy=False)
+    r = Rig(m, config(models={"action_source": "reachability"}))
+    try:
+        assert r.run(RECOVERY + 2)[-1].mode is Mode.ACTIVE
+    finally:
+        r.close()
+    with pytest.raises(ValueError, match="policy"):
+        Controller(config(), m, None)
+
+
+def test_nonfinite_policy_falls_back_to_the_reachability_action(tmp_path: Path) -> None:
+    d = om.write_models(tmp_path, om.vh_linear(om.W_VH, om.C_VH), om.qh_quadratic(om.W_VH, om.C_VH, om.W_OPT, om.K_DELTA),
+                        om.policy_nan())
+    r = Rig(load_models(d, require_policy=True), config())
+    try:
+        out = r.run(RECOVERY + 3)[-1]
+        ref = reference(r.vehicle.values, r.ctl.config.authority)
+        assert out.mode is Mode.ACTIVE and out.faults & FaultFlags.POLICY_FALLBACK
+        bound = r.ctl.safety.envelope.angle_bound_rad(15.0)
+        assert math.isfinite(out.u_m_rad) and abs(out.u_m_rad - np.clip(ref["d_opt"], -bound, bound)) < 0.01
+        assert r.decoded("REACHSTEER_Status")[-1]["fault_bits"] & int(FaultFlags.POLICY_FALLBACK)
+    finally:
+        r.close()
+
+
+def test_shield_replaces_a_blend_that_enters_the_cars(models) -> None:
+    # 6 m before the centre: V_h = -3 + 1.5 - 2 = -3.5; a driver steering hard the wrong way
+    # (delta_d = 0.45, delta* = -0.16) and a low gamma (CAA's midpoint moved to 0.1) give a
+    # blend with Q_h(x, u_f) > 0.
+    r = make_rig(models, authority={"k_caa2": 0.1})
+    try:
+        r.vehicle.values["PERCEPTION_ObstacleCentre"]["obstacle_x_m"] = 126.5
+        r.vehicle.values["DRIVER_Input"]["delta_d_rad"] = 0.45
+        outs = r.run(RECOVERY + 3)
+        ref = reference(r.vehicle.values, r.ctl.config.authority)
+        out = outs[-1]
+        u_f = ref["gamma"] * ref["u_m_policy"] + (1 - ref["gamma"]) * 0.45
+        assert ref["vh"] + om.K_DELTA * (u_f - ref["d_opt"]) ** 2 > 0  # the blend would enter the CARS
+        assert out.mode is Mode.ACTIVE and out.faults & FaultFlags.SHIELD_ACTIVE
+        bound = r.ctl.safety.envelope.angle_bound_rad(15.0)
+        assert abs(out.target_angle_rad - np.clip(ref["d_opt"], -bound, bound)) < 0.01  # the least-unsafe angle
+        assert r.decoded("REACHSTEER_Status")[-1]["shield_active"] == 1
+    finally:
+        r.close()
+
+
+def test_no_obstacle_is_standby_without_fault(rig: Rig) -> None:
+    for name in ("PERCEPTION_ObstacleCentre", "PERCEPTION_ObstacleShape"):
+        rig.vehicle.values[name]["obstacle_valid"] = 0
+    out = rig.run(RECOVERY + 2)[-1]
+    assert out.mode is Mode.STANDBY and not out.active and out.faults == FaultFlags.NONE
+    assert math.isnan(out.vh)
+
+
+def test_far_from_the_obstacle_is_standby(rig: Rig) -> None:
+    rig.vehicle.values["PERCEPTION_ObstacleCentre"]["obstacle_x_m"] = 160.0  # V_h = -20.25 < -10
+    out = rig.run(RECOVERY + 2)[-1]
+    assert out.mode is Mode.STANDBY and not out.active and out.gamma == 0.0 and out.vh < -10
+
+
+def test_obstacle_frames_disagreeing_briefly_is_normal_persistently_a_fault(rig: Rig) -> None:
+    rig.run(RECOVERY + 2)
+    rig.vehicle.values["PERCEPTION_ObstacleCentre"]["obstacle_id"] = 8  # shape still describes id 7
+    outs = rig.run(40)
+    first = next(i for i, o in enumerate(outs) if o.faults & FaultFlags.INPUT_INVALID)
+    assert first >= 20 and all(o.mode is Mode.ACTIVE for o in outs[:first])  # held the last description
+    assert outs[-1].mode is Mode.FAULT
+
+
+def test_not_armed_is_off(rig: Rig) -> None:
+    rig.vehicle.values["OPERATOR_Arming"]["enable_request"] = 0
+    outs = rig.run(RECOVERY + 5)
+    assert all(o.mode is Mode.OFF and not o.active for o in outs)
+
+
+@pytest.mark.parametrize("name", REQUIRED_INPUTS)
+def test_a_silent_input_faults_within_its_timeout(rig: Rig, name: str) -> None:
+    rig.run(RECOVERY + 2)
+    assert rig.ctl.last_output.mode is Mode.ACTIVE
+    rig.vehicle.silent.add(name)
+    cycles = rig.ctl.config.monitor.timeout_cycles
+    every = rig.vehicle.every[name]
+    outs = rig.run(every * (cycles + 2))
+    first = next(i for i, o in enumerate(outs) if o.mode is Mode.FAULT)
+    # the last frame went out at a tick <= 0; timeout after cycles x cycle time, strictly later
+    assert first <= every * cycles + 1
+    assert outs[first].faults & FaultFlags.INPUT_TIMEOUT and not outs[first].active
+    assert all(not o.active for o in outs[first:])
+    rig.vehicle.silent.clear()  # back: FAULT until the input is valid and RECOVERY healthy ticks
+    back = rig.run(every * 5 + RECOVERY + 2)
+    assert back[-1].mode is Mode.ACTIVE
+
+
+def _with_bad_crc(msg: can.Message) -> can.Message:
+    data = bytearray(msg.data)
+    data[0] ^= 0x5A
+    return can.Message(arbitration_id=msg.arbitration_id, data=data, is_extended_id=False)
+
+
+def _raw_frame(rig: Rig, name: str, raw: dict[str, int], counter: int) -> can.Message:
+    """A frame with a correct CRC whose raw signal values the test chooses (e.g. out of range)."""
+    spec = rig.reader.spec(name)
+    data = bytearray(spec._dbc.encode({"crc": 0, "counter": counter, **raw}, scaling=False, strict=False))
+    data[0] = e2e.frame_crc(e2e.crc_start(spec.data_id), data)
+    return can.Message(arbitration_id=spec.frame_id, data=data, is_extended_id=False)
+
+
+def test_bad_crc_frames_are_rejected_and_the_input_times_out(rig: Rig) -> None:
+    rig.run(RECOVERY + 2)
+    rig.vehicle.silent.add("INS_Motion")
+    good = rig.vehicle.values["INS_Motion"]
+    bad_values = dict(good, vx_mps=35.0)
+    outs = [rig.tick(extra=[_with_bad_crc(rig.vehicle.codec.encode("INS_Motion", bad_values))]) for _ in range(10)]
+    assert rig.ctl.monitor.status("INS_Motion").last_reject.name == "CRC"
+    assert outs[-1].mode is Mode.FAULT and outs[-1].faults & FaultFlags.INPUT_TIMEOUT
+    assert all(math.isnan(o.vh) or o.vh == pytest.approx(-5.75, abs=1e-5) for o in outs)  # 35 m/s never used
+
+
+def test_counter_jumps_make_the_input_invalid(rig: Rig) -> None:
+    rig.run(RECOVERY + 2)
+    rig.vehicle.silent.add("DRIVER_Input")
+    limit = rig.ctl.config.monitor.counter_error_limit
+    for i in range(limit):  # every frame jumps by 3; invalid at the limit, before the timeout
+        m = rig.vehicle.codec.encode("DRIVER_Input", rig.vehicle.values["DRIVER_Input"], counter=(3 * i + 7) % 16)
+        out = rig.tick(extra=[m])
+        assert (out.mode is Mode.FAULT) == (i == limit - 1)
+    assert out.faults & FaultFlags.INPUT_INVALID and not out.faults & FaultFlags.INPUT_TIMEOUT
+    assert rig.ctl.monitor.fault("DRIVER_Input").name == "COUNTER_LIMIT"
+
+
+def test_repeated_counters_are_rejected(rig: Rig) -> None:
+    rig.run(RECOVERY + 2)
+    rig.vehicle.silent.add("SBW_Feedback")
+    m = rig.vehicle.codec.encode("SBW_Feedback", rig.vehicle.values["SBW_Feedback"], counter=4)
+    outs = [rig.tick(extra=[m]) for _ in range(6)]
+    assert rig.ctl.monitor.status("SBW_Feedback").last_reject.name == "COUNTER_REPEAT"
+    assert outs[-1].mode is Mode.FAULT
+
+
+def test_out_of_range_signals_never_reach_the_computation(rig: Rig) -> None:
+    rig.run(RECOVERY + 2)
+    rig.vehicle.silent.add("INS_Motion")
+    outs = []
+    for i in range(8):  # raw 4095 = 40.95 m/s fits the 13 bits but lies outside the DBC's [-40, 40]
+        outs.append(rig.tick(extra=[_raw_frame(rig, "INS_Motion", {"yaw_rad": 0, "vx_mps": 4095, "vy_mps": 0,
+                                                                    "yaw_rate_radps": 0}, counter=i)]))
+    assert rig.ctl.monitor.status("INS_Motion").last_reject.name == "RANGE"
+    assert outs[-1].mode is Mode.FAULT and not outs[-1].active
+
+
+def test_actuator_that_cannot_follow_is_a_fault(rig: Rig) -> None:
+    rig.run(RECOVERY + 2)
+    rig.vehicle.values["SBW_Feedback"]["sbw_status"] = 3  # FAULT
+    out = rig.run(2)[-1]
+    assert out.mode is Mode.FAULT and out.faults & FaultFlags.ACTUATOR_FAULT and not out.active
+
+
+def test_another_node_sending_our_ids_is_a_fault(rig: Rig) -> None:
+    rig.run(RECOVERY + 2)
+    impostor = rig.reader.encode("REACHSTEER_Command", {"delta_f_cmd_rad": 0.3, "cmd_active": 1, "gamma": 1.0})
+    out = rig.tick(extra=[impostor])
+    out = rig.tick()
+    assert out.mode is Mode.FAULT and out.faults & FaultFlags.INPUT_INVALID
+
+
+def test_unknown_ids_are_ignored(rig: Rig) -> None:
+    junk = [can.Message(arbitration_id=i, data=bytes(8), is_extended_id=False) for i in (0x1, 0x7FF, 0x3FF)]
+    junk.append(can.Message(arbitration_id=0x1FFFFFFF, data=bytes(8), is_extended_id=True))
+    outs = [rig.tick(extra=junk) for _ in range(RECOVERY + 2)]
+    assert outs[-1].mode is Mode.ACTIVE and rig.ctl.monitor.ignored_count >= 4 * (RECOVERY + 2)
+
+
+class _FailingBus(can.BusABC):
+    """A bus whose send raises (a full tx queue, a bus-off controller, a vanished interface)."""
+
+    def __init__(self, inner: can.BusABC, fail_from: int) -> None:
+        self.inner, self.fail_from, self.sends = inner, fail_from, 0
+        super().__init__(channel=None)
+
+    def send(self, msg, timeout=None):
+        self.sends += 1
+        if self.sends >= self.fail_from:
+            raise can.CanOperationError("Transmit buffer full")
+        self.inner.send(msg)
+
+    def _recv_internal(self, timeout):
+        return self.inner.recv(timeout), False
+
+
+def test_a_bus_that_raises_on_send_faults_and_never_raises(rig: Rig) -> None:
+    rig.run(RECOVERY + 2)
+    rig.ctl.bus = _FailingBus(rig.bus, fail_from=1)
+    outs = rig.run(5)
+    assert outs[-1].mode is Mode.FAULT and outs[-1].faults & FaultFlags.SEND_ERROR
+    assert rig.ctl.send_errors == 5 * 3
+
+
+def test_a_bus_that_raises_on_receive_times_the_inputs_out(rig: Rig) -> None:
+    class _DeadBus(_FailingBus):
+        def _recv_internal(self, timeout):
+            raise can.CanOperationError("Network is down")
+
+    rig.run(RECOVERY + 2)
+    rig.ctl.bus = _DeadBus(rig.bus, fail_from=10**9)
+    outs = rig.run(10)
+    assert outs[-1].mode is Mode.FAULT and outs[-1].faults & FaultFlags.INPUT_TIMEOUT
+
+
+def test_a_model_that_raises_is_a_model_error(rig: Rig, monkeypatch) -> None:
+    rig.run(RECOVERY + 2)
+    def failing(delta_f_rad: float) -> float:
+        raise RuntimeError("ORT failure")
+
+    monkeypatch.setattr(rig.ctl.inference, "qh", failing)
+    out = rig.tick()
+    assert out.mode is Mode.FAULT and out.faults & FaultFlags.MODEL_ERROR and not out.active
+
+
+def test_a_nonfinite_vh_is_a_fault(tmp_path: Path) -> None:
+    nan_vh = om.linear(np.zeros(8), float("nan"), om.VH_FEATURES)
+    d = om.write_models(tmp_path, nan_vh, om.qh_quadratic(om.W_VH, om.C_VH, om.W_OPT, om.K_DELTA),
+                        om.policy_linear(om.W_POL, om.C_POL))
+    r = Rig(load_models(d, require_policy=True), config())
+    try:
+        out = r.run(RECOVERY + 2)[-1]
+        assert out.mode is Mode.FAULT and out.faults & FaultFlags.NONFINITE_OUTPUT and not out.active
+    finally:
+        r.close()
+
+
+def test_an_exception_anywhere_in_a_tick_is_an_internal_error(rig: Rig, monkeypatch) -> None:
+    rig.run(RECOVERY + 2)
+    monkeypatch.setattr(rig.ctl, "_update_obstacle", lambda now: 1 / 0)
+    out = rig.tick()
+    assert out.mode is Mode.FAULT and out.faults & FaultFlags.INTERNAL_ERROR and not out.active
+    cmd = rig.decoded("REACHSTEER_Command")[-1]
+    assert cmd["cmd_active"] == 0
+    monkeypatch.undo()
+    assert rig.run(RECOVERY + 2)[-1].mode is Mode.ACTIVE  # and it recovers
+
+
+def test_even_a_broken_safety_layer_gives_an_inactive_command(rig: Rig, monkeypatch) -> None:
+    rig.run(RECOVERY + 2)
+
+    def broken(**kw):
+        raise ValueError("broken")
+
+    monkeypatch.setattr(rig.ctl.safety, "update", broken)
+    out = rig.tick()
+    assert out.mode is Mode.FAULT and not out.active and out.faults & FaultFlags.INTERNAL_ERROR
+    assert rig.decoded("REACHSTEER_Command")[-1]["cmd_active"] == 0
+
+
+# -- random traffic: the loop never raises, never leaves the envelope, sends only its IDs ----
+
+_INPUT_IDS = [0x110, 0x111, 0x120, 0x130, 0x131, 0x140, 0xB0, 0xA0, 0x300]
+_frame = st.builds(
+    lambda i, ext, data, dlc: can.Message(arbitration_id=i, is_extended_id=ext, data=data[:dlc], dlc=dlc),
+    st.one_of(st.sampled_from(_INPUT_IDS), st.integers(0, 0x7FF)),
+    st.booleans(),
+    st.binary(min_size=8, max_size=8),
+    st.integers(0, 8),
+)
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(st.lists(st.tuples(st.integers(0, 5), st.lists(_frame, max_size=6)), min_size=20, max_size=60),
+       st.floats(-0.6, 0.6), st.floats(-0.3, 0.3))
+def test_random_traffic(models, ticks, driver_rad, measured_rad) -> None:
+    r = make_rig(models)
+    try:
+        r.vehicle.values["DRIVER_Input"]["delta_d_rad"] = driver_rad
+        r.vehicle.values["SBW_Feedback"]["delta_f_actual_rad"] = measured_rad
+        env, mon = r.ctl.safety.envelope, r.ctl.monitor
+        prev = None
+        for silent_every, junk in ticks:
+            if silent_every:
+                r.vehicle.silent = {REQUIRED_INPUTS[r.k % len(REQUIRED_INPUTS)]} if r.k % silent_every == 0 else set()
+            out = r.tick(extra=junk)
+            if out.active:  # against the inputs the controller had (a random frame may pass every check)
+                assert env.admits_angle(out.command_angle_rad, mon.values("INS_Motion")["vx_mps"])
+                ref = prev if prev is not None else mon.values("SBW_Feedback")["delta_f_actual_rad"]
+                assert abs(out.command_angle_rad - ref) <= MAX_STEP + 1e-9
+                prev = out.command_angle_rad
+            else:
+                prev = None
+        assert {m.arbitration_id for m in r.sent} <= r.ctl.codec.tx_ids
+        assert all(not m.is_extended_id and m.dlc == 8 for m in r.sent)
+    finally:
+        r.close()
+
+
+# -- fixed rate ----------------------------------------------------------------------------
+
+
+class _ClockedBus(can.BusABC):
+    """A bus on a fake clock that takes `delay_s` per send on chosen ticks (a slow tick)."""
+
+    def __init__(self, clock: FakeClock, slow_ticks: set[int]) -> None:
+        self.clock, self.slow_ticks, self.tick, self.sent = clock, slow_ticks, 0, []
+        super().__init__(channel=None)
+
+    def send(self, msg, timeout=None):
+        self.sent.append((self.clock.now(), msg))
+        if msg.arbitration_id == 0x301:  # the authority frame: the last of a tick
+            if self.tick in self.slow_ticks:
+                self.clock.advance(0.025)
+            self.tick += 1
+
+    def _recv_internal(self, timeout):
+        self.clock.advance(1e-4)  # 100 us of work per tick: still on the deadline grid
+        return None, False
+
+
+def test_run_ticks_on_absolute_deadlines_and_skips_after_an_overrun(models) -> None:
+    clock = FakeClock(100.0)
+    bus = _ClockedBus(clock, slow_ticks={5})
+    ctl = Controller(config(), models, bus, clock=clock)
+    starts: list[float] = []
+    ctl.run(should_stop=lambda: len(starts) >= 12, on_slack=lambda: starts.append(ctl.last_start_s))
+    t = np.array(starts) - 100.0
+    k = t / 0.01
+    assert np.allclose(k, np.round(k), atol=1e-6)  # every tick starts on the grid t0 + k*period: no drift
+    assert list(np.round(k[:6]).astype(int)) == [0, 1, 2, 3, 4, 5]
+    # tick 5 ended at 5*10 + 25 ms: deadlines 60 and 70 ms were missed, the next tick starts at 80 ms
+    assert int(round(k[6])) == 8
+    assert ctl.overruns == 1
+    statuses = [m for _, m in bus.sent if m.arbitration_id == 0x300]
+    reader = ctl.codec
+    faults = [reader.decode(m).values["fault_bits"] for m in statuses]
+    assert faults[6] & int(FaultFlags.DEADLINE_OVERRUN)  # reported on the tick after the overrun
+    assert reader.decode(statuses[7]).values["overrun_count"] == 1
+    # stop: the final frame is an inactive command
+    last = bus.sent[-1][1]
+    assert last.arbitration_id == 0xA0 and reader.decode(last).values["cmd_active"] == 0
+
+
+def test_stop_sends_a_final_inactive_command_after_active_ones(rig: Rig) -> None:
+    rig.run(RECOVERY + 5)
+    assert rig.decoded("REACHSTEER_Command")[-1]["cmd_active"] == 1
+    rig.ctl.stop()
+    final = rig.collect()
+    assert [m.arbitration_id for m in final] == [0xA0]
+    assert rig.decoded("REACHSTEER_Command", final)[0]["cmd_active"] == 0
+
+
+def test_update_is_deterministic_without_a_bus(models) -> None:
+    """The replay path: receive + update with logged times, twice, gives identical outputs."""
+    vehicle = Vehicle()
+    warm = vehicle.warm_up()
+    log: list[tuple[float, list[can.Message]]] = []
+    for k in range(RECOVERY + 20):
+        vehicle.values["DRIVER_Input"]["delta_d_rad"] = 0.01 * (k % 7)
+        log.append((k * 0.01, vehicle.frames(k)))
+
+    def replay():
+        ctl = Controller(config(), models, None, clock=FakeClock())
+        for m in warm:
+            ctl.receive(m, 0.0)
+        outs = []
+        for t, frames in log:
+            for m in frames:
+                ctl.receive(m, t)
+            outs.append(ctl.update(t))
+        return outs
+
+    a, b = replay(), replay()
+    assert a == b
+    assert a[-1].mode is Mode.ACTIVE
