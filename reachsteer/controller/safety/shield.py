@@ -65,7 +65,8 @@ class CarsShield:
     def __init__(self, params: ShieldParams) -> None:
         self.params = params
         n = params.grid_points
-        self._unit_grid = np.linspace(-1.0, 1.0, n)
+        half = np.linspace(0.0, 1.0, n // 2 + 1)
+        self._unit_grid = np.concatenate([-half[:0:-1], half])  # exactly symmetric, exactly 0 in the middle
         self._candidates = np.empty(n + 1)  # [blended target, grid...]
         self._candidates_view = self._candidates.view()
         self._candidates_view.flags.writeable = False

@@ -59,25 +59,19 @@ class EnvelopeReference:
 
 @st.composite
 def gate_case(draw: st.DrawFn, env: Envelope) -> tuple[float, float, float]:
+    """(command, vx, rate reference), concentrated around the envelope's edges."""
     ref_model = EnvelopeReference(env)
     lim = env.limits
-    vx = draw(st.one_of(st.floats(-1.1 * lim.max_speed_mps, 1.1 * lim.max_speed_mps), nonfinite, finite_big))
-    ref = draw(st.one_of(st.floats(-1.2 * lim.max_angle_rad, 1.2 * lim.max_angle_rad), nonfinite))
+    slow = st.floats(-lim.min_speed_for_lat_limit_mps * 3, lim.min_speed_for_lat_limit_mps * 3)  # max angle binds
+    vx = draw(st.one_of(st.floats(-1.1 * lim.max_speed_mps, 1.1 * lim.max_speed_mps), slow, nonfinite, finite_big))
+    edges = [lim.max_angle_rad] + ([ref_model.bound(vx)] if ref_model.speed_ok(vx) else [])
+    near_edge = st.tuples(st.sampled_from(edges), st.sampled_from([-1.0, 1.0]), st.floats(-2e-3, 2e-3)).map(
+        lambda t: t[0] * t[1] + t[2]
+    )
+    cmd = draw(st.one_of(st.floats(-1.2 * lim.max_angle_rad, 1.2 * lim.max_angle_rad), near_edge, nonfinite, finite_big))
     step = ref_model.step()
-    near_bound = (
-        ref_model.bound(vx) * draw(st.sampled_from([-1.0, 1.0])) + draw(st.floats(-2e-3, 2e-3))
-        if ref_model.speed_ok(vx)
-        else 0.0
-    )
-    cmd = draw(
-        st.one_of(
-            st.floats(-1.2 * lim.max_angle_rad, 1.2 * lim.max_angle_rad),
-            st.floats(-2 * step, 2 * step).map(lambda d: ref + d if math.isfinite(ref) else d),
-            st.just(near_bound),
-            nonfinite,
-            finite_big,
-        )
-    )
+    near_cmd = st.floats(-2 * step, 2 * step).map(lambda d: cmd + d if math.isfinite(cmd) else d)
+    ref = draw(st.one_of(near_cmd, st.floats(-1.2 * lim.max_angle_rad, 1.2 * lim.max_angle_rad), nonfinite))
     return cmd, vx, ref
 
 
@@ -139,6 +133,25 @@ class EnvelopeContract(abc.ABC):
             gate.release()
             expected_after = self._expected(EnvelopeReference(env), cmd, vx, measured)
             assert gate.admissible(cmd, vx, measured) is expected_after
+
+    def test_gate_edges(self) -> None:
+        """Each limit on its own, a micro-radian inside and outside."""
+        env = self.envelope()
+        lim, step = env.limits, env.max_step_rad
+        ref_model = EnvelopeReference(env)
+        slow, fast = 0.5 * lim.min_speed_for_lat_limit_mps, 0.9 * lim.max_speed_mps
+        gate = SafetyGate(env)
+        for sign in (-1.0, 1.0):
+            edge = sign * lim.max_angle_rad  # at low speed only the angle limit binds
+            assert gate.admissible(edge - sign * 1e-6, slow, edge - sign * 1e-6)
+            assert not gate.admissible(edge + sign * 1e-6, slow, edge + sign * 1e-6)
+            edge = sign * ref_model.bound(fast)  # at speed the lateral limit binds
+            assert gate.admissible(edge - sign * 1e-6, fast, edge)
+            assert not gate.admissible(edge + sign * 1e-6, fast, edge)
+            assert gate.admissible(sign * (step - 1e-6), 0.0, 0.0)  # the rate limit
+            assert not gate.admissible(sign * (step + 1e-6), 0.0, 0.0)
+        assert not gate.admissible(0.0, lim.max_speed_mps + 1e-6, 0.0)  # no command above the speed range
+        assert gate.admissible(0.0, -lim.max_speed_mps, 0.0)
 
     def test_gate_rejection_forgets_the_last_command(self) -> None:
         env = self.envelope()

@@ -1,0 +1,166 @@
+"""CARS shield with synthetic Q_h functions whose least-unsafe angle is known in closed form."""
+
+from __future__ import annotations
+
+import abc
+
+import numpy as np
+import pytest
+from numpy.typing import NDArray
+
+from reachsteer.controller.safety import CarsShield, ShieldParams
+
+BOUND = 0.2  # rad: the envelope's angle bound at the current speed in these tests
+N = 41
+
+
+class CountingQh:
+    """Wraps a Q_h of the angle; counts calls and remembers what it was given."""
+
+    def __init__(self, fn) -> None:
+        self.fn = fn
+        self.calls = 0
+        self.seen: list[NDArray[np.float64]] = []
+
+    def __call__(self, angles: NDArray[np.float64]) -> NDArray[np.float64]:
+        self.calls += 1
+        self.seen.append(angles)
+        return self.fn(np.array(angles))
+
+
+class ShieldCase(abc.ABC):
+    """Each case gives a synthetic Q_h and where its minimum over the grid lies."""
+
+    margin = 0.0
+
+    @abc.abstractmethod
+    def q_h(self, angles: NDArray[np.float64]) -> NDArray[np.float64]: ...
+
+    @abc.abstractmethod
+    def best_angle(self, target_rad: float) -> float:
+        """The least-unsafe grid angle, found here by the case's own reasoning."""
+
+    unsafe_targets: tuple[float, ...]  # blended targets the shield must replace
+    kept_targets: tuple[float, ...]  # blended targets it must keep
+
+    def shield(self) -> CarsShield:
+        return CarsShield(ShieldParams(enabled=True, q_margin=self.margin, grid_points=N))
+
+    def grid(self) -> NDArray[np.float64]:
+        return np.linspace(-BOUND, BOUND, N)
+
+    def test_replaces_an_unsafe_target_by_the_least_unsafe_angle(self) -> None:
+        shield = self.shield()
+        assert self.unsafe_targets
+        for target in self.unsafe_targets:
+            q = CountingQh(self.q_h)
+            result = shield.apply(target, BOUND, q)
+            assert q.calls == 1
+            assert result.replaced and not result.error
+            assert result.target_rad == pytest.approx(self.best_angle(target), abs=1e-12)
+            assert result.q_target == pytest.approx(float(self.q_h(np.array([target]))[0]))
+            assert result.q_best <= result.q_target
+
+    def test_keeps_a_target_that_is_safe_or_already_least_unsafe(self) -> None:
+        shield = self.shield()
+        assert self.kept_targets
+        for target in self.kept_targets:
+            result = shield.apply(target, BOUND, CountingQh(self.q_h))
+            assert not result.replaced and not result.error
+            assert result.target_rad == target
+
+    def test_candidates_are_the_target_then_the_envelope_grid(self) -> None:
+        shield = self.shield()
+        q = CountingQh(self.q_h)
+        shield.apply(0.05, BOUND, q)
+        shield.apply(-0.07, 0.5 * BOUND, q)
+        first, second = q.seen
+        assert first is second  # one pre-allocated buffer, not a new array per tick
+        assert not first.flags.writeable  # Q_h cannot scribble on the shield's grid
+        assert first.shape == (shield.batch_size,) == (N + 1,)
+        np.testing.assert_allclose(second, np.concatenate([[-0.07], np.linspace(-0.5 * BOUND, 0.5 * BOUND, N)]))
+        assert 0.0 in second[1:]  # straight ahead is always a candidate
+        np.testing.assert_array_equal(second[1:], -second[1:][::-1])  # left and right alike
+
+
+class TestBowl(ShieldCase):
+    """Q_h = (delta - 0.13)^2 - 0.001: only angles within 0.0316 rad of 0.13 are outside the CARS."""
+
+    def q_h(self, angles):
+        return (angles - 0.13) ** 2 - 0.001
+
+    def best_angle(self, target_rad):
+        grid = self.grid()
+        return float(grid[np.argmin(np.abs(grid - 0.13))])  # the grid point nearest the bowl's bottom
+
+    unsafe_targets = (-0.2, 0.0, 0.05, 0.18)
+    kept_targets = (0.13, 0.11, 0.15)
+
+
+class TestBowlOutsideTheEnvelope(ShieldCase):
+    """The safest angle (0.35 rad) is beyond the bound: the shield goes to the edge, not beyond."""
+
+    def q_h(self, angles):
+        return 2.0 * (angles - 0.35) ** 2 - 0.01
+
+    def best_angle(self, target_rad):
+        return BOUND
+
+    unsafe_targets = (-0.1, 0.0, 0.15)
+    kept_targets = (BOUND,)  # unsafe, but already the least unsafe admissible angle
+
+
+class TestEverythingUnsafePlateau(ShieldCase):
+    """Q_h flat at 0.5 except a dent that the blended target may already sit in."""
+
+    def q_h(self, angles):
+        return np.where(np.abs(angles + 0.1) < 0.011, 0.2, 0.5)
+
+    def best_angle(self, target_rad):
+        grid = self.grid()
+        dent = grid[np.abs(grid + 0.1) < 0.011]  # -0.11, -0.1, -0.09: equal Q_h, nearest the target wins
+        return float(dent[np.argmin(np.abs(dent - target_rad))])
+
+    unsafe_targets = (0.2, -0.2, -0.05)
+    # in the dent itself: still unsafe, but no grid angle is better, so the target stays
+    kept_targets = (-0.1, -0.105)
+
+
+class TestNegativeMargin(ShieldCase):
+    """A buffer: act as soon as Q_h exceeds -0.05, before the CARS itself."""
+
+    margin = -0.05
+
+    def q_h(self, angles):
+        return -0.1 + angles  # steering right (negative) is safer
+
+    def best_angle(self, target_rad):
+        return -BOUND
+
+    unsafe_targets = (0.06, 0.1)  # Q_h -0.04 and 0.0
+    kept_targets = (0.04, -0.1)  # Q_h -0.06 and -0.2
+
+
+@pytest.mark.parametrize(
+    ("fn", "why"),
+    [
+        (lambda a: np.full(a.shape, np.nan), "NaN"),
+        (lambda a: np.where(a > 0.1, np.inf, 0.0), "inf on part of the grid"),
+        (lambda a: np.zeros(a.shape[0] - 1), "one value short"),
+        (lambda a: np.float64(0.0), "a scalar"),
+        (lambda a: 1 / 0, "raises"),
+        (lambda a: "not numbers", "not numeric"),
+    ],
+)
+def test_a_broken_q_h_is_an_error_not_a_decision(fn, why: str) -> None:
+    shield = CarsShield(ShieldParams(enabled=True, q_margin=0.0, grid_points=N))
+    result = shield.apply(0.05, BOUND, fn)
+    assert result.error, why
+    assert not result.replaced and result.target_rad == 0.05
+
+
+def test_column_output_of_an_onnx_model_is_accepted() -> None:
+    shield = CarsShield(ShieldParams(enabled=True, q_margin=0.0, grid_points=N))
+    result = shield.apply(0.0, BOUND, lambda a: ((a - 0.1) ** 2 + 0.1)[:, None])  # shape [n, 1]
+    assert result.replaced and not result.error
+    assert result.target_rad == pytest.approx(0.1)
