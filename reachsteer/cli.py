@@ -12,7 +12,9 @@ import importlib
 import sys
 
 # name -> (module, one-line help). Order is the order shown in --help.
-COMMANDS: dict[str, tuple[str, str]] = {}
+COMMANDS: dict[str, tuple[str, str]] = {
+    "run": ("reachsteer.controller.service", "run the shared-steering controller on the CAN bus (100 Hz)"),
+}
 
 
 def _build_parser(argv: list[str]) -> argparse.ArgumentParser:

@@ -390,22 +390,24 @@ class Controller:
         clock, period = self.clock, self.period_s
         t0 = clock.now()
         k = 0
-        while not should_stop():
-            deadline = t0 + k * period
-            clock.sleep_until(deadline)
-            self.step()
-            done = clock.now()
-            if done > deadline + period:
-                self.overruns += 1
-                self._pending |= FaultFlags.DEADLINE_OVERRUN
-                self.events.add("warning", "deadline_overrun", done, late_s=done - deadline - period)
-                k = math.floor((done - t0) / period) + 1
-            else:
-                k += 1
-            self.events.flush()  # after the frames are out: stdout may be slow
-            if on_slack is not None:
-                on_slack()
-        self.stop()
+        try:
+            while not should_stop():
+                deadline = t0 + k * period
+                clock.sleep_until(deadline)
+                self.step()
+                done = clock.now()
+                if done > deadline + period:
+                    self.overruns += 1
+                    self._pending |= FaultFlags.DEADLINE_OVERRUN
+                    self.events.add("warning", "deadline_overrun", done, late_s=done - deadline - period)
+                    k = math.floor((done - t0) / period) + 1
+                else:
+                    k += 1
+                self.events.flush()  # after the frames are out: stdout may be slow
+                if on_slack is not None:
+                    on_slack()
+        finally:
+            self.stop()
 
     def stop(self) -> None:
         """Final inactive command (and status) so the steer-by-wire follows the driver now."""

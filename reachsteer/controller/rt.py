@@ -69,3 +69,13 @@ def freeze_gc() -> None:
     gc.collect()
     gc.freeze()
     gc.disable()
+
+
+def collect_young(threshold: int = 10_000) -> bool:
+    """At a safe point (after the tick's frames are out): collect the youngest generations if
+    enough new container objects survived. With a cycle-free loop this never triggers; it bounds
+    the memory of any cycle a library creates."""
+    if gc.get_count()[0] < threshold:
+        return False
+    gc.collect(1)
+    return True
