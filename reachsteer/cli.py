@@ -12,7 +12,9 @@ import importlib
 import sys
 
 # name -> (module, one-line help). Order is the order shown in --help.
-COMMANDS: dict[str, tuple[str, str]] = {}
+COMMANDS: dict[str, tuple[str, str]] = {
+    "episode": ("reachsteer.tools.episode_cli", "run one driver-only scenario episode, write a PNG and JSON summary"),
+}
 
 
 def _build_parser(argv: list[str]) -> argparse.ArgumentParser:

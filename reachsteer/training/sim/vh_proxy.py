@@ -103,7 +103,7 @@ class GeometricVh:
 
 def penetration(x: ArrayLike, y: ArrayLike, a: ArrayLike, b: ArrayLike) -> F64:
     """Signed lateral clearance to the ellipse, metres: > 0 inside (h > 0 there), < 0 outside."""
-    return _pen_vec(*np.broadcast_arrays(*(np.asarray(v, dtype=np.float64) for v in (x, y, a, b))))
+    return _pen_vec(*(np.asarray(v, dtype=np.float64) for v in (x, y, a, b)))
 
 
 @numba.njit(cache=True)
