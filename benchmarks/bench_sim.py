@@ -21,7 +21,10 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from reachsteer.controller.geometry import vh_features
+from reachsteer.training.sim.driver import DriverModel, DriverParams, Obstacle
 from reachsteer.training.sim.vehicle import VehicleParams, step
+from reachsteer.training.sim.vh_proxy import GeometricVh
 
 DT_S = 0.01
 BATCHES = (1, 100, 10_000)
@@ -96,8 +99,34 @@ def vehicle_section(repeats: int) -> list[Row]:
     return rows
 
 
+def driver_section(repeats: int) -> list[Row]:
+    """Closed loop: one driver-model step (with the geometric V_h proxy) plus one vehicle step,
+    for cars spread around the 8x5 m obstacle, all of them reacting to it; and the proxy alone."""
+    params = VehicleParams()
+    limits = (-params.max_brake_torque_nm, params.max_drive_torque_nm)
+    rows = []
+    for batch in BATCHES:
+        x, _, mu = random_states(batch)
+        proxy = GeometricVh(mu=mu)
+        driver = DriverModel(DriverParams(), batch, DT_S, proxy, np.arange(batch), limits)
+        driver.reset(x, 12.5)
+        obstacle = Obstacle(np.tile([35.5, 0.0], (batch, 1)), np.zeros(batch), np.full(batch, 8.0), np.full(batch, 5.0))
+        perceived, cai = np.ones(batch, dtype=bool), np.full(batch, 0.6)
+
+        def closed_loop() -> np.ndarray:
+            return step(x, driver.step(x, obstacle, perceived, cai).u_d, params, DT_S, mu)
+
+        features = vh_features(x, obstacle.xy_m, obstacle.yaw_rad, obstacle.a_m, obstacle.b_m)
+        base = baseline_s(batch, repeats)
+        for case, fn in (("driver+vehicle", closed_loop), ("V_h proxy", lambda: proxy(features))):
+            call = median_call_s(fn, repeats)
+            rows.append(Row("driver", case, batch, call * 1e6, batch / call, base * 1e6, call / base))
+    return rows
+
+
 SECTIONS: dict[str, Callable[[int], list[Row]]] = {
     "vehicle": vehicle_section,
+    "driver": driver_section,
 }
 
 

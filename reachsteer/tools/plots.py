@@ -39,13 +39,15 @@ def plot_episodes(runs: Sequence[tuple[str, Trajectory]], out_path: str | Path, 
     ax_speed = fig.add_subplot(grid[2, 1])
     ax_h = fig.add_subplot(grid[3, 0])
     ax_vh = fig.add_subplot(grid[3, 1])
-    ax_gamma = ax_steer.twinx()
+    ax_gamma = None
+    t_end = 0.0
 
     for n, (label, traj) in enumerate(runs):
         c = _COLOURS[n % len(_COLOURS)]
         t, x = traj.t_s, traj.x[0]
         valid = np.isfinite(x[:, 0])
         last = int(np.flatnonzero(valid)[-1])
+        t_end = max(t_end, float(t[last]))
         ax_path.plot(x[valid, 0], x[valid, 1], color=c, label=label)
         # the obstacle where it was at the closest approach (the sudden obstacle stands still)
         k_close = int(np.nanargmax(traj.h[0]))
@@ -60,6 +62,7 @@ def plot_episodes(runs: Sequence[tuple[str, Trajectory]], out_path: str | Path, 
         ax_steer.plot(t, np.degrees(traj.u_d[0, :, 0]), color=c, ls="--", label=f"{label} driver")
         if np.isfinite(traj.u_m[0]).any():
             ax_steer.plot(t, np.degrees(traj.u_m[0]), color=c, ls=":", label=f"{label} machine")
+            ax_gamma = ax_gamma or ax_steer.twinx()
             ax_gamma.plot(t, traj.gamma[0], color=c, lw=0.8, alpha=0.6)
         ax_steer.plot(t, np.degrees(traj.u_f[0, :, 0]), color=c, label=f"{label} final")
         ax_yaw.plot(t, np.degrees(x[:, 2]), color=c)
@@ -72,7 +75,8 @@ def plot_episodes(runs: Sequence[tuple[str, Trajectory]], out_path: str | Path, 
     ax_path.legend(loc="upper left", fontsize=8)
     ax_steer.set(xlabel="t [s]", ylabel="front-wheel angle [deg]")
     ax_steer.legend(loc="upper right", fontsize=7, ncol=2)
-    ax_gamma.set(ylabel="gamma", ylim=(0.0, 1.05))
+    if ax_gamma is not None:
+        ax_gamma.set(ylabel="gamma (thin)", ylim=(0.0, 1.05))
     ax_yaw.set(xlabel="t [s]", ylabel="yaw [deg]")
     ax_speed.set(xlabel="t [s]", ylabel="vx [m/s]")
     ax_h.axhline(0.0, color="k", lw=0.6)
@@ -81,6 +85,8 @@ def plot_episodes(runs: Sequence[tuple[str, Trajectory]], out_path: str | Path, 
     ax_vh.set(xlabel="t [s]", ylabel="V_h as perceived")
     for ax in (ax_path, ax_steer, ax_yaw, ax_speed, ax_h, ax_vh):
         ax.grid(alpha=0.3)
+    for ax in (ax_steer, ax_yaw, ax_speed, ax_h, ax_vh):
+        ax.set_xlim(0.0, t_end)
     out = Path(out_path)
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=110)

@@ -50,6 +50,9 @@ class Phase(IntEnum):
     RECOVERY = 2
 
 
+_CRUISE, _COLLISION, _RECOVERY = int(Phase.CRUISE), int(Phase.COLLISION), int(Phase.RECOVERY)  # fast in the loop
+
+
 class DriverParams(BaseModel):
     """One driver. Field limits reject nonsense; `ROBUSTNESS_RANGES` gives the ranges a study
     of driver variation samples from. Reasoning for every default: docs/driver.md."""
@@ -249,8 +252,10 @@ class DriverModel:
         if not self._initialised:
             raise RuntimeError("DriverModel.step called before reset")
         x = self._state(x)
-        seen = np.broadcast_to(np.asarray(perceived, dtype=bool), (self.batch,))
-        cai_arr = np.broadcast_to(np.asarray(cai, dtype=np.float64), (self.batch,))
+        seen = np.asarray(perceived, dtype=bool)
+        cai_arr = np.asarray(cai, dtype=np.float64)
+        if seen.shape != (self.batch,) or cai_arr.shape != (self.batch,):
+            raise ValueError(f"perceived and cai must have shape ({self.batch},), got {seen.shape} and {cai_arr.shape}")
         if not np.all((cai_arr >= 0.0) & (cai_arr <= 1.0)):
             raise ValueError("cai must lie in [0, 1]")
         c = self._c
@@ -260,19 +265,19 @@ class DriverModel:
         vh = np.where(seen, np.asarray(self.vh_fn(feats), dtype=np.float64), np.nan)
 
         # Phase switches (latched).
-        start = seen & (self.phase == Phase.CRUISE)
+        start = seen & (self.phase == _CRUISE)
         if start.any():
-            self.phase[start] = Phase.COLLISION
+            self.phase[start] = _COLLISION
             self._approach[start] = np.where(x_rel[start] > 0.0, 1.0, -1.0)
             # Pass on the side the car is already on; straight on, on the preferred side of the
             # car (its left in the obstacle frame is +y when it heads along the obstacle's +x).
             heading_sign = np.where(np.cos(yaw_rel[start]) < 0.0, -1.0, 1.0)
             already = np.abs(y_rel[start]) > 0.05 * obstacle.b_m[start]
             self._side[start] = np.where(already, np.sign(y_rel[start]), c.side_pref[start] * heading_sign)
-        passed = (self.phase == Phase.COLLISION) & (x_rel * self._approach <= 0.0)
-        self.phase[passed] = Phase.RECOVERY
-        colliding = self.phase == Phase.COLLISION
-        cruising = self.phase == Phase.CRUISE
+        passed = (self.phase == _COLLISION) & (x_rel * self._approach <= 0.0)
+        self.phase[passed] = _RECOVERY
+        colliding = self.phase == _COLLISION
+        cruising = self.phase == _CRUISE
 
         lam = envelope_scale(cai_arr, vh, c.k_lambda, c.lambda_min, c.lambda_max)
         theta_c = tangent_preview(x_rel, y_rel, yaw_rel, obstacle.a_m, obstacle.b_m, lam, self._side, self._approach)
@@ -286,8 +291,8 @@ class DriverModel:
         delta = c.lead_ratio * u_nm + (1.0 - c.lead_ratio) * self._lag_state
         self._lag_state = c.lag_decay * self._lag_state + (1.0 - c.lag_decay) * u_nm
         step_max = c.max_steer_rate_radps * self.dt_s
-        delta = np.clip(delta, self._delta_prev - step_max, self._delta_prev + step_max)
-        delta = np.clip(delta, -c.max_steer_rad, c.max_steer_rad)
+        delta = np.minimum(np.maximum(delta, self._delta_prev - step_max), self._delta_prev + step_max)
+        delta = np.minimum(np.maximum(delta, -c.max_steer_rad), c.max_steer_rad)
         self._delta_prev = delta
 
         torque = self._speed_pid(v_target, x[:, 3])
@@ -341,7 +346,7 @@ class DriverModel:
         accel = (vx - self._vx_prev) / self.dt_s
         self._vx_prev = vx.copy()
         unclipped = c.kp * err + c.ki * self._integral - c.kd * accel
-        torque = np.clip(unclipped, lo, hi)
+        torque = np.minimum(np.maximum(unclipped, lo), hi)
         # Conditional integration: hold the integral while saturated and the error pushes further.
         winding = ((unclipped >= hi) & (err > 0.0)) | ((unclipped <= lo) & (err < 0.0))
         self._integral = np.where(winding, self._integral, self._integral + err * self.dt_s)
@@ -360,7 +365,7 @@ def envelope_scale(cai: ArrayLike, vh: ArrayLike, k_lambda: ArrayLike, lam_min: 
     hi = np.asarray(lam_max, dtype=np.float64)
     safe = v < 0.0
     ratio = np.asarray(k_lambda) * np.asarray(cai) / np.where(safe, -v, 1.0)
-    return np.where(safe, np.clip(ratio, lo, hi), hi)
+    return np.where(safe, np.minimum(np.maximum(ratio, lo), hi), hi)
 
 
 def tangent_preview(
