@@ -22,12 +22,19 @@ def mf_fraction(z: float, c: float, e: float) -> float:
 
 
 @numba.njit(cache=True)
-def mf_fraction_and_slope(z: float, c: float, e: float) -> tuple[float, float]:
-    """mf_fraction(z) and its derivative with respect to z (negative past the peak)."""
+def mf_fraction_and_rising_slope(z: float, c: float, e: float) -> tuple[float, float]:
+    """mf_fraction(z) and its derivative with respect to z, clipped at 0 past the peak.
+
+    cos(theta) is taken as sqrt(1 - sin^2) on the rising part (|theta| < pi/2), which is
+    exact there and spares a cos call.
+    """
     g = (1.0 - e) * z + e * math.atan(z)
     theta = c * math.atan(g)
+    f = math.sin(theta)
+    if abs(theta) >= 0.5 * math.pi:
+        return f, 0.0
     dg = (1.0 - e) + e / (1.0 + z * z)
-    return math.sin(theta), c * math.cos(theta) * dg / (1.0 + g * g)
+    return f, c * math.sqrt(max(1.0 - f * f, 0.0)) * dg / (1.0 + g * g)
 
 
 @numba.njit(cache=True)

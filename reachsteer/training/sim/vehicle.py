@@ -34,7 +34,7 @@ import numba
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from reachsteer.training.sim.tire import mf_fraction_and_slope, mf_inverse_rising, peak_z
+from reachsteer.training.sim.tire import mf_fraction_and_rising_slope, mf_inverse_rising, peak_z
 
 STATE_DIM = 6
 INPUT_DIM = 2
@@ -147,8 +147,22 @@ class VehicleParams:
 
     @cached_property
     def packed(self) -> NDArray[np.float64]:
-        """Parameters as the flat float64 vector the kernels read (layout: the _P_* indices)."""
-        vec = np.array([float(getattr(self, name)) for name in _PACKED_FIELDS], dtype=np.float64)
+        """Flat float64 vector the kernels read: the fields in order, then derived constants
+        (layout: the _P_* indices), so the per-vehicle loop does no divisions by parameters."""
+        m, wheelbase, h = self.mass_kg, self.wheelbase_m, self.cg_height_m
+        derived = (
+            0.5 * self.static_axle_load_front_n,  # static wheel loads
+            0.5 * self.static_axle_load_rear_n,
+            0.5 * m * h / wheelbase,  # longitudinal transfer per wheel per m/s^2
+            m * h * self.roll_stiffness_front_share / self.track_front_m,  # lateral transfer per m/s^2
+            m * h * (1.0 - self.roll_stiffness_front_share) / self.track_rear_m,
+            1.0 / m,
+            1.0 / self.yaw_inertia_kgm2,
+            1.0 / self.wheel_radius_m,
+            1.0 / self.standstill_band_mps,
+            0.5 * self.air_density_kgpm3 * self.drag_area_m2,
+        )
+        vec = np.array([float(getattr(self, name)) for name in _PACKED_FIELDS] + list(derived), dtype=np.float64)
         vec.flags.writeable = False
         return vec
 
@@ -159,6 +173,9 @@ _PACKED_FIELDS: tuple[str, ...] = tuple(f.name for f in dataclasses.fields(Vehic
     _P_KX, _P_CX, _P_EX, _P_ROLLF, _P_BRAKEF, _P_DRIVEF, _P_ABS, _P_FRR, _P_CDA, _P_RHO, _P_TDMAX,
     _P_TBMAX, _P_DMAX, _P_VMIN, _P_VBAND, _P_HMAX, _P_G,
 ) = range(len(_PACKED_FIELDS))
+(
+    _P_FZ0F, _P_FZ0R, _P_KLONG, _P_KLATF, _P_KLATR, _P_INV_M, _P_INV_IZ, _P_INV_RW, _P_INV_VBAND, _P_DRAG,
+) = range(len(_PACKED_FIELDS), len(_PACKED_FIELDS) + 10)
 assert _PACKED_FIELDS[_P_G] == "gravity_mps2" and _PACKED_FIELDS[_P_KX] == "slip_stiffness_coeff"
 
 # Rows of the per-wheel scratch the force routine fills: normal load, slip angle,
@@ -166,7 +183,7 @@ assert _PACKED_FIELDS[_P_G] == "gravity_mps2" and _PACKED_FIELDS[_P_KX] == "slip
 # intermediates: drive-minus-brake force and the signed rolling-resistance coefficient.
 _W_FZ, _W_ALPHA, _W_FX, _W_FY, _W_VL, _W_FDRV, _W_RR = range(7)
 WHEEL_ROWS = 7
-_LOAD_ITERATIONS = 3  # fixed point a_x -> loads -> ABS-capped forces -> a_x contracts by ~0.15
+_LOAD_ITERATIONS = 2  # a_x -> loads -> ABS-capped forces -> a_x contracts by ~0.15: 2 % residual
 
 
 @numba.njit(cache=True)
@@ -185,19 +202,15 @@ def _wheel_load(i, ax, ay, p):  # noqa: ANN001, ANN202 - numba kernel
 
     Transfers are capped where a wheel would lift, so the four loads always sum to m*g.
     """
-    m = p[_P_M]
-    g = p[_P_G]
-    wheelbase = p[_P_LA] + p[_P_LB]
-    h = p[_P_H]
-    fz_static_f = 0.5 * m * g * p[_P_LB] / wheelbase
-    fz_static_r = 0.5 * m * g * p[_P_LA] / wheelbase
-    dfz_long = min(max(0.5 * m * ax * h / wheelbase, -fz_static_f), fz_static_r)
+    fz_static_f = p[_P_FZ0F]
+    fz_static_r = p[_P_FZ0R]
+    dfz_long = min(max(p[_P_KLONG] * ax, -fz_static_f), fz_static_r)
     if i < 2:
         fz_axle = fz_static_f - dfz_long
-        dfz_lat = m * ay * h * p[_P_ROLLF] / p[_P_WF]
+        dfz_lat = p[_P_KLATF] * ay
     else:
         fz_axle = fz_static_r + dfz_long
-        dfz_lat = m * ay * h * (1.0 - p[_P_ROLLF]) / p[_P_WR]
+        dfz_lat = p[_P_KLATR] * ay
     dfz_lat = min(max(dfz_lat, -fz_axle), fz_axle)
     return fz_axle - dfz_lat if i % 2 == 0 else fz_axle + dfz_lat
 
@@ -212,8 +225,9 @@ def _forces(vx, vy, r, delta, torque, mu, p, wheel):  # noqa: ANN001, ANN202 - n
     the dissipative forces: tire side force (tangent stiffness, >= 0), brakes and rolling
     resistance (secant: force / speed), drag. The step uses it as the Jacobian.
     """
-    m = p[_P_M]
-    rw = p[_P_RW]
+    inv_m = p[_P_INV_M]
+    inv_rw = p[_P_INV_RW]
+    inv_band = p[_P_INV_VBAND]
     eta = p[_P_ABS]
     cy = p[_P_CY]
     ey = p[_P_EY]
@@ -225,7 +239,7 @@ def _forces(vx, vy, r, delta, torque, mu, p, wheel):  # noqa: ANN001, ANN202 - n
     brake_nm = min(max(-torque, 0.0), p[_P_TBMAX])
     cd = math.cos(delta)
     sd = math.sin(delta)
-    drag_coeff = 0.5 * p[_P_RHO] * p[_P_CDA] * abs(vx)
+    drag_coeff = p[_P_DRAG] * abs(vx)
 
     # Longitudinal demand per wheel: a quasi-static wheel passes its torque to the road; brake
     # and rolling resistance oppose the rolling, ramped in over a small speed band (Coulomb
@@ -233,11 +247,11 @@ def _forces(vx, vy, r, delta, torque, mu, p, wheel):  # noqa: ANN001, ANN202 - n
     for i in range(4):
         xi, yi, ci, si, front = _wheel_geometry(i, cd, sd, p)
         v_long = ci * vx + si * vy + (xi * si - yi * ci) * r
-        roll_dir = min(max(v_long / band, -1.0), 1.0)
+        roll_dir = min(max(v_long * inv_band, -1.0), 1.0)
         drive_share = p[_P_DRIVEF] if front else 1.0 - p[_P_DRIVEF]
         brake_share = p[_P_BRAKEF] if front else 1.0 - p[_P_BRAKEF]
         wheel[_W_VL, i] = v_long
-        wheel[_W_FDRV, i] = 0.5 * (drive_nm * drive_share - brake_nm * brake_share * roll_dir) / rw
+        wheel[_W_FDRV, i] = 0.5 * (drive_nm * drive_share - brake_nm * brake_share * roll_dir) * inv_rw
         wheel[_W_RR, i] = p[_P_FRR] * roll_dir
 
     # Load transfer: a_x from the ABS/TCS-capped longitudinal forces it itself shapes (fixed
@@ -252,7 +266,7 @@ def _forces(vx, vy, r, delta, torque, mu, p, wheel):  # noqa: ANN001, ANN202 - n
             cap = eta * mu * fz
             fx_i = min(max(wheel[_W_FDRV, i] - wheel[_W_RR, i] * fz, -cap), cap)
             fx_total += fx_i * (cd if i < 2 else 1.0)
-        ax = fx_total / m
+        ax = fx_total * inv_m
 
     fx_sum = -drag_coeff * vx
     fy_sum = 0.0
@@ -266,7 +280,7 @@ def _forces(vx, vy, r, delta, torque, mu, p, wheel):  # noqa: ANN001, ANN202 - n
     for i in range(4):
         xi, yi, ci, si, front = _wheel_geometry(i, cd, sd, p)
         fz = _wheel_load(i, ax, ay, p)
-        fz0 = _wheel_load(i, 0.0, 0.0, p)
+        fz0 = p[_P_FZ0F] if front else p[_P_FZ0R]
         # wheel-centre velocity in the wheel frame; (ci, si, lever_*) map (vx, vy, r) onto it
         lever_long = xi * si - yi * ci
         lever_lat = xi * ci + yi * si
@@ -285,11 +299,11 @@ def _forces(vx, vy, r, delta, torque, mu, p, wheel):  # noqa: ANN001, ANN202 - n
         ky_norm = (p[_P_KYF] if front else p[_P_KYR]) * max(1.0 - p[_P_KYDEG] * (fz - fz0) / fz0, 0.2)
         b = ky_norm / (cy * mu)
         ellipse = math.sqrt(max(1.0 - (fx / fmax) ** 2, 0.0)) if fmax > 0.0 else 0.0
-        frac, slope = mf_fraction_and_slope(b * alpha, cy, ey)
+        frac, slope = mf_fraction_and_rising_slope(b * alpha, cy, ey)
         fy = fmax * frac * ellipse
-        # tangent cornering stiffness, N/rad; past the peak it is negative and the
-        # (then non-stiff) saturated force is left to the explicit part
-        c_lat = max(fmax * ellipse * slope * b, 0.0) / u_reg
+        # tangent cornering stiffness (N/rad) over speed; 0 past the peak, where the
+        # saturated force is not stiff and is left to the explicit part
+        c_lat = fmax * ellipse * slope * b / u_reg
 
         fxb = ci * fx - si * fy
         fyb = si * fx + ci * fy
@@ -320,8 +334,8 @@ def advance_nb(x_in, delta, torque, mu, p, dt_s, n_sub, wheel, x_out):  # noqa: 
     substeps(params, dt_s); wheel: float64[WHEEL_ROWS, 4] scratch, reusable across calls.
     Inputs are not validated here: `step` is the checked entry point.
     """
-    m = p[_P_M]
-    iz = p[_P_IZ]
+    inv_m = p[_P_INV_M]
+    inv_iz = p[_P_INV_IZ]
     h = dt_s / n_sub
     px = x_in[0]
     py = x_in[1]
@@ -331,25 +345,25 @@ def advance_nb(x_in, delta, torque, mu, p, dt_s, n_sub, wheel, x_out):  # noqa: 
     r = x_in[5]
     for _ in range(n_sub):
         fx, fy, mz, d00, d01, d02, d11, d12, d22 = _forces(vx, vy, r, delta, torque, mu, p, wheel)
-        f0 = h * (fx / m + r * vy)
-        f1 = h * (fy / m - r * vx)
-        f2 = h * mz / iz
+        f0 = h * (fx * inv_m + r * vy)
+        f1 = h * (fy * inv_m - r * vx)
+        f2 = h * mz * inv_iz
         # Linearly implicit theta step: (I - theta*h*J) dv = h*f, J = -diag(1/m, 1/m, 1/Iz) D
         # + body-frame terms. theta = 1/2 (second order) unless the stiffest mode (bounded
         # by the trace) has h*lambda > 2, then the smallest theta that keeps every mode's
         # amplification in [0, 1): no sign flips, no numerical oscillation.
-        h_lam = h * (d00 / m + d11 / m + d22 / iz)
+        h_lam = h * ((d00 + d11) * inv_m + d22 * inv_iz)
         th = 1.0 - 1.0 / h_lam if h_lam > 2.0 else 0.5
         th *= h
-        a00 = 1.0 + th * d00 / m
-        a01 = th * (d01 / m - r)
-        a02 = th * (d02 / m - vy)
-        a10 = th * (d01 / m + r)
-        a11 = 1.0 + th * d11 / m
-        a12 = th * (d12 / m + vx)
-        a20 = th * d02 / iz
-        a21 = th * d12 / iz
-        a22 = 1.0 + th * d22 / iz
+        a00 = 1.0 + th * d00 * inv_m
+        a01 = th * (d01 * inv_m - r)
+        a02 = th * (d02 * inv_m - vy)
+        a10 = th * (d01 * inv_m + r)
+        a11 = 1.0 + th * d11 * inv_m
+        a12 = th * (d12 * inv_m + vx)
+        a20 = th * d02 * inv_iz
+        a21 = th * d12 * inv_iz
+        a22 = 1.0 + th * d22 * inv_iz
         c00 = a11 * a22 - a12 * a21
         c01 = a02 * a21 - a01 * a22
         c02 = a01 * a12 - a02 * a11
