@@ -362,3 +362,24 @@ def test_advance_nb_serves_other_numba_kernels() -> None:
         expected = step(expected, u, P, 0.02, 0.8)
     got = rollout(x0, u, 0.8, P.packed, 0.02, substeps(P, 0.02), 50)
     np.testing.assert_array_equal(got, expected)
+
+
+def test_tire_curve_slope_inverse_and_peak() -> None:
+    from reachsteer.training.sim.tire import mf_fraction_and_rising_slope, mf_inverse_rising, peak_z
+
+    def paper_curve(z: float, c: float, e: float) -> float:  # eqs 26-29 with B = 1, written out here
+        phi = (1 - e) * z + e * math.atan(z)
+        return math.sin(c * math.atan(phi))
+
+    for c, e in ((P.lateral_shape_c, P.lateral_curvature_e), (P.longitudinal_shape_c, P.longitudinal_curvature_e)):
+        z_peak = peak_z(c, e)
+        assert paper_curve(z_peak, c, e) == pytest.approx(1.0, abs=1e-12)
+        for z in np.linspace(-3 * z_peak, 3 * z_peak, 61):
+            f, slope = mf_fraction_and_rising_slope(z, c, e)
+            assert f == pytest.approx(paper_curve(z, c, e), abs=1e-14)
+            numeric = (paper_curve(z + 1e-6, c, e) - paper_curve(z - 1e-6, c, e)) / 2e-6
+            assert slope == pytest.approx(max(numeric, 0.0), abs=1e-6)
+        for f in np.linspace(0.0, 1.0, 21):
+            z = mf_inverse_rising(f, c, e)
+            assert 0.0 <= z <= z_peak + 1e-12
+            assert paper_curve(z, c, e) == pytest.approx(f, abs=1e-9)

@@ -21,7 +21,7 @@ def mf_fraction(z: float, c: float, e: float) -> float:
     return math.sin(c * math.atan((1.0 - e) * z + e * math.atan(z)))
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, inline="always")
 def mf_fraction_and_rising_slope(z: float, c: float, e: float) -> tuple[float, float]:
     """mf_fraction(z) and its derivative with respect to z, clipped at 0 past the peak.
 
@@ -33,8 +33,9 @@ def mf_fraction_and_rising_slope(z: float, c: float, e: float) -> tuple[float, f
     f = math.sin(theta)
     if abs(theta) >= 0.5 * math.pi:
         return f, 0.0
-    dg = (1.0 - e) + e / (1.0 + z * z)
-    return f, c * math.sqrt(max(1.0 - f * f, 0.0)) * dg / (1.0 + g * g)
+    zz1 = 1.0 + z * z
+    # d/dz = c * cos(theta) * g'(z) / (1 + g^2), g'(z) = ((1-e)(1+z^2) + e) / (1+z^2)
+    return f, c * math.sqrt(max(1.0 - f * f, 0.0)) * ((1.0 - e) * zz1 + e) / (zz1 * (1.0 + g * g))
 
 
 @numba.njit(cache=True)

@@ -161,6 +161,8 @@ class VehicleParams:
             1.0 / self.wheel_radius_m,
             1.0 / self.standstill_band_mps,
             0.5 * self.air_density_kgpm3 * self.drag_area_m2,
+            self.cornering_load_degression / (0.5 * self.static_axle_load_front_n),  # per N
+            self.cornering_load_degression / (0.5 * self.static_axle_load_rear_n),
         )
         vec = np.array([float(getattr(self, name)) for name in _PACKED_FIELDS] + list(derived), dtype=np.float64)
         vec.flags.writeable = False
@@ -175,7 +177,8 @@ _PACKED_FIELDS: tuple[str, ...] = tuple(f.name for f in dataclasses.fields(Vehic
 ) = range(len(_PACKED_FIELDS))
 (
     _P_FZ0F, _P_FZ0R, _P_KLONG, _P_KLATF, _P_KLATR, _P_INV_M, _P_INV_IZ, _P_INV_RW, _P_INV_VBAND, _P_DRAG,
-) = range(len(_PACKED_FIELDS), len(_PACKED_FIELDS) + 10)
+    _P_DEGF, _P_DEGR,
+) = range(len(_PACKED_FIELDS), len(_PACKED_FIELDS) + 12)
 assert _PACKED_FIELDS[_P_G] == "gravity_mps2" and _PACKED_FIELDS[_P_KX] == "slip_stiffness_coeff"
 
 # Rows of the per-wheel scratch the force routine fills: normal load, slip angle,
@@ -186,7 +189,7 @@ WHEEL_ROWS = 7
 _LOAD_ITERATIONS = 2  # a_x -> loads -> ABS-capped forces -> a_x contracts by ~0.15: 2 % residual
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, inline="always")
 def _wheel_geometry(i, cd, sd, p):  # noqa: ANN001, ANN202 - numba kernel
     """(x_i, y_i, cos, sin of the wheel angle, is_front) for wheel i in FL, FR, RL, RR."""
     if i < 2:
@@ -196,7 +199,7 @@ def _wheel_geometry(i, cd, sd, p):  # noqa: ANN001, ANN202 - numba kernel
     return -p[_P_LB], half_track if i == 2 else -half_track, 1.0, 0.0, False
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, inline="always")
 def _wheel_load(i, ax, ay, p):  # noqa: ANN001, ANN202 - numba kernel
     """Static plus transferred normal load of wheel i for body accelerations ax, ay.
 
@@ -215,7 +218,7 @@ def _wheel_load(i, ax, ay, p):  # noqa: ANN001, ANN202 - numba kernel
     return fz_axle - dfz_lat if i % 2 == 0 else fz_axle + dfz_lat
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, inline="always")
 def _forces(vx, vy, r, delta, torque, mu, p, wheel):  # noqa: ANN001, ANN202 - numba kernel
     """Body-frame force sum, yaw moment and damping matrix for one vehicle.
 
@@ -239,6 +242,7 @@ def _forces(vx, vy, r, delta, torque, mu, p, wheel):  # noqa: ANN001, ANN202 - n
     brake_nm = min(max(-torque, 0.0), p[_P_TBMAX])
     cd = math.cos(delta)
     sd = math.sin(delta)
+    inv_cmu = 1.0 / (cy * mu)
     drag_coeff = p[_P_DRAG] * abs(vx)
 
     # Longitudinal demand per wheel: a quasi-static wheel passes its torque to the road; brake
@@ -280,14 +284,13 @@ def _forces(vx, vy, r, delta, torque, mu, p, wheel):  # noqa: ANN001, ANN202 - n
     for i in range(4):
         xi, yi, ci, si, front = _wheel_geometry(i, cd, sd, p)
         fz = _wheel_load(i, ax, ay, p)
-        fz0 = p[_P_FZ0F] if front else p[_P_FZ0R]
         # wheel-centre velocity in the wheel frame; (ci, si, lever_*) map (vx, vy, r) onto it
         lever_long = xi * si - yi * ci
         lever_lat = xi * ci + yi * si
         v_long = wheel[_W_VL, i]
         v_lat = -si * vx + ci * vy + lever_lat * r
-        u_reg = max(abs(v_long), vmin)
-        alpha = -math.atan(v_lat / u_reg)
+        inv_u = 1.0 / max(abs(v_long), vmin)
+        alpha = -math.atan(v_lat * inv_u)
 
         fmax = mu * fz
         cap = eta * fmax
@@ -296,14 +299,18 @@ def _forces(vx, vy, r, delta, torque, mu, p, wheel):  # noqa: ANN001, ANN202 - n
         c_long = abs(fx) / max(abs(v_long), band) if resistive else 0.0
 
         # lateral: eqs 27/29 with B from the load-dependent cornering stiffness
-        ky_norm = (p[_P_KYF] if front else p[_P_KYR]) * max(1.0 - p[_P_KYDEG] * (fz - fz0) / fz0, 0.2)
-        b = ky_norm / (cy * mu)
-        ellipse = math.sqrt(max(1.0 - (fx / fmax) ** 2, 0.0)) if fmax > 0.0 else 0.0
+        if front:
+            ky_norm = p[_P_KYF] * max(1.0 - p[_P_DEGF] * (fz - p[_P_FZ0F]), 0.2)
+        else:
+            ky_norm = p[_P_KYR] * max(1.0 - p[_P_DEGR] * (fz - p[_P_FZ0R]), 0.2)
+        b = ky_norm * inv_cmu
+        # friction ellipse: the side force can use what fx leaves of mu*Fz
+        fy_max = math.sqrt(max(fmax * fmax - fx * fx, 0.0))
         frac, slope = mf_fraction_and_rising_slope(b * alpha, cy, ey)
-        fy = fmax * frac * ellipse
+        fy = fy_max * frac
         # tangent cornering stiffness (N/rad) over speed; 0 past the peak, where the
         # saturated force is not stiff and is left to the explicit part
-        c_lat = fmax * ellipse * slope * b / u_reg
+        c_lat = fy_max * slope * b * inv_u
 
         fxb = ci * fx - si * fy
         fyb = si * fx + ci * fy
