@@ -109,6 +109,14 @@ def pin_one_core() -> str:
     return "not pinned (no sched_setaffinity)"
 
 
+def load_average() -> str:
+    """1-minute load average where the OS reports it: timings on a busy machine run slow."""
+    try:
+        return f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores"
+    except OSError:
+        return "load average unknown"
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--section", choices=sorted(SECTIONS), action="append", help="default: all")
@@ -117,6 +125,7 @@ def main() -> int:
     args = parser.parse_args()
     pinned = pin_one_core()
     print(f"{platform.processor() or platform.machine()}, numpy {np.__version__}, {pinned}, {args.repeats} repeats (medians)")
+    print(f"start: {load_average()}")
     print(f"{'section':<9} {'case':<14} {'batch':>7} {'call_us':>10} {'steps/s':>12} {'np.sin_us':>10} {'ratio':>8}")
     rows: list[Row] = []
     for name in args.section or list(SECTIONS):
@@ -126,6 +135,7 @@ def main() -> int:
                 f"{row.section:<9} {row.case:<14} {row.batch:>7} {row.call_us:>10.2f} {row.steps_per_s:>12.3g}"
                 f" {row.baseline_us:>10.3f} {row.ratio:>8.1f}"
             )
+    print(f"end: {load_average()}")
     if args.json:
         with open(args.json, "w") as f:
             json.dump([asdict(r) for r in rows], f, indent=2)

@@ -333,7 +333,7 @@ def _forces(vx, vy, r, delta, torque, mu, p, wheel):  # noqa: ANN001, ANN202 - n
     return fx_sum, fy_sum, mz, d00, d01, d02, d11, d12, d22
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, inline="always")
 def advance_nb(x_in, delta, torque, mu, p, dt_s, n_sub, wheel, x_out):  # noqa: ANN001, ANN201 - numba kernel
     """One vehicle, one step, for use inside other numba kernels (e.g. a fused driver loop).
 
