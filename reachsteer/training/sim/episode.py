@@ -112,6 +112,55 @@ class EpisodeResult:
     dt_s: float
 
 
+class OutcomeMeter:
+    """The outcome metrics of B episodes, updated once per step: the one implementation, used by
+    `run_episodes` and by the virtual-CAN vehicle simulator. The lane is the line through the
+    initial position along the initial heading."""
+
+    def __init__(self, x0: ArrayLike) -> None:
+        x0 = np.asarray(x0, dtype=np.float64)
+        n = x0.shape[0]
+        self._lane_xy = x0[:, :2].copy()
+        self._lane_dir = np.stack([np.cos(x0[:, 2]), np.sin(x0[:, 2])], axis=-1)
+        self.done = np.zeros(n, dtype=bool)  # collided: the episode has ended
+        self._t_event = np.full(n, np.nan)
+        self._t_collision = np.full(n, np.nan)
+        self._h_max = np.full(n, -np.inf)
+        self._forward_at_event = np.full(n, np.nan)
+        self._mfd = np.full(n, np.nan)
+        self._lateral_dev = np.zeros(n)
+
+    def update(self, t_s: float, x: F64, h: F64, newly_perceived: NDArray[np.bool_],
+               perceived: NDArray[np.bool_]) -> NDArray[np.bool_]:  # fmt: skip
+        """One step: state x (B, 6) and h (B,) at t_s; the event latch. Returns the new collisions."""
+        alive = ~self.done
+        self._t_event[newly_perceived] = t_s
+        rel = x[:, :2] - self._lane_xy
+        forward = np.einsum("bi,bi->b", rel, self._lane_dir)
+        lateral = self._lane_dir[:, 0] * rel[:, 1] - self._lane_dir[:, 1] * rel[:, 0]
+        self._forward_at_event[newly_perceived] = forward[newly_perceived]
+        counting = alive & perceived
+        self._mfd = np.where(counting, np.fmax(self._mfd, forward - self._forward_at_event), self._mfd)
+        self._lateral_dev = np.where(alive, np.maximum(self._lateral_dev, np.abs(lateral)), self._lateral_dev)
+        self._h_max = np.where(alive, np.maximum(self._h_max, h), self._h_max)
+        hit = alive & (h >= 0.0)
+        self._t_collision[hit] = t_s
+        self.done |= hit
+        return hit
+
+    def outcome(self, t_end_s: float) -> Outcome:
+        """The metrics so far; `t_end_s` is the duration of the episodes that did not collide."""
+        return Outcome(
+            collided=~np.isnan(self._t_collision),
+            t_collision_s=self._t_collision.copy(),
+            h_max=self._h_max.copy(),
+            mfd_m=self._mfd.copy(),
+            lateral_deviation_m=self._lateral_dev.copy(),
+            duration_s=np.where(np.isnan(self._t_collision), t_end_s, self._t_collision),
+            t_event_s=self._t_event.copy(),
+        )
+
+
 def _batch_size(explicit: int | None, **sizes: int) -> int:
     n = explicit if explicit is not None else max(sizes.values())
     if not (isinstance(n, (int, np.integer)) and n >= 1):
@@ -160,29 +209,20 @@ def run_episodes(
     drv = DriverModel(dlist, n, dt_s, vh_callable, seeds, (-vp.max_brake_torque_nm, vp.max_drive_torque_nm))
     x = scen.initial_state()
     drv.reset(x, scen.v0_mps)
-    lane_xy = x[:, :2].copy()
-    lane_dir = np.stack([np.cos(x[:, 2]), np.sin(x[:, 2])], axis=-1)
+    meter = OutcomeMeter(x)
 
     n_steps = int(round(duration_s / dt_s))
     t_grid = np.arange(n_steps + 1) * dt_s
     rec = _Recorder(n, n_steps + 1, scen) if record else None
 
     perceived = np.zeros(n, dtype=bool)
-    done = np.zeros(n, dtype=bool)
-    t_event = np.full(n, np.nan)
-    t_collision = np.full(n, np.nan)
-    h_max = np.full(n, -np.inf)
-    forward_at_event = np.full(n, np.nan)
-    mfd = np.full(n, np.nan)
-    lateral_dev = np.zeros(n)
 
     steps = tqdm(range(n_steps + 1), desc="episodes", unit="step", disable=not progress)
     for k in steps:
         t = float(t_grid[k])
         obstacle = scen.obstacle(t)
-        newly = scen.event(t, x, obstacle) & ~perceived & ~done
+        newly = scen.event(t, x, obstacle) & ~perceived & ~meter.done
         perceived |= newly
-        t_event[newly] = t
 
         ds = drv.step(x, obstacle, perceived, cai_b)
         h = h_ellipse(ds.features[:, 0], ds.features[:, 1], obstacle.a_m, obstacle.b_m)
@@ -193,32 +233,14 @@ def run_episodes(
             delta_m, gamma = np.full(n, np.nan), np.zeros(n)
             u_f = ds.u_d
 
-        alive = ~done
-        rel = x[:, :2] - lane_xy
-        forward = np.einsum("bi,bi->b", rel, lane_dir)
-        lateral = lane_dir[:, 0] * rel[:, 1] - lane_dir[:, 1] * rel[:, 0]
-        forward_at_event[newly] = forward[newly]
-        counting = alive & perceived
-        mfd = np.where(counting, np.fmax(mfd, forward - forward_at_event), mfd)
-        lateral_dev = np.where(alive, np.maximum(lateral_dev, np.abs(lateral)), lateral_dev)
-        h_max = np.where(alive, np.maximum(h_max, h), h_max)
-        hit = alive & (h >= 0.0)
-        t_collision[hit] = t
+        alive = ~meter.done
+        meter.update(t, x, h, newly, perceived)
         if rec is not None:
             rec.write(k, alive, x, ds, delta_m, u_f, gamma, h, obstacle)
-        done |= hit
         if k < n_steps:
-            x = np.where(done[:, None], x, vehicle.step(x, u_f, vp, dt_s, mu=scen.mu))
+            x = np.where(meter.done[:, None], x, vehicle.step(x, u_f, vp, dt_s, mu=scen.mu))
 
-    outcome = Outcome(
-        collided=~np.isnan(t_collision),
-        t_collision_s=t_collision,
-        h_max=h_max,
-        mfd_m=mfd,
-        lateral_deviation_m=lateral_dev,
-        duration_s=np.where(np.isnan(t_collision), t_grid[-1], t_collision),
-        t_event_s=t_event,
-    )
+    outcome = meter.outcome(float(t_grid[-1]))
     traj = rec.finish(t_grid) if rec is not None else None
     return EpisodeResult(outcome, traj, slist, dlist, cai_b, seeds, float(dt_s))
 
