@@ -15,6 +15,7 @@ import sys
 COMMANDS: dict[str, tuple[str, str]] = {
     "run": ("reachsteer.controller.service", "run the shared-steering controller on the CAN bus (100 Hz)"),
     "episode": ("reachsteer.tools.episode_cli", "run one driver-only scenario episode, write a PNG and JSON summary"),
+    "sim": ("reachsteer.tools.vsim.cli", "simulated car on a CAN bus: ECUs, driver model, steer-by-wire, faults, recording"),
 }
 
 
