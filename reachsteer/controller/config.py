@@ -10,7 +10,7 @@ import tomllib
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from reachsteer.controller.authority import AuthorityParams
 from reachsteer.controller.can.monitor import MonitorConfig
@@ -61,6 +61,20 @@ class LoggingConfig(_Section):
     rate_limit_s: float = Field(1.0, ge=0.0, description="at most one record per kind of fault/event per interval")
 
 
+class RecordConfig(_Section):
+    """Optional bus recording (reachsteer.controller.recorder): every frame drained and sent."""
+
+    path: Path = Field(description="log file; the suffix picks the format: .blf, .asc, .log, .mf4")
+    max_bytes: int = Field(0, ge=0, description="rotate at this size (0: one file; not for .mf4)")
+
+    @model_validator(mode="after")
+    def _writable_format(self) -> RecordConfig:
+        from reachsteer.controller.recorder import check_record_path
+
+        check_record_path(self.path, self.max_bytes)  # RecorderError is a ValueError: names the field
+        return self
+
+
 class ControllerConfig(_Section):
     bus: BusConfig
     dbc: Path | None = Field(None, description="the CAN contract; default: the installed dbc/reachsteer.dbc")
@@ -71,6 +85,7 @@ class ControllerConfig(_Section):
     safety: SafetyConfig = SafetyConfig()
     realtime: RealtimeConfig = RealtimeConfig()
     logging: LoggingConfig = LoggingConfig()
+    record: RecordConfig | None = None
 
     @field_validator("bus", mode="before")
     @classmethod

@@ -30,6 +30,7 @@ from reachsteer.controller.config import ControllerConfig
 from reachsteer.controller.geometry import vh_features
 from reachsteer.controller.logs import EventLog
 from reachsteer.controller.models import Inference, Models
+from reachsteer.controller.recorder import BusRecorder
 from reachsteer.controller.safety import CarsShield, FaultFlags, Mode, SafetyLayer
 from reachsteer.controller.safety.faults import fault_bits
 
@@ -86,9 +87,11 @@ class Controller:
         clock: Clock | None = None,
         logger: Any = None,
         codec: CanCodec | None = None,
+        recorder: BusRecorder | None = None,
     ) -> None:
         self.config = config
         self.bus = bus
+        self.recorder = recorder  # records every frame drained (at the tick's time) and sent
         self.clock: Clock = clock or MonotonicClock()
         self.period_s = config.loop.period_s
         self.codec = codec or CanCodec(config.dbc)
@@ -151,6 +154,8 @@ class Controller:
                 if msg is None:
                     break
                 self.receive(msg, now_s)
+                if self.recorder is not None:
+                    self.recorder.record(msg, now_s, is_rx=True)
                 n += 1
             else:
                 self.events.add("warning", "drain_capped", now_s, frames=n)
@@ -367,6 +372,9 @@ class Controller:
                 self.send_errors += 1
                 self._pending |= FaultFlags.SEND_ERROR
                 self.events.add("error", "send_error", out.t_s, error=repr(e))
+                continue
+            if self.recorder is not None:
+                self.recorder.record(msg, out.t_s, is_rx=False)
 
     def step(self) -> TickOutput:
         """drain -> update -> publish at the clock's now; measures the compute time."""
@@ -414,7 +422,10 @@ class Controller:
         if self.bus is None:
             return
         try:
-            self.bus.send(self.inactive_command())
+            msg = self.inactive_command()
+            self.bus.send(msg)
+            if self.recorder is not None:
+                self.recorder.record(msg, self.clock.now(), is_rx=False)
         except Exception as e:
             self.events.add("error", "final_command_send_error", self.clock.now(), error=repr(e))
         self.events.flush()

@@ -8,9 +8,10 @@ reaches that size; MF4 does not rotate, as python-can's rotating logger cannot w
 writer thread formats, compresses and writes. A failing disk never reaches the caller: the
 error is kept in `error` and later frames are counted in `dropped`.
 
-Timestamps are `epoch_s + t_s` with the caller's own clock `t_s` (a monotonic clock, or a
-simulator's virtual time) and `epoch_s` the wall time when recording started, so every format
-stores a plausible absolute time and the differences are the caller's clock exactly.
+Timestamps are `epoch_s + (t_s - origin_s)` with the caller's own clock `t_s` (a monotonic
+clock, or a simulator's virtual time), `origin_s` that clock's reading at the start and
+`epoch_s` the wall time then: every format stores a plausible absolute time, and the
+differences are the caller's clock exactly.
 """
 
 from __future__ import annotations
@@ -50,7 +51,8 @@ def check_record_path(path: str | Path, max_bytes: int = 0) -> Path:
 class BusRecorder:
     """Writes frames to `path` from a background thread; close() flushes and joins it."""
 
-    def __init__(self, path: str | Path, *, max_bytes: int = 0, channel: str | int | None = None) -> None:
+    def __init__(self, path: str | Path, *, max_bytes: int = 0, origin_s: float = 0.0,
+                 channel: str | int | None = None) -> None:  # fmt: skip
         self.path = check_record_path(path, max_bytes)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.max_bytes = max_bytes
@@ -60,6 +62,7 @@ class BusRecorder:
         )
         # After the writer exists: MF4 clamps frames stamped before its own start time.
         self.epoch_s = time.time()
+        self._offset_s = self.epoch_s - origin_s
         self._queue: queue.SimpleQueue[can.Message | None] = queue.SimpleQueue()
         self.written = 0
         self._dropped_here = 0  # counted by the caller's thread
@@ -74,7 +77,7 @@ class BusRecorder:
         if self._closed or self.error is not None or self._queue.qsize() >= MAX_PENDING_FRAMES:
             self._dropped_here += 1
             return
-        msg.timestamp = self.epoch_s + t_s
+        msg.timestamp = self._offset_s + t_s
         msg.is_rx = is_rx
         if self.channel is not None:
             msg.channel = self.channel

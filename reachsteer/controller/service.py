@@ -90,6 +90,16 @@ def main(args: argparse.Namespace) -> int:
         print(f"reachsteer run: cannot open the bus {cfg.bus.kwargs()}: {e}", file=sys.stderr)
         return EX_UNAVAILABLE
     ctl.bus = bus
+    if cfg.record is not None:
+        from reachsteer.controller.recorder import BusRecorder
+
+        try:
+            ctl.recorder = BusRecorder(cfg.record.path, max_bytes=cfg.record.max_bytes, origin_s=ctl.clock.now())
+        except OSError as e:
+            log.error("recording_unavailable", file=str(cfg.record.path), error=repr(e))
+            print(f"reachsteer run: cannot record to {cfg.record.path}: {e}", file=sys.stderr)
+            bus.shutdown()
+            return EX_CONFIG
 
     notifier = SdNotifier()
     stop = _Stop()
@@ -153,6 +163,10 @@ def main(args: argparse.Namespace) -> int:
             frames_received=ctl.frames_drained,
         )
         bus.shutdown()
+        if ctl.recorder is not None:
+            ctl.recorder.close()
+            log.info("recording", files=[str(p) for p in ctl.recorder.files()], frames=ctl.recorder.written,
+                     dropped=ctl.recorder.dropped, error=ctl.recorder.error)
         notifier.close()
     return 0
 

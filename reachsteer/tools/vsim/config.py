@@ -22,6 +22,14 @@ from reachsteer.training.sim.vehicle import VehicleParams
 ClockMode = Literal["realtime", "lockstep", "virtual"]
 
 
+_TICK_EPS_S = 1e-9  # tick times are k * period in floating point: windows compare with this slack
+
+
+def _inside(t_s: float, start_s: float, duration_s: float | None) -> bool:
+    """t_s in [start_s, start_s + duration_s)."""
+    return start_s - _TICK_EPS_S <= t_s and (duration_s is None or t_s < start_s + duration_s - _TICK_EPS_S)
+
+
 class _Section(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
@@ -50,7 +58,7 @@ class _FaultBase(_Section):
     probability: float = Field(1.0, gt=0.0, le=1.0, description="share of the frames in the window it hits")
 
     def active(self, t_s: float) -> bool:
-        return self.start_s <= t_s and (self.duration_s is None or t_s < self.start_s + self.duration_s)
+        return _inside(t_s, self.start_s, self.duration_s)
 
 
 class DropFault(_FaultBase):
@@ -118,7 +126,7 @@ class FloodConfig(_Section):
     seed: int = 0
 
     def active(self, t_s: float) -> bool:
-        return self.start_s <= t_s and (self.duration_s is None or t_s < self.start_s + self.duration_s)
+        return _inside(t_s, self.start_s, self.duration_s)
 
 
 class RecordConfig(_Section):

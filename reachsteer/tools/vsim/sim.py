@@ -132,6 +132,9 @@ class VehicleSimulator:
         self.trace = Trace.allocate(self.n_steps + 1, config.scenario.obstacle_a_m, config.scenario.obstacle_b_m)
         self._owns_bus = bus is None
         self.bus = bus if bus is not None else can.Bus(**config.bus.kwargs())
+        # Only the controller's frames concern the ECUs; on udp_multicast this also drops the echo
+        # of the simulator's own frames (that interface receives what it sends).
+        self.bus.set_filters([{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in sorted(self._controller_ids)])
         self._owns_recorder = recorder is None and config.record is not None
         if self._owns_recorder:
             recorder = BusRecorder(config.record.path, max_bytes=config.record.max_bytes)  # type: ignore[union-attr]

@@ -1,0 +1,94 @@
+"""The HIL scenarios, shared by the in-process tests (virtual bus, virtual time) and the
+process tests (real `reachsteer run` against real `reachsteer sim`), and the models they use.
+
+(a) sudden 8x5 m obstacle, low-insight driver (CAI 0.3, T_m 0.75 s)
+(b) the same obstacle, high-insight driver (CAI 0.9, T_m 0.3 s)
+(c)-(e) a steady intervention: a lead vehicle cruising 20 m ahead, 4 m to the right of the lane,
+    with "mechanics" models that keep V_h above the activation threshold, so the controller is
+    ACTIVE from ~1.1 s on and its command differs from the driver's; then a fault (c), a restart
+    (d) or the frame flood (e).
+
+Until trained networks exist in models/, (a) and (b) run with the analytic fixture networks of
+the service tests: they exercise every mechanism, but "shared control avoids the obstacle" and
+"the intervention stays small" need the real V_h/Q_h and are skipped without models/manifest.json.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from reachsteer.controller.geometry import POLICY_FEATURES, VH_FEATURES
+from reachsteer.resources import share_dir
+from tests.controller import onnx_models as om
+
+# Fewer healthy ticks before STANDBY/ACTIVE than on the car (100): shorter runs, same rule.
+RECOVERY_TICKS = 20
+
+SUDDEN = {"kind": "sudden_obstacle", "obstacle_a_m": 8.0, "obstacle_b_m": 5.0, "gap_m": 15.0, "v0_mps": 12.5,
+          "pre_event_s": 1.5}  # fmt: skip
+SCENARIO_A: dict[str, Any] = {"scenario": SUDDEN, "cai": 0.3, "driver": {"t_m_s": 0.75}, "duration_s": 4.5}
+SCENARIO_B: dict[str, Any] = {"scenario": SUDDEN, "cai": 0.9, "driver": {"t_m_s": 0.3}, "duration_s": 4.5}
+STEADY: dict[str, Any] = {
+    # pre_event_s beyond the end: the lead never brakes and the driver keeps cruising in lane
+    "scenario": {"kind": "lead_braking", "obstacle_a_m": 5.0, "obstacle_b_m": 2.5, "obstacle_y_m": -4.0,
+                 "gap_m": 15.0, "v0_mps": 12.5, "pre_event_s": 30.0},
+    "cai": 0.9,
+    "duration_s": 3.0,
+}  # fmt: skip
+FAULT_AT_S = 1.6
+
+# One of each injected fault on a required input; the window outlasts every timeout (5 cycles).
+FAULTS: dict[str, dict[str, Any]] = {
+    "drop": {"kind": "drop", "message": "INS_Motion", "duration_s": 0.3},
+    "delay": {"kind": "delay", "message": "DRIVER_Input", "delay_s": 0.2, "duration_s": 0.3},
+    "counter_jump": {"kind": "counter", "message": "INS_Pose", "mode": "jump", "duration_s": 0.3},
+    "counter_repeat": {"kind": "counter", "message": "SBW_Feedback", "mode": "repeat", "duration_s": 0.3},
+    "crc": {"kind": "crc", "message": "PERCEPTION_ObstacleCentre", "duration_s": 0.5},
+    "stuck": {"kind": "stuck", "message": "OPERATOR_Arming", "duration_s": 0.8},
+    "actuator": {"kind": "actuator", "duration_s": 0.3},
+}
+
+
+def fault(name: str, start_s: float = FAULT_AT_S) -> dict[str, Any]:
+    return {**FAULTS[name], "start_s": start_s}
+
+
+def real_models_dir() -> Path | None:
+    try:
+        d = share_dir("models")
+    except FileNotFoundError:
+        return None
+    return d if (d / "manifest.json").is_file() else None
+
+
+needs_real_models = pytest.mark.skipif(
+    real_models_dir() is None,
+    reason="needs the trained V_h/Q_h (models/manifest.json absent): the fixture networks cannot avoid the obstacle",
+)
+
+
+def scenario_models(directory: Path) -> Path:
+    """Best available networks for (a)/(b): the shipped ones, else the service tests' fixture."""
+    return real_models_dir() or om.write_default_models(directory)
+
+
+def steady_models(directory: Path) -> Path:
+    """V_h = -5 everywhere (always above the -10 activation); Q_h grows fast away from
+    delta* = 0.05 y_rel, so the driver's straight-ahead action has little insight (CAI ~ 0.2) and
+    gamma is large; the policy steers away from the obstacle's axis (0.01 rad per metre)."""
+    n = len(VH_FEATURES)
+    w_opt = np.zeros(n)
+    w_opt[VH_FEATURES.index("y_rel_m")] = 0.05
+    w_pol = np.zeros(len(POLICY_FEATURES))
+    w_pol[POLICY_FEATURES.index("y_rel_m")] = 0.01
+    return om.write_models(directory, om.vh_linear(np.zeros(n), -5.0), om.qh_quadratic(np.zeros(n), -5.0, w_opt, 100.0),
+                           om.policy_linear(w_pol, 0.0))  # fmt: skip
+
+
+def controller_raw(models_dir: Path, bus: dict[str, Any]) -> dict[str, Any]:
+    """The controller configuration of every scenario (as a TOML-shaped dict)."""
+    return {"bus": bus, "models": {"dir": str(models_dir)}, "safety": {"modes": {"recovery_ticks": RECOVERY_TICKS}}}

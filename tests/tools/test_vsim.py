@@ -1,0 +1,647 @@
+"""`reachsteer sim`: its frames against the controller's own input checks, the steer-by-wire,
+fault injection, the flood, recording, configuration and CLI, agreement with the episode
+runner, and the HIL scenarios (a)-(e) in one process (virtual bus, virtual time)."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import can
+import numpy as np
+import pytest
+
+from reachsteer import cli
+from reachsteer.controller.can import CanCodec, InputMonitor, MonitorConfig, RxFault
+from reachsteer.controller.config import ConfigError, parse_config
+from reachsteer.controller.loop import REQUIRED_INPUTS, Controller
+from reachsteer.controller.models import load_models
+from reachsteer.controller.recorder import BusRecorder, RecorderError
+from reachsteer.controller.safety import Mode
+from reachsteer.controller.safety.limits import SteerLimitsConfig
+from reachsteer.tools.vsim.actuator import ActuatorParams, SbwStatus, SteerByWire
+from reachsteer.tools.vsim.config import FloodConfig, SimConfig, load_sim_config, parse_sim_config
+from reachsteer.tools.vsim.faults import FaultInjector, Flood
+from reachsteer.tools.vsim.rig import InProcessRig
+from reachsteer.tools.vsim.sim import VehicleSimulator
+from reachsteer.training.sim.episode import run_episodes
+from tests.tools import scenarios as sc
+
+CODEC = CanCodec()  # the controller's view
+
+
+def _virtual(overrides: dict[str, Any], channel: str) -> SimConfig:
+    return load_sim_config(None, {"clock": "virtual", "bus": {"interface": "virtual", "channel": channel}, **overrides})
+
+
+def _drain(bus: can.BusABC) -> list[can.Message]:
+    out = []
+    while (m := bus.recv(timeout=0.0)) is not None:
+        out.append(m)
+    return out
+
+
+# -- the frames on the bus ----------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def listened_run() -> dict[str, Any]:
+    """A driver-only run of (b) past the event, every frame checked by the controller's monitor at its tick."""
+    cfg = _virtual({**sc.SCENARIO_B, "duration_s": 2.5}, "listen")
+    listener = can.Bus(interface="virtual", channel="listen")
+    codec = CanCodec()
+    monitor = InputMonitor(codec, MonitorConfig(), REQUIRED_INPUTS)
+    frames: list[tuple[float, Any]] = []
+    rejects: list[RxFault] = []
+    valid_from: dict[str, float] = {}
+    with VehicleSimulator(cfg) as sim:
+        while not sim.finished:
+            t = sim.now_s
+            sim.step(t)
+            for msg in _drain(listener):
+                fault = monitor.rx(msg, t)
+                if fault is not RxFault.NONE:
+                    rejects.append(fault)
+                frames.append((t, codec.decode(msg)))
+            monitor.tick(t)
+            for n in REQUIRED_INPUTS:
+                if monitor.valid(n):
+                    valid_from.setdefault(n, t)
+        result = sim.result()
+    listener.shutdown()
+    return {"frames": frames, "rejects": rejects, "valid_from": valid_from, "monitor": monitor, "result": result}
+
+
+def test_every_frame_passes_the_controllers_input_checks(listened_run: dict[str, Any]) -> None:
+    assert listened_run["rejects"] == []
+    mon = listened_run["monitor"]
+    for name in REQUIRED_INPUTS:
+        assert mon.valid(name), name
+        cycle = CODEC.spec(name).cycle_time_s
+        # valid after recovery_frames (3) frames at its own cycle time, from t = 0
+        assert listened_run["valid_from"][name] == pytest.approx(2 * cycle, abs=1e-9), name
+
+
+def test_each_message_at_its_dbc_cycle_time(listened_run: dict[str, Any]) -> None:
+    n_ticks = listened_run["result"].trace.steps
+    times: dict[str, list[float]] = {}
+    for t, f in listened_run["frames"]:
+        times.setdefault(f.name, []).append(t)
+    assert set(times) == set(REQUIRED_INPUTS)
+    for name, ts in times.items():
+        cycle = CODEC.spec(name).cycle_time_s
+        assert np.allclose(np.diff(ts), cycle), name
+        assert len(ts) == math.ceil(n_ticks * 0.01 / cycle - 1e-9), name
+
+
+def test_frame_values_are_the_simulated_state(listened_run: dict[str, Any]) -> None:
+    tr = listened_run["result"].trace
+    k_of = {round(t, 6): k for k, t in enumerate(tr.t_s)}
+    for t, f in listened_run["frames"]:
+        k = k_of[round(t, 6)]
+        v = f.values
+        if f.name == "INS_Pose":
+            assert v["x_m"] == pytest.approx(tr.x[k, 0], abs=0.006) and v["y_m"] == pytest.approx(tr.x[k, 1], abs=0.006)
+        elif f.name == "INS_Motion":
+            assert v["vx_mps"] == pytest.approx(tr.x[k, 3], abs=0.006)
+            assert v["yaw_rate_radps"] == pytest.approx(tr.x[k, 5], abs=0.0006)
+        elif f.name == "DRIVER_Input":
+            assert v["delta_d_rad"] == pytest.approx(tr.u_d[k, 0], abs=6e-5)
+            assert v["torque_d_nm"] == pytest.approx(tr.u_d[k, 1], abs=0.11)
+        elif f.name == "SBW_Feedback":
+            assert v["delta_f_actual_rad"] == pytest.approx(tr.delta_actual_rad[k], abs=6e-5)
+            assert v["sbw_status"] == tr.sbw_status[k]
+
+
+def test_the_obstacle_appears_at_the_event(listened_run: dict[str, Any]) -> None:
+    s = sc.SUDDEN
+    t_event = listened_run["result"].summary["outcome"]["t_event_s"]
+    assert t_event == pytest.approx(s["pre_event_s"], abs=0.011)
+    centre = [(t, f.values) for t, f in listened_run["frames"] if f.name == "PERCEPTION_ObstacleCentre"]
+    shape = {t: f.values for t, f in listened_run["frames"] if f.name == "PERCEPTION_ObstacleShape"}
+    for t, v in centre:
+        assert v["obstacle_valid"] == int(t >= t_event) == shape[t]["obstacle_valid"]
+        assert v["obstacle_id"] == shape[t]["obstacle_id"]
+        if v["obstacle_valid"]:
+            # the obstacle's edge is gap_m ahead after pre_event_s at v0
+            assert v["obstacle_x_m"] == pytest.approx(s["gap_m"] + s["obstacle_a_m"] + s["v0_mps"] * s["pre_event_s"])
+            assert (shape[t]["obstacle_a_m"], shape[t]["obstacle_b_m"]) == (s["obstacle_a_m"], s["obstacle_b_m"])
+
+
+def test_a_dbc_message_without_a_signal_source_is_refused(tmp_path: Path) -> None:
+    from reachsteer.controller.can import DbcContractError
+    from reachsteer.resources import dbc_path
+    from reachsteer.tools.vsim.ecus import EcuSet
+
+    text = dbc_path().read_text()
+    extra = 'BO_ 336 INS_Extra: 8 INS_ESC\n SG_ crc : 0|8@1+ (1,0) [0|255] "" REACHSTEER\n' \
+            ' SG_ counter : 8|4@1+ (1,0) [0|15] "" REACHSTEER\n SG_ z_m : 12|16@1- (0.01,0) [-300|300] "m" REACHSTEER\n\n'
+    text = text.replace("BO_ 768 REACHSTEER_Status", extra + "BO_ 768 REACHSTEER_Status")
+    text = text.replace('BA_ "E2E_DataID" BO_ 768', 'BA_ "GenMsgCycleTime" BO_ 336 10;\nBA_ "E2E_DataID" BO_ 336 23200;\nBA_ "E2E_DataID" BO_ 768')
+    path = tmp_path / "more.dbc"
+    path.write_text(text)
+    with pytest.raises(DbcContractError, match="INS_Extra"):
+        EcuSet(CanCodec(path, node="SBW"))
+
+
+# -- steer-by-wire --------------------------------------------------------------------------
+
+PARAMS = ActuatorParams(time_constant_s=0.02, max_rate_radps=2.0, max_angle_rad=0.6, init_s=0.0)
+DT = 0.01
+
+
+def _sbw(params: ActuatorParams = PARAMS) -> SteerByWire:
+    return SteerByWire(params, CanCodec(node="SBW"), MonitorConfig(), DT)
+
+
+def _command(codec: CanCodec, angle: float, active: int = 1, **kw: Any) -> can.Message:
+    return codec.encode("REACHSTEER_Command", {"delta_f_cmd_rad": angle, "cmd_active": active, "gamma": 0.5}, **kw)
+
+
+def _drive(sbw: SteerByWire, ticks: int, angle: float, driver: float = 0.0, t0: float = 0.0, active: int = 1,
+           codec: CanCodec | None = None, send: bool = True) -> list[tuple[float, SbwStatus]]:  # fmt: skip
+    codec = codec or CanCodec()
+    out = []
+    for k in range(ticks):
+        t = t0 + k * DT
+        if send:
+            sbw.rx(_command(codec, angle, active), t)
+        out.append((sbw.advance(), sbw.select(t, driver, fault=False)))
+    return out
+
+
+def test_the_actuator_follows_an_active_command_through_its_first_order_lag() -> None:
+    sbw = _sbw()
+    codec = CanCodec()
+    _drive(sbw, 3, 0.0, codec=codec)  # three good frames make the command valid (recovery_frames)
+    assert sbw.status is SbwStatus.COMMAND and sbw.angle_rad == 0.0
+    target = 0.01  # small: the rate limit (0.02 rad per tick) never binds
+    angles = [a for a, _ in _drive(sbw, 20, target, t0=0.03, codec=codec)]
+    # the first tick moves towards the previous target (0): the new target acts from the next tick on
+    expected = [0.0] + [target * (1.0 - math.exp(-n * DT / PARAMS.time_constant_s)) for n in range(1, 20)]
+    assert angles == pytest.approx(expected, abs=1e-12)
+
+
+def test_the_actuator_is_rate_limited_and_stops_at_the_rack() -> None:
+    sbw = _sbw()
+    codec = CanCodec()
+    _drive(sbw, 4, 0.0, codec=codec)
+    angles = [a for a, _ in _drive(sbw, 40, 0.79, t0=0.04, codec=codec)]
+    steps = np.diff(angles)
+    assert np.max(steps) == pytest.approx(PARAMS.max_rate_radps * DT)
+    assert sbw.target_rad == PARAMS.max_angle_rad  # the rack end stop, not the commanded 0.79
+    assert max(angles) <= PARAMS.max_angle_rad and angles[-1] == pytest.approx(PARAMS.max_angle_rad, abs=1e-3)
+
+
+def test_without_a_valid_active_command_the_actuator_follows_the_driver() -> None:
+    codec = CanCodec()
+    inactive = _sbw()
+    states = _drive(inactive, 30, 0.3, driver=-0.05, active=0, codec=codec)
+    assert {s for _, s in states} == {SbwStatus.DRIVER}
+    assert inactive.angle_rad == pytest.approx(-0.05, abs=1e-4)
+
+    silent = _sbw()
+    assert {s for _, s in _drive(silent, 10, 0.3, driver=0.02, send=False)} == {SbwStatus.DRIVER}
+
+    booting = _sbw(ActuatorParams(0.02, 2.0, 0.6, init_s=0.1))
+    states = _drive(booting, 15, 0.3, codec=CanCodec())
+    assert [s for _, s in states[:10]] == [SbwStatus.INIT] * 10 and states[-1][1] is SbwStatus.COMMAND
+
+    faulty = _sbw()
+    codec = CanCodec()
+    for k in range(10):
+        faulty.rx(_command(codec, 0.3), k * DT)
+        faulty.advance()
+        assert faulty.select(k * DT, 0.0, fault=True) is SbwStatus.FAULT
+    assert faulty.angle_rad == 0.0
+
+
+def test_a_command_that_stops_times_out_to_the_driver() -> None:
+    sbw = _sbw()
+    codec = CanCodec()
+    _drive(sbw, 5, 0.1, codec=codec)
+    last_frame_t = 4 * DT
+    timeout = 5 * CODEC.spec("REACHSTEER_Command").cycle_time_s
+    statuses = _drive(sbw, 10, 0.1, t0=5 * DT, send=False)
+    for k, (_, status) in enumerate(statuses):
+        t = (5 + k) * DT
+        assert status is (SbwStatus.COMMAND if t <= last_frame_t + timeout + 1e-9 else SbwStatus.DRIVER), t
+
+
+def test_corrupted_commands_never_steer() -> None:
+    sbw = _sbw()
+    codec = CanCodec()
+    for k in range(20):
+        msg = _command(codec, 0.3)
+        msg.data[0] ^= 0xFF
+        assert sbw.rx(msg, k * DT) is RxFault.CRC
+        sbw.advance()
+        assert sbw.select(k * DT, 0.0, fault=False) is SbwStatus.DRIVER
+    assert sbw.angle_rad == 0.0
+
+
+# -- fault injection --------------------------------------------------------------------------
+
+
+def _inject(faults: list[dict[str, Any]], name: str, ticks: int, values: dict[str, float] | None = None,
+            seed: int = 0) -> tuple[FaultInjector, list[tuple[float, can.Message]]]:  # fmt: skip
+    """(injector, [(time it left, frame)]) for `name` sent every tick."""
+    cfg = parse_sim_config({"faults": faults})
+    codec = CanCodec(node="SBW")
+    inj = FaultInjector(cfg.faults, codec, [name], seed)
+    from tests.controller.vehicle import INPUT_VALUES
+
+    base = values or INPUT_VALUES[name]
+    out = []
+    for k in range(ticks):
+        t = k * DT
+        msg = inj.transmit(name, base, t)
+        out += [(t, m) for m in inj.due(t)]
+        if msg is not None:
+            out.append((t, msg))
+    return inj, out
+
+
+def _monitor_faults(frames: list[tuple[float, can.Message]]) -> list[RxFault]:
+    mon = InputMonitor(CanCodec(), MonitorConfig(), REQUIRED_INPUTS)
+    return [mon.rx(m, t) for t, m in frames]
+
+
+@pytest.mark.parametrize(
+    ("fault", "seen"),
+    [
+        ({"kind": "crc"}, RxFault.CRC),
+        ({"kind": "counter", "mode": "jump"}, RxFault.COUNTER_JUMP),
+        ({"kind": "counter", "mode": "repeat"}, RxFault.COUNTER_REPEAT),
+        ({"kind": "stuck"}, RxFault.COUNTER_REPEAT),
+    ],
+)
+def test_e2e_faults_are_what_the_controller_sees(fault: dict[str, Any], seen: RxFault) -> None:
+    inj, frames = _inject([{**fault, "message": "INS_Motion", "start_s": 0.1, "duration_s": 0.05}], "INS_Motion", 30)
+    faults = _monitor_faults(frames)
+    assert faults[:10] == [RxFault.NONE] * 10  # before the window
+    assert set(faults[11:15]) == {seen}
+    assert inj.hits == [5]
+
+
+def test_a_stuck_frame_repeats_bytes_and_counter_and_a_live_one_freezes_only_values() -> None:
+    moving = {"yaw_rad": 0.0, "vx_mps": 10.0, "vy_mps": 0.0, "yaw_rate_radps": 0.0}
+    frozen = [{"kind": "stuck", "message": "INS_Motion", "start_s": 0.0}]
+    _, frames = _inject(frozen, "INS_Motion", 5, moving)
+    assert len({bytes(m.data) for _, m in frames}) == 1
+    live = [{**frozen[0], "freeze_e2e": False}]
+    cfg = parse_sim_config({"faults": live})
+    codec = CanCodec(node="SBW")
+    inj = FaultInjector(cfg.faults, codec, ["INS_Motion"], 0)
+    decoded = [CODEC.decode(inj.transmit("INS_Motion", {**moving, "vx_mps": 10.0 + k}, k * DT)) for k in range(5)]  # type: ignore[arg-type]
+    assert [d.values["vx_mps"] for d in decoded] == [10.0] * 5
+    assert [d.counter for d in decoded] == [0, 1, 2, 3, 4]
+    assert set(_monitor_faults([(k * DT, codec.encode("INS_Motion", moving)) for k in range(3)])) == {RxFault.NONE}
+
+
+def test_dropped_frames_cost_the_next_one_a_counter_jump_and_a_long_gap_a_timeout() -> None:
+    _, frames = _inject([{"kind": "drop", "message": "INS_Motion", "start_s": 0.1, "duration_s": 0.03}], "INS_Motion", 20)
+    assert [t for t, _ in frames] == pytest.approx([k * DT for k in range(20) if not 10 <= k < 13])
+    assert _monitor_faults(frames)[10] is RxFault.COUNTER_JUMP
+    mon = InputMonitor(CanCodec(), MonitorConfig(), REQUIRED_INPUTS)
+    _, frames = _inject([{"kind": "drop", "message": "INS_Motion", "start_s": 0.1, "duration_s": 0.1}], "INS_Motion", 30)
+    for t, m in frames:
+        mon.rx(m, t)
+        if t == pytest.approx(0.09):
+            mon.tick(0.09 + 0.05)
+            assert mon.valid("INS_Motion")
+            mon.tick(0.09 + 0.05 + 1e-6)
+            assert mon.fault("INS_Motion") is RxFault.TIMEOUT
+
+
+def test_delayed_frames_leave_late_in_their_order() -> None:
+    _, frames = _inject([{"kind": "delay", "message": "DRIVER_Input", "start_s": 0.1, "duration_s": 0.05,
+                          "delay_s": 0.1}], "DRIVER_Input", 30)  # fmt: skip
+    sent = [(t, m.data[1] & 0x0F) for t, m in frames]
+    assert [c for t, c in sent if t < 0.1] == list(range(10))
+    assert not [t for t, _ in sent if 0.1 - 1e-9 <= t < 0.15 - 1e-9]  # nothing left in the window
+    late = [(t, c) for t, c in sent if 0.2 - 1e-9 <= t < 0.25 and 10 <= c <= 14]
+    assert [c for _, c in late] == [10, 11, 12, 13, 14]  # the window's frames, 0.1 s late, in order
+    assert [t for t, _ in late] == pytest.approx([0.2, 0.21, 0.22, 0.23, 0.24])
+
+
+def test_noise_has_the_configured_spread_and_probability_the_configured_share() -> None:
+    base = {"yaw_rad": 0.0, "vx_mps": 12.5, "vy_mps": 0.0, "yaw_rate_radps": 0.0}
+    _, frames = _inject([{"kind": "noise", "message": "INS_Motion", "start_s": 0.0, "std": {"vx_mps": 0.2}}],
+                        "INS_Motion", 2000, base)  # fmt: skip
+    vx = np.array([CODEC.decode(m).values["vx_mps"] for _, m in frames])
+    assert vx.mean() == pytest.approx(12.5, abs=0.03) and vx.std() == pytest.approx(0.2, rel=0.08)
+    inj, frames = _inject([{"kind": "crc", "message": "INS_Motion", "start_s": 0.0, "probability": 0.25}],
+                          "INS_Motion", 4000, base)  # fmt: skip
+    bad = sum(f is RxFault.CRC for f in _monitor_faults(frames))
+    assert inj.hits == [bad] and abs(bad - 1000) < 4 * math.sqrt(4000 * 0.25 * 0.75)
+
+
+@pytest.mark.parametrize(
+    ("fault", "field"),
+    [
+        ({"kind": "drop", "message": "REACHSTEER_Command", "start_s": 0}, "faults.0.message"),
+        ({"kind": "drop", "message": "NOPE", "start_s": 0}, "faults.0.message"),
+        ({"kind": "noise", "message": "SBW_Feedback", "start_s": 0, "std": {"sbw_status": 1.0}}, "faults.0.std.sbw_status"),
+    ],
+)
+def test_fault_config_errors_name_the_field(fault: dict[str, Any], field: str) -> None:
+    cfg = parse_sim_config({"faults": [fault], "bus": {"interface": "virtual", "channel": "cfgerr"}})
+    with pytest.raises(ConfigError) as e:
+        VehicleSimulator(cfg)
+    assert e.value.field == field
+
+
+def test_the_flood_keeps_its_rate_with_ids_outside_the_dbc() -> None:
+    flood = Flood(FloodConfig(rate_hz=5000.0, start_s=0.5, seed=3), CanCodec())
+    assert flood.frames(0.2, 0.2) == []
+    frames = [m for k in range(101) for m in flood.frames(1.0 + k * 0.01, 0.5 + k * 0.01)]
+    assert len(frames) == 5000 and flood.sent == 5000
+    dbc_ids = {s.frame_id for s in CODEC.messages.values()}
+    assert not {m.arbitration_id for m in frames} & dbc_ids
+    assert len({m.arbitration_id for m in frames}) > 1000 and {m.dlc for m in frames} == set(range(9))
+    mon = InputMonitor(CanCodec(), MonitorConfig(), REQUIRED_INPUTS)
+    assert all(mon.rx(m, 1.0) is None for m in frames) and mon.ignored_count == 5000
+    again = Flood(FloodConfig(rate_hz=5000.0, start_s=0.5, seed=3), CanCodec())
+    assert [bytes(m.data) for k in range(101) for m in again.frames(1.0 + k * 0.01, 0.5 + k * 0.01)] == [
+        bytes(m.data) for m in frames
+    ]
+
+
+# -- recording ---------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("suffix", [".blf", ".asc", ".log", ".mf4"])
+def test_the_recorder_writes_every_format_readably(tmp_path: Path, suffix: str) -> None:
+    path = tmp_path / f"bus{suffix}"
+    sent = [CODEC.encode("REACHSTEER_Command", {"delta_f_cmd_rad": 0.001 * k, "cmd_active": 1, "gamma": 0.5})
+            for k in range(50)]  # fmt: skip
+    with BusRecorder(path, origin_s=100.0) as rec:
+        for k, m in enumerate(sent):
+            rec.record(m, 100.0 + 0.01 * k, is_rx=k % 2 == 0)
+    assert rec.written == 50 and rec.dropped == 0 and rec.error is None
+    back = list(can.LogReader(path))
+    assert [bytes(m.data) for m in back] == [bytes(m.data) for m in sent]
+    assert {m.arbitration_id for m in back} == {0x0A0}
+    assert np.allclose(np.diff([m.timestamp for m in back]), 0.01, atol=2e-6)
+    if suffix != ".log":  # candump logs carry no direction
+        assert [m.is_rx for m in back] == [k % 2 == 0 for k in range(50)]
+
+
+def test_the_recorder_rotates_long_recordings(tmp_path: Path) -> None:
+    path = tmp_path / "long.asc"
+    with BusRecorder(path, max_bytes=20_000) as rec:
+        for k in range(3000):
+            rec.record(CODEC.encode("INS_Pose", {"x_m": 0.01 * k, "y_m": 0.0}), 0.01 * k, is_rx=False)
+    files = rec.files()
+    assert len(files) >= 3 and files[-1] == path
+    frames = [m for f in files for m in can.LogReader(f)]
+    assert len(frames) == 3000
+    assert all(f.stat().st_size < 30_000 for f in files)
+
+
+@pytest.mark.parametrize(
+    ("name", "max_bytes", "match"),
+    [("bus.txt", 0, "not supported"), ("bus.mf4", 1000, "rotation"), ("bus", 0, "not supported")],
+)
+def test_the_recorder_refuses_what_it_cannot_write(tmp_path: Path, name: str, max_bytes: int, match: str) -> None:
+    with pytest.raises(RecorderError, match=match):
+        BusRecorder(tmp_path / name, max_bytes=max_bytes)
+
+
+def test_the_simulator_records_what_it_sent_and_received(tmp_path: Path, steady_models: Path) -> None:
+    path = tmp_path / "sim.blf"
+    cfg = parse_sim_config({**sc.STEADY, "duration_s": 0.5, "record": {"path": str(path)}})
+    rig = InProcessRig(cfg, _factory(steady_models))
+    with rig:
+        result = rig.run()
+    back = list(can.LogReader(path))
+    b = result.summary["bus"]
+    assert len(back) == b["frames_sent"] + b["frames_received"]
+    assert sum(not m.is_rx for m in back) == b["frames_sent"]
+    tx_ids = {CODEC.spec(n).frame_id for n in CODEC.tx_names}
+    assert {m.arbitration_id for m in back if m.is_rx} == tx_ids
+    t = np.array([m.timestamp for m in back])
+    assert np.all(np.diff(t) >= 0.0) and t[-1] - t[0] == pytest.approx(0.5, abs=0.011)
+
+
+# -- configuration and CLI ---------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("over", "field"),
+    [
+        ({"scenario.mu": 5.0}, "scenario.mu"),
+        ({"cai": 1.5}, "cai"),
+        ({"driver.t_m_s": -1}, "driver.t_m_s"),
+        ({"vehicle": {"mass_kg": -1.0}}, "vehicle"),
+        ({"vehicle": {"mass": 1.0}}, "vehicle"),
+        ({"clock": "sundial"}, "clock"),
+        ({"arming": {"start_s": 2.0, "stop_s": 1.0}}, "(root)"),
+        ({"faults": [{"kind": "drop"}]}, "faults.0.drop.message"),
+        ({"faults": [{"kind": "melt", "message": "INS_Pose", "start_s": 0}]}, "faults.0"),
+        ({"record": {"path": "x.blf", "max_bytes": -1}}, "record.max_bytes"),
+    ],
+)
+def test_config_errors_name_the_field(over: dict[str, Any], field: str) -> None:
+    with pytest.raises(ConfigError) as e:
+        load_sim_config(None, over)
+    assert e.value.field == field
+
+
+def test_flags_override_the_file(tmp_path: Path) -> None:
+    path = tmp_path / "sim.toml"
+    path.write_text('clock = "lockstep"\ncai = 0.4\n[bus]\ninterface = "virtual"\nchannel = "f"\n'
+                    '[scenario]\nmu = 0.8\ngap_m = 20.0\n[[faults]]\nkind = "crc"\nmessage = "INS_Pose"\nstart_s = 1.0\n')  # fmt: skip
+    cfg = load_sim_config(path, {"cai": 0.6, "scenario.mu": 0.75})
+    assert (cfg.clock, cfg.cai, cfg.scenario.mu, cfg.scenario.gap_m) == ("lockstep", 0.6, 0.75, 20.0)
+    assert cfg.faults[0].kind == "crc"
+
+
+def test_the_cli_runs_and_prints_the_summary(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    rc = cli.main(["sim", "--clock", "virtual", "--interface", "virtual", "--channel", "cli", "--cai", "0.3",
+                   "--t-m", "0.75", "--pre-event", "1.5", "--duration", "4", "--fault",
+                   "kind=noise,message=INS_Motion,start_s=0.5,std.vx_mps=0.01", "--flood", "2000",
+                   "--record", str(tmp_path / "r.log"), "--summary", str(tmp_path / "s.json")])  # fmt: skip
+    assert rc == 0
+    out, err = capsys.readouterr()
+    summary = json.loads(out)
+    assert summary == json.loads((tmp_path / "s.json").read_text())
+    assert summary["outcome"]["collided"] is True and summary["driver"]["cai"] == 0.3
+    flood_s = summary["outcome"]["duration_s"]  # sent from t = 0 until the collision ended the run
+    assert summary["faults"][0]["frames_hit"] > 0 and summary["flood"]["frames_sent"] == pytest.approx(2000 * flood_s, abs=25)
+    assert summary["recording"]["frames_written"] == summary["bus"]["frames_sent"] + summary["flood"]["frames_sent"]
+    assert "M.F.D. [m]" in err and "collision" in err
+
+
+def test_the_cli_reports_a_bad_value_by_its_field(capsys: pytest.CaptureFixture[str]) -> None:
+    assert cli.main(["sim", "--clock", "virtual", "--interface", "virtual", "--mu", "7"]) == 2
+    assert "scenario.mu" in capsys.readouterr().err
+    assert cli.main(["sim", "--interface", "virtual", "--fault", "kind=drop,message"]) == 2
+    assert "--fault" in capsys.readouterr().err
+
+
+# -- against the episode runner (independent reference) ------------------------------------------
+
+
+@pytest.mark.parametrize("scenario", [sc.SCENARIO_A, sc.SCENARIO_B], ids=["low_insight", "high_insight"])
+def test_with_an_ideal_actuator_the_driver_alone_matches_the_episode_runner(scenario: dict[str, Any]) -> None:
+    """The simulator adds one tick of transport delay and the axle's lag; with an ideal axle the
+    driver-alone run is run_episodes' up to that delay."""
+    ideal = {"time_constant_s": 1e-4, "max_rate_radps": 10.0, "init_s": 0.0}
+    cfg = _virtual({**scenario, "actuator": ideal}, "reference")
+    with VehicleSimulator(cfg) as sim:
+        res = sim.run()
+    ref = run_episodes(cfg.scenario, cfg.driver, cfg.cai, seed=cfg.seed, duration_s=cfg.duration_s)
+    upto = min(res.trace.steps, int(3.0 / 0.01))  # up to the low-insight collision
+    assert np.max(np.abs(res.trace.x[:upto, :2] - ref.trajectory.x[0, :upto, :2])) < 0.05
+    assert res.summary["outcome"]["collided"] == bool(ref.outcome.collided[0])
+    assert res.summary["outcome"]["t_event_s"] == pytest.approx(ref.outcome.t_event_s[0])
+
+
+# -- the HIL scenarios in one process --------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def steady_models(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return sc.steady_models(tmp_path_factory.mktemp("steady"))
+
+
+@pytest.fixture(scope="module")
+def scenario_models(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return sc.scenario_models(tmp_path_factory.mktemp("scenario"))
+
+
+def _factory(models_dir: Path, **extra: Any):  # noqa: ANN202
+    cfg = parse_config({**sc.controller_raw(models_dir, {"interface": "virtual"}), **extra})
+    models = load_models(models_dir, require_policy=cfg.models.action_source == "policy")
+    return lambda bus, clock: Controller(cfg, models, bus, clock=clock)
+
+
+def _run(raw: dict[str, Any], models_dir: Path | None, on_tick: Any = None) -> tuple[Any, InProcessRig]:
+    rig = InProcessRig(parse_sim_config(raw), _factory(models_dir) if models_dir else None)
+    with rig:
+        return rig.run(on_tick), rig
+
+
+def _assert_healthy_intervention(summary: dict[str, Any], trace: Any) -> None:
+    """The controller became ACTIVE after the event, the axle followed its commands, nothing faulted after start-up."""
+    c = summary["controller"]
+    assert c["seen"] and c["intervention_share_after_event"] > 0.0
+    healthy = trace.t_s > 0.5
+    assert not np.any(trace.ctrl_mode[healthy] == Mode.FAULT)
+    # the status and the command of one controller tick arrive together
+    assert np.array_equal(trace.following[healthy], trace.ctrl_mode[healthy] == Mode.ACTIVE)
+    _assert_in_envelope(trace)
+
+
+def _assert_in_envelope(trace: Any) -> None:
+    limits = SteerLimitsConfig()
+    f = trace.following
+    assert np.all(np.abs(trace.delta_cmd_rad[f]) <= limits.max_angle_rad + 1e-9)
+    both = f[1:] & f[:-1]
+    steps = np.abs(np.diff(trace.delta_cmd_rad))[both]
+    assert np.all(steps <= limits.max_rate_radps * 0.01 + 2e-4)  # + one CAN LSB each side
+
+
+def test_a_low_insight_driver_alone_collides(scenario_models: Path) -> None:
+    res, _ = _run({**sc.SCENARIO_A, "arming": {"enabled": False}}, scenario_models)
+    assert res.summary["outcome"]["collided"] is True
+    assert res.summary["controller"]["intervention_share"] == 0.0
+    assert set(np.unique(res.trace.ctrl_mode[res.trace.t_s > 0.5])) == {Mode.OFF}
+
+
+@pytest.fixture(scope="module")
+def shared_a(scenario_models: Path) -> Any:
+    return _run(sc.SCENARIO_A, scenario_models)[0]
+
+
+def test_a_low_insight_driver_with_shared_control_mechanics(shared_a: Any) -> None:
+    _assert_healthy_intervention(shared_a.summary, shared_a.trace)
+
+
+@sc.needs_real_models
+def test_a_low_insight_driver_with_shared_control_avoids_the_obstacle(shared_a: Any) -> None:
+    assert shared_a.summary["outcome"]["collided"] is False
+
+
+def test_a_high_insight_driver_alone_avoids(scenario_models: Path) -> None:
+    res, _ = _run({**sc.SCENARIO_B, "arming": {"enabled": False}}, scenario_models)
+    assert res.summary["outcome"]["collided"] is False
+
+
+@pytest.fixture(scope="module")
+def shared_b(scenario_models: Path) -> Any:
+    return _run(sc.SCENARIO_B, scenario_models)[0]
+
+
+def test_a_high_insight_driver_with_shared_control_mechanics(shared_b: Any) -> None:
+    _assert_healthy_intervention(shared_b.summary, shared_b.trace)
+
+
+@sc.needs_real_models
+def test_a_high_insight_driver_with_shared_control_avoids_with_little_intervention(shared_b: Any) -> None:
+    s = shared_b.summary
+    assert s["outcome"]["collided"] is False
+    assert s["controller"]["gamma_mean_while_following"] < 0.3
+    assert s["steering"]["max_abs_actual_minus_driver_rad"] < 0.05
+
+
+@pytest.mark.parametrize("name", sorted(sc.FAULTS))
+def test_an_injected_fault_makes_the_command_inactive_within_the_timeout(steady_models: Path, name: str) -> None:
+    res, rig = _run({**sc.STEADY, "faults": [sc.fault(name)]}, steady_models)
+    tr, f = res.trace, res.summary["faults"][0]
+    before = (tr.t_s > sc.FAULT_AT_S - 0.3) & (tr.t_s < sc.FAULT_AT_S)
+    assert np.all(tr.following[before]), "the controller was not intervening before the fault"
+    message = sc.FAULTS[name].get("message", "SBW_Feedback")
+    timeout = 5 * CODEC.spec(message).cycle_time_s
+    # detection (timeout, counter limit or status) + the controller's tick + the axle's next tick
+    assert f["command_released_after_s"] is not None and f["command_released_after_s"] <= timeout + 0.03
+    assert f["controller_fault_after_s"] is not None and f["controller_fault_after_s"] <= timeout + 0.03
+    assert len(rig.outputs) == tr.steps  # the controller ticked every tick: nothing crashed
+
+
+def test_sensor_noise_is_not_a_fault(steady_models: Path) -> None:
+    noise = {"kind": "noise", "message": "INS_Motion", "start_s": 0.5, "std": {"vx_mps": 0.05, "yaw_rate_radps": 0.005}}
+    res, _ = _run({**sc.STEADY, "faults": [noise]}, steady_models)
+    tr = res.trace
+    assert res.summary["faults"][0]["frames_hit"] > 200
+    assert not np.any(tr.ctrl_mode[tr.t_s > 0.5] == Mode.FAULT) and np.all(tr.following[tr.t_s > 1.0])
+
+
+def test_a_controller_restart_does_not_jump_the_command(steady_models: Path) -> None:
+    def restart(rig: InProcessRig) -> None:
+        t = rig.sim.now_s
+        if abs(t - 1.5) < 1e-6:
+            rig.stop_controller()
+        elif abs(t - 1.8) < 1e-6:
+            rig.start_controller()
+
+    res, rig = _run({**sc.STEADY, "duration_s": 3.0}, steady_models, restart)
+    tr = res.trace
+    assert rig.starts == 2
+    gone = (tr.t_s > 1.5 + 0.06) & (tr.t_s < 1.8)
+    assert not np.any(tr.following[gone])  # the axle went back to the driver
+    back = np.flatnonzero(tr.following & (tr.t_s > 1.8))
+    assert back.size and tr.t_s[back[0]] < 2.5, "the restarted controller did not take over again"
+    # the first command after the restart starts from the angle the axle had, then ramps
+    k = back[0]
+    max_step = SteerLimitsConfig().max_rate_radps * 0.01
+    assert abs(tr.delta_cmd_rad[k] - tr.delta_actual_rad[k - 1]) <= max_step + 2e-4
+    _assert_in_envelope(tr)
+    assert abs(tr.delta_cmd_rad[back[-1]] - tr.delta_actual_rad[k - 1]) > 5 * max_step  # it did move on
+
+
+def test_the_frame_flood_is_drained_without_starving_the_loop(steady_models: Path) -> None:
+    res, rig = _run({**sc.STEADY, "flood": {"rate_hz": 5000.0}}, steady_models)
+    tr = res.trace
+    flood_sent = res.summary["flood"]["frames_sent"]
+    assert flood_sent == pytest.approx(5000 * sc.STEADY["duration_s"], abs=60)
+    (stats,) = rig.controller_stats
+    # every frame that reached the controller was drained by the end, none ever waited a tick
+    assert stats["frames_drained"] == flood_sent + res.summary["bus"]["frames_sent"]
+    assert stats["max_frames_per_tick"] < parse_config({"bus": {"interface": "virtual"}}).loop.max_frames_per_tick
+    assert not np.any(tr.ctrl_mode[tr.t_s > 0.5] == Mode.FAULT) and np.all(tr.following[tr.t_s > 1.0])
+    assert res.summary["controller"]["command_rejections"] == {}
