@@ -45,6 +45,11 @@ class LoopConfig(_Section):
     max_frames_per_tick: int = Field(
         512, ge=16, description="drain at most this many frames per tick, so a flooded bus cannot starve the loop"
     )
+    own_echo: bool = Field(
+        False,
+        description="the interface delivers our own frames back (udp_multicast does): an exact copy of the "
+        "last frame sent under one of our IDs is taken as that echo, anything else under our IDs stays a conflict",
+    )
 
 
 class ModelsConfig(_Section):

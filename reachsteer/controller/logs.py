@@ -12,7 +12,23 @@ import structlog
 LEVELS = {"debug": logging.DEBUG, "info": logging.INFO, "warning": logging.WARNING, "error": logging.ERROR}
 
 
-def configure_logging(level: str = "info", stream: TextIO | None = None) -> None:
+class CurrentStream:
+    """sys.stdout or sys.stderr as it is at each write, not at configure time: the structlog
+    configuration is process-global and may outlive a replaced stream (tests capture per test)."""
+
+    def __init__(self, name: str = "stdout") -> None:
+        if name not in ("stdout", "stderr"):
+            raise ValueError(f"stream must be 'stdout' or 'stderr', got {name!r}")
+        self.name = name
+
+    def write(self, text: str) -> int:
+        return getattr(sys, self.name).write(text)
+
+    def flush(self) -> None:
+        getattr(sys, self.name).flush()
+
+
+def configure_logging(level: str = "info", stream: TextIO | CurrentStream | None = None) -> None:
     """One JSON object per line on stdout (journald under systemd)."""
     structlog.configure(
         processors=[
@@ -22,7 +38,7 @@ def configure_logging(level: str = "info", stream: TextIO | None = None) -> None
             structlog.processors.JSONRenderer(sort_keys=False, default=str),
         ],
         wrapper_class=structlog.make_filtering_bound_logger(LEVELS[level]),
-        logger_factory=structlog.PrintLoggerFactory(file=stream or sys.stdout),
+        logger_factory=structlog.PrintLoggerFactory(file=stream or CurrentStream("stdout")),  # type: ignore[arg-type]
         cache_logger_on_first_use=False,
     )
 

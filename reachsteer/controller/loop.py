@@ -116,6 +116,8 @@ class Controller:
         self.last_compute_s = 0.0
         self.max_compute_s = 0.0
         self.frames_drained = 0
+        self.echoes = 0
+        self._echo: dict[int, bytes] | None = {} if config.loop.own_echo else None  # id -> last frame sent
         self._pending = FaultFlags.NONE  # found outside update (deadline, send): reported next tick
         self._u_m_prev_rad: float | None = None
         self._obstacle: tuple[float, float, float, float, float] | None = None  # x, y, yaw, a, b
@@ -153,10 +155,13 @@ class Controller:
                 msg = bus.recv(timeout=0)
                 if msg is None:
                     break
+                n += 1
+                if self._echo is not None and self._echo.get(msg.arbitration_id) == msg.data:
+                    self.echoes += 1
+                    continue
                 self.receive(msg, now_s)
                 if self.recorder is not None:
                     self.recorder.record(msg, now_s, is_rx=True)
-                n += 1
             else:
                 self.events.add("warning", "drain_capped", now_s, frames=n)
         except Exception as e:  # a failing bus shows up as input timeouts; say why once a while
@@ -373,6 +378,8 @@ class Controller:
                 self._pending |= FaultFlags.SEND_ERROR
                 self.events.add("error", "send_error", out.t_s, error=repr(e))
                 continue
+            if self._echo is not None:
+                self._echo[msg.arbitration_id] = bytes(msg.data)
             if self.recorder is not None:
                 self.recorder.record(msg, out.t_s, is_rx=False)
 

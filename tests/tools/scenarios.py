@@ -22,6 +22,8 @@ import numpy as np
 import pytest
 
 from reachsteer.controller.geometry import POLICY_FEATURES, VH_FEATURES
+from reachsteer.controller.safety import Mode
+from reachsteer.controller.safety.limits import SteerLimitsConfig
 from reachsteer.resources import share_dir
 from tests.controller import onnx_models as om
 
@@ -92,3 +94,37 @@ def steady_models(directory: Path) -> Path:
 def controller_raw(models_dir: Path, bus: dict[str, Any]) -> dict[str, Any]:
     """The controller configuration of every scenario (as a TOML-shaped dict)."""
     return {"bus": bus, "models": {"dir": str(models_dir)}, "safety": {"modes": {"recovery_ticks": RECOVERY_TICKS}}}
+
+
+# -- checks shared by the in-process and the process runs ------------------------------------
+
+
+def assert_healthy_intervention(summary: dict[str, Any], trace: Any, slack_ticks: int = 0) -> None:
+    """The controller became ACTIVE after the event, the axle followed its commands (and only
+    them), nothing faulted after start-up, every command stayed in the envelope. The status and
+    the command of one controller tick arrive together; `slack_ticks` allows for a status frame
+    that came a tick apart from its command (separate processes)."""
+    c = summary["controller"]
+    assert c["seen"] and c["intervention_share_after_event"] > 0.0
+    healthy = trace.t_s > 0.5
+    assert not np.any(trace.ctrl_mode[healthy] == Mode.FAULT)
+    active = trace.ctrl_mode == Mode.ACTIVE
+    near = active.copy()
+    for s in range(1, slack_ticks + 1):
+        near[s:] |= active[:-s]
+        near[:-s] |= active[s:]
+    following = trace.following & healthy
+    assert np.all(near[following]), "the axle followed a command the controller did not call ACTIVE"
+    if slack_ticks == 0:
+        assert np.array_equal(following[healthy], active[healthy])
+    assert_in_envelope(trace)
+
+
+def assert_in_envelope(trace: Any) -> None:
+    """Every command the axle followed lies in the controller's envelope, in angle and in rate."""
+    limits = SteerLimitsConfig()
+    f = trace.following
+    assert np.all(np.abs(trace.delta_cmd_rad[f]) <= limits.max_angle_rad + 1e-9)
+    both = f[1:] & f[:-1]
+    steps = np.abs(np.diff(trace.delta_cmd_rad))[both]
+    assert np.all(steps <= limits.max_rate_radps * 0.01 + 2e-4)  # + one CAN LSB each side

@@ -526,26 +526,6 @@ def _run(raw: dict[str, Any], models_dir: Path | None, on_tick: Any = None) -> t
         return rig.run(on_tick), rig
 
 
-def _assert_healthy_intervention(summary: dict[str, Any], trace: Any) -> None:
-    """The controller became ACTIVE after the event, the axle followed its commands, nothing faulted after start-up."""
-    c = summary["controller"]
-    assert c["seen"] and c["intervention_share_after_event"] > 0.0
-    healthy = trace.t_s > 0.5
-    assert not np.any(trace.ctrl_mode[healthy] == Mode.FAULT)
-    # the status and the command of one controller tick arrive together
-    assert np.array_equal(trace.following[healthy], trace.ctrl_mode[healthy] == Mode.ACTIVE)
-    _assert_in_envelope(trace)
-
-
-def _assert_in_envelope(trace: Any) -> None:
-    limits = SteerLimitsConfig()
-    f = trace.following
-    assert np.all(np.abs(trace.delta_cmd_rad[f]) <= limits.max_angle_rad + 1e-9)
-    both = f[1:] & f[:-1]
-    steps = np.abs(np.diff(trace.delta_cmd_rad))[both]
-    assert np.all(steps <= limits.max_rate_radps * 0.01 + 2e-4)  # + one CAN LSB each side
-
-
 def test_a_low_insight_driver_alone_collides(scenario_models: Path) -> None:
     res, _ = _run({**sc.SCENARIO_A, "arming": {"enabled": False}}, scenario_models)
     assert res.summary["outcome"]["collided"] is True
@@ -559,7 +539,7 @@ def shared_a(scenario_models: Path) -> Any:
 
 
 def test_a_low_insight_driver_with_shared_control_mechanics(shared_a: Any) -> None:
-    _assert_healthy_intervention(shared_a.summary, shared_a.trace)
+    sc.assert_healthy_intervention(shared_a.summary, shared_a.trace)
 
 
 @sc.needs_real_models
@@ -578,7 +558,7 @@ def shared_b(scenario_models: Path) -> Any:
 
 
 def test_a_high_insight_driver_with_shared_control_mechanics(shared_b: Any) -> None:
-    _assert_healthy_intervention(shared_b.summary, shared_b.trace)
+    sc.assert_healthy_intervention(shared_b.summary, shared_b.trace)
 
 
 @sc.needs_real_models
@@ -630,7 +610,7 @@ def test_a_controller_restart_does_not_jump_the_command(steady_models: Path) -> 
     k = back[0]
     max_step = SteerLimitsConfig().max_rate_radps * 0.01
     assert abs(tr.delta_cmd_rad[k] - tr.delta_actual_rad[k - 1]) <= max_step + 2e-4
-    _assert_in_envelope(tr)
+    sc.assert_in_envelope(tr)
     assert abs(tr.delta_cmd_rad[back[-1]] - tr.delta_actual_rad[k - 1]) > 5 * max_step  # it did move on
 
 
@@ -645,3 +625,31 @@ def test_the_frame_flood_is_drained_without_starving_the_loop(steady_models: Pat
     assert stats["max_frames_per_tick"] < parse_config({"bus": {"interface": "virtual"}}).loop.max_frames_per_tick
     assert not np.any(tr.ctrl_mode[tr.t_s > 0.5] == Mode.FAULT) and np.all(tr.following[tr.t_s > 1.0])
     assert res.summary["controller"]["command_rejections"] == {}
+
+
+@pytest.mark.parametrize("own_echo", [True, False])
+def test_the_controller_takes_an_exact_copy_of_its_last_frame_as_the_interfaces_echo(steady_models: Path,
+                                                                                   own_echo: bool) -> None:  # fmt: skip
+    """udp_multicast delivers a sender's frames back to it: with loop.own_echo that copy is not
+    another sender on our IDs, while anything else on our IDs still is."""
+    from reachsteer.tools.vsim.rig import RigClock
+
+    cfg = parse_config({**sc.controller_raw(steady_models, {"interface": "virtual"}), "loop": {"own_echo": own_echo}})
+    bus, mirror = can.Bus(interface="virtual", channel="echo"), can.Bus(interface="virtual", channel="echo")
+    try:
+        ctl = Controller(cfg, load_models(steady_models, require_policy=True), bus, clock=RigClock())
+        ctl.step()
+        sent = _drain(mirror)
+        assert len(sent) == 3
+        for m in sent:  # the interface's echo
+            mirror.send(m)
+        ctl.drain(0.01)
+        assert (ctl.echoes, ctl.monitor.tx_conflict_count) == ((3, 0) if own_echo else (0, 3))
+        forged = sent[0]
+        forged.data[2] ^= 0x01
+        mirror.send(forged)
+        ctl.drain(0.02)
+        assert ctl.monitor.tx_conflict_count == (1 if own_echo else 4)
+    finally:
+        bus.shutdown()
+        mirror.shutdown()

@@ -56,6 +56,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--record", type=Path, metavar="FILE", help="record the bus (.blf, .asc, .log, .mf4)")
     g.add_argument("--record-max-bytes", type=int, metavar="N", help="rotate the recording at this size")
     g.add_argument("--summary", type=Path, metavar="FILE", help="also write the JSON summary here")
+    g.add_argument("--trace", type=Path, metavar="FILE", help="write every tick's values here (.npz)")
     g.add_argument("--set", action="append", default=[], metavar="PATH=VALUE", help="any config field, dotted path")
     parser.add_argument("--quiet", action="store_true", help="no table on stderr")
 
@@ -106,6 +107,7 @@ def overrides(args: argparse.Namespace, raw: dict[str, Any]) -> dict[str, Any]:
         "seed": args.seed, "arming.start_s": args.arm_at, "record.max_bytes": args.record_max_bytes,
         "summary_path": str(args.summary) if args.summary else None,
         "record.path": str(args.record) if args.record else None,
+        "trace_path": str(args.trace) if args.trace else None,
     }  # fmt: skip
     o.update({k: v for k, v in simple.items() if v is not None})
     if args.obstacle_size is not None:
@@ -129,13 +131,13 @@ def main(args: argparse.Namespace) -> int:
     import structlog
 
     from reachsteer.controller.config import ConfigError
-    from reachsteer.controller.logs import configure_logging
+    from reachsteer.controller.logs import CurrentStream, configure_logging
     from reachsteer.controller.recorder import RecorderError
     from reachsteer.tools.vsim.config import apply_overrides, parse_sim_config, read_toml
     from reachsteer.tools.vsim.sim import VehicleSimulator
     from reachsteer.tools.vsim.summary import format_table
 
-    configure_logging("info", stream=sys.stderr)
+    configure_logging("info", stream=CurrentStream("stderr"))
     log = structlog.get_logger("reachsteer.sim")
     try:
         raw = read_toml(args.config) if args.config is not None else {}
@@ -160,6 +162,8 @@ def main(args: argparse.Namespace) -> int:
                                 "frames_dropped": sim.recorder.dropped, "error": sim.recorder.error}  # fmt: skip
     summary["stopped_by_signal"] = sim.stop_requested
     text = json.dumps(summary, indent=2)
+    if cfg.trace_path is not None:
+        summary["trace"] = str(result.trace.save(cfg.trace_path))
     if cfg.summary_path is not None:
         cfg.summary_path.parent.mkdir(parents=True, exist_ok=True)
         cfg.summary_path.write_text(text + "\n", encoding="utf-8")

@@ -174,6 +174,7 @@ class SimConfig(_Section):
     flood: FloodConfig | None = None
     record: RecordConfig | None = None
     summary_path: Path | None = Field(None, description="also write the JSON summary here")
+    trace_path: Path | None = Field(None, description="write every tick's values here (.npz, numpy.load)")
 
     @field_validator("vehicle")
     @classmethod

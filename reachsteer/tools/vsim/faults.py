@@ -71,7 +71,13 @@ class FaultInjector:
         return [(i, f) for i, f in enumerate(self.faults) if f.message == name and f.active(t_s)]
 
     def actuator_faulted(self, t_s: float) -> bool:
-        return any(isinstance(f, ActuatorFault) and f.active(t_s) for f in self.faults)
+        """Whether the steer-by-wire is faulted at this tick (call once per tick: counts the ticks hit)."""
+        faulted = False
+        for i, f in enumerate(self.faults):
+            if isinstance(f, ActuatorFault) and f.active(t_s):
+                self.hits[i] += 1
+                faulted = True
+        return faulted
 
     def transmit(self, name: str, values: Mapping[str, float], t_s: float) -> can.Message | None:
         """The frame to send now for `name`, or None (dropped or delayed: see `due`)."""

@@ -53,6 +53,7 @@ log = structlog.get_logger("reachsteer.sim")
 STATUS = "REACHSTEER_Status"
 AUTHORITY = "REACHSTEER_Authority"
 _FLOOD_SLOT_S = 0.001  # paced runs spread the flood over 1 ms slots
+_TICK_GRACE_S = 0.002  # lockstep: after a command, how long to wait for the rest of its tick's frames
 _TIME_TOL_S = 1e-6
 
 
@@ -328,7 +329,10 @@ class VehicleSimulator:
         return self.result()
 
     def _wait(self, deadline_s: float, *, until_command: bool) -> None:
-        """Receive (and flood) until the wall-clock deadline, or until a command arrives."""
+        """Receive (and flood) until the wall-clock deadline; with until_command, until the
+        controller's tick has arrived: its command, then its status and authority frames (which
+        follow the command within microseconds; at most _TICK_GRACE_S is granted for them)."""
+        tick_frames: set[int] = set()
         while True:
             now = self._wall()
             if now >= deadline_s:
@@ -339,7 +343,17 @@ class VehicleSimulator:
                     self._send(msg, self._rx_stamp(), "flood_sent")
                 wake = min(wake, now + _FLOOD_SLOT_S)
             msg = self.bus.recv(timeout=max(wake - self._wall(), 0.0))
-            if msg is not None and self.handle_rx(msg, self._rx_stamp()) and until_command:
+            if msg is None:
+                continue
+            is_command = self.handle_rx(msg, self._rx_stamp())
+            if not until_command:
+                continue
+            if is_command:
+                tick_frames = {msg.arbitration_id}
+                deadline_s = min(deadline_s, self._wall() + _TICK_GRACE_S)
+            elif tick_frames:
+                tick_frames.add(msg.arbitration_id)
+            if tick_frames == self._controller_ids:
                 return
 
     def _wait_for_controller(self, timeout_s: float) -> bool:

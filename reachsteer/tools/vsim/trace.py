@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 
 import numpy as np
 from numpy.typing import NDArray
@@ -69,6 +70,23 @@ class Trace:
             for f in dataclasses.fields(self) for v in [getattr(self, f.name)]
         }  # fmt: skip
         return Trace(**parts)
+
+    def save(self, path: str | Path) -> Path:
+        """The filled ticks as a .npz of the array fields (plus the obstacle semi-axes)."""
+        t = self.filled()
+        arrays = {f.name: np.asarray(getattr(t, f.name)) for f in dataclasses.fields(t) if f.name != "steps"}
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with path.open("wb") as fh:  # a file object: numpy would otherwise append .npz to another suffix
+            np.savez_compressed(fh, **arrays)
+        return path
+
+    @classmethod
+    def load(cls, path: str | Path) -> Trace:
+        with np.load(path) as z:
+            parts = {k: z[k] for k in z.files}
+        parts["obstacle_a_m"], parts["obstacle_b_m"] = float(parts["obstacle_a_m"]), float(parts["obstacle_b_m"])
+        return cls(**parts, steps=len(parts["t_s"]))
 
     def trajectory(self) -> Trajectory:
         """The run as a one-episode `episode.Trajectory` (what the episode plots draw): u_m is

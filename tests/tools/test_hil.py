@@ -1,0 +1,279 @@
+"""Hardware-in-the-loop: the real `reachsteer run` process against the real `reachsteer sim`
+process, each scenario in a private network namespace of its own (`unshare -n`), so nothing
+reaches any interface outside it. Two transports: SocketCAN vcan0 where the kernel has vcan,
+python-can's udp_multicast on the namespace's loopback otherwise. The simulator runs in
+lock-step with the controller's 100 Hz loop; the same scenarios run in one process in
+test_vsim.py. Without root, unshare or ip, or without the kernel's vcan, the tests skip with
+the reason.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+import can
+import numpy as np
+import pytest
+
+from reachsteer.controller.can import CanCodec
+from reachsteer.controller.safety import Mode
+from reachsteer.controller.safety.limits import SteerLimitsConfig
+from reachsteer.tools.vsim.trace import Trace
+from tests.tools import scenarios as sc
+
+pytestmark = [pytest.mark.hil, pytest.mark.slow]
+
+REPO = Path(__file__).resolve().parents[2]
+CODEC = CanCodec()
+GROUP = "239.74.163.2"  # administratively scoped; routed only to the namespace's own lo
+INPUT_IDS = sorted(CODEC.spec(n).frame_id for n in CODEC.rx_names)
+
+
+@functools.cache
+def _namespace_problem() -> str | None:
+    if os.geteuid() != 0:
+        return "HIL needs root for a private network namespace (unshare -n)"
+    for tool in ("unshare", "ip"):
+        if shutil.which(tool) is None:
+            return f"HIL needs {tool!r} (util-linux / iproute2)"
+    probe = subprocess.run(["unshare", "-n", "ip", "link", "set", "lo", "up"], capture_output=True, text=True)
+    if probe.returncode != 0:
+        return f"cannot create a private network namespace: {probe.stderr.strip()}"
+    return None
+
+
+@functools.cache
+def _transport_problem(transport: str) -> str | None:
+    if transport == "vcan":
+        probe = subprocess.run(["unshare", "-n", "ip", "link", "add", "dev", "vcan0", "type", "vcan"],
+                               capture_output=True, text=True)  # fmt: skip
+        if probe.returncode != 0:
+            return f"the kernel has no vcan ({probe.stderr.strip() or probe.returncode}); udp_multicast runs instead"
+        return None
+    try:
+        import msgpack  # noqa: F401  python-can's udp_multicast needs it
+    except ImportError:
+        return "udp_multicast needs msgpack (pip install msgpack)"
+    return None
+
+
+@pytest.fixture(params=["vcan", "udp_multicast"])
+def transport(request: pytest.FixtureRequest) -> str:
+    problem = _namespace_problem() or _transport_problem(request.param)
+    if problem is not None:
+        print(f"skipping HIL on {request.param}: {problem}")
+        pytest.skip(problem)
+    return request.param
+
+
+def _bus(transport: str) -> dict[str, Any]:
+    if transport == "vcan":
+        return {"interface": "socketcan", "channel": "vcan0"}
+    return {"interface": "udp_multicast", "channel": GROUP, "port": 43113}
+
+
+def _toml(d: dict[str, Any], prefix: str = "") -> str:
+    """Just enough TOML for these configs: scalars, arrays of scalars, tables, arrays of tables."""
+
+    def value(v: Any) -> str:
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        if isinstance(v, (int, float)):
+            return repr(v)
+        if isinstance(v, (str, Path)):
+            return json.dumps(str(v))
+        if isinstance(v, list):
+            return "[" + ", ".join(value(x) for x in v) + "]"
+        raise TypeError(v)
+
+    lines, tables = [], []
+    for k, v in d.items():
+        if isinstance(v, dict):
+            tables.append(f"\n[{prefix}{k}]\n" + _toml(v, f"{prefix}{k}."))
+        elif isinstance(v, list) and v and all(isinstance(x, dict) for x in v):
+            tables += [f"\n[[{prefix}{k}]]\n" + _toml(x, f"{prefix}{k}.") for x in v]
+        else:
+            lines.append(f"{k} = {value(v)}")
+    return "\n".join(lines) + "\n" + "".join(tables)
+
+
+def run_hil(tmp_path: Path, transport: str, sim_raw: dict[str, Any], models_dir: Path, *,
+            controller_extra: dict[str, Any] | None = None, restart: dict[str, float] | None = None,
+            timeout_s: float = 60.0) -> dict[str, Any]:  # fmt: skip
+    out = tmp_path / "out"
+    # as on the car: the loop thread at SCHED_FIFO, so other processes on these 2 cores cannot delay a tick
+    controller_cfg = {**sc.controller_raw(models_dir, _bus(transport)), "realtime": {"sched_fifo_priority": 50},
+                      **(controller_extra or {})}  # fmt: skip
+    if transport == "udp_multicast":  # the interface hears its own frames (and filters only in software)
+        controller_cfg["loop"] = {"own_echo": True}
+    sim_cfg = {"clock": "lockstep", "wait_for_controller_s": 30.0, **sim_raw, "bus": _bus(transport),
+               "trace_path": str(out / "trace.npz"), "record": {"path": str(out / "sim.blf")}}  # fmt: skip
+    (tmp_path / "controller.toml").write_text(_toml(controller_cfg))
+    (tmp_path / "sim.toml").write_text(_toml(sim_cfg))
+    plan = {"transport": transport, "controller_config": str(tmp_path / "controller.toml"),
+            "sim_config": str(tmp_path / "sim.toml"), "out_dir": str(out), "timeout_s": timeout_s, "restart": restart}  # fmt: skip
+    (tmp_path / "plan.json").write_text(json.dumps(plan))
+    proc = subprocess.run(["unshare", "-n", sys.executable, "-m", "tests.tools.hil_netns", str(tmp_path / "plan.json")],
+                          cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO)}, capture_output=True, text=True,
+                          timeout=timeout_s + 60)  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    result = json.loads((out / "result.json").read_text())
+    logs = {p.stem: p.read_text(errors="replace") for p in out.glob("*.err")}
+    assert result["sim_rc"] == 0, logs
+    assert all(c["rc"] == 0 for c in result["controllers"]), logs  # SIGTERM: a clean stop
+    summary = json.loads((out / "sim.out").read_text())
+    controllers = [_records(out / f"controller{i}.out") for i in range(len(result["controllers"]))]
+    return {"summary": summary, "trace": Trace.load(out / "trace.npz"), "controllers": controllers, "out": out,
+            "result": result}  # fmt: skip
+
+
+def _records(path: Path) -> dict[str, dict[str, Any]]:
+    """The controller's JSON log records by event (the last of each)."""
+    out = {}
+    for line in path.read_text().splitlines():
+        try:
+            rec = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        out[rec.get("event", "")] = rec
+    return out
+
+
+def _driver_alone(tmp_path: Path, raw: dict[str, Any]) -> dict[str, Any]:
+    """The simulator process on its own, driver alone, as fast as it computes."""
+    path = tmp_path / "alone.toml"
+    path.write_text(_toml({**raw, "clock": "virtual", "bus": {"interface": "virtual", "channel": "alone"}}))
+    proc = subprocess.run([sys.executable, "-m", "reachsteer.cli", "sim", "--config", str(path), "--quiet"],
+                          cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO)}, capture_output=True, text=True,
+                          timeout=120)  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    return json.loads(proc.stdout)
+
+
+# -- (a) and (b) ---------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def scenario_models(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return sc.scenario_models(tmp_path_factory.mktemp("scenario"))
+
+
+@pytest.fixture(scope="module")
+def steady_models(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return sc.steady_models(tmp_path_factory.mktemp("steady"))
+
+
+def test_low_insight_driver_alone_collides(tmp_path: Path) -> None:
+    s = _driver_alone(tmp_path, sc.SCENARIO_A)
+    assert s["outcome"]["collided"] is True and s["controller"]["intervention_share"] == 0.0
+
+
+def test_high_insight_driver_alone_avoids(tmp_path: Path) -> None:
+    s = _driver_alone(tmp_path, sc.SCENARIO_B)
+    assert s["outcome"]["collided"] is False
+
+
+def test_low_insight_driver_with_shared_control(tmp_path: Path, transport: str, scenario_models: Path) -> None:
+    rec = tmp_path / "controller.asc"
+    run = run_hil(tmp_path, transport, sc.SCENARIO_A, scenario_models, controller_extra={"record": {"path": str(rec)}})
+    summary, trace = run["summary"], run["trace"]
+    sc.assert_healthy_intervention(summary, trace, slack_ticks=1)
+    assert summary["timing"]["lockstep_timeouts"] <= 2  # the simulator ran at the controller's pace
+    stop = run["controllers"][0]["stop"]
+    assert stop["ticks"] >= trace.steps and stop["send_errors"] == 0
+    # the controller's own recording: one command per tick, the inputs the simulator sent
+    frames = list(can.LogReader(rec))
+    commands = [m for m in frames if m.arbitration_id == CODEC.spec("REACHSTEER_Command").frame_id]
+    assert len(commands) == stop["ticks"] + 1  # + the final inactive command
+    assert {m.arbitration_id for m in frames if m.is_rx} == set(INPUT_IDS)
+    if sc.real_models_dir() is not None:  # needs the trained V_h/Q_h: the fixture cannot avoid the obstacle
+        assert summary["outcome"]["collided"] is False
+
+
+def test_high_insight_driver_with_shared_control(tmp_path: Path, transport: str, scenario_models: Path) -> None:
+    run = run_hil(tmp_path, transport, sc.SCENARIO_B, scenario_models)
+    summary = run["summary"]
+    sc.assert_healthy_intervention(summary, run["trace"], slack_ticks=1)
+    if sc.real_models_dir() is not None:  # needs the trained V_h/Q_h
+        assert summary["outcome"]["collided"] is False
+        assert summary["controller"]["gamma_mean_while_following"] < 0.3
+
+
+# -- (c) each injected fault, one after the other in one run ---------------------------------------
+
+RECOVER_S = 0.8  # a fault's end to the next one: inputs valid again (arming: 3 x 100 ms) + recovery ticks
+
+
+def _fault_schedule() -> list[dict[str, Any]]:
+    t, out = 1.2, []
+    for name in sorted(sc.FAULTS):
+        out.append(sc.fault(name, start_s=round(t, 2)))
+        t += sc.FAULTS[name]["duration_s"] + RECOVER_S
+    return out
+
+
+def test_each_injected_fault_releases_the_command_within_its_timeout(tmp_path: Path, transport: str,
+                                                                      steady_models: Path) -> None:  # fmt: skip
+    faults = _fault_schedule()
+    end = faults[-1]["start_s"] + faults[-1]["duration_s"] + 0.3
+    run = run_hil(tmp_path, transport, {**sc.STEADY, "duration_s": end, "faults": faults}, steady_models)
+    trace = run["trace"]
+    for f in run["summary"]["faults"]:
+        before = (trace.t_s > f["start_s"] - 0.2) & (trace.t_s < f["start_s"])
+        assert np.all(trace.following[before]), f"not intervening before {f}"
+        timeout = 5 * CODEC.spec(f["message"]).cycle_time_s
+        assert f["frames_hit"] > 0  # frames, or ticks for the actuator
+        assert f["command_released_after_s"] is not None and f["command_released_after_s"] <= timeout + 0.05, f
+        assert f["controller_fault_after_s"] is not None and f["controller_fault_after_s"] <= timeout + 0.05, f
+    assert set(run["summary"]["controller"]["fault_bits_seen"]) >= {"INPUT_TIMEOUT", "INPUT_INVALID", "ACTUATOR_FAULT"}
+
+
+# -- (d) restart -------------------------------------------------------------------------------------
+
+
+def test_a_controller_restart_mid_run_does_not_jump_the_command(tmp_path: Path, transport: str,
+                                                                 steady_models: Path) -> None:  # fmt: skip
+    run = run_hil(tmp_path, transport, {**sc.STEADY, "duration_s": 5.0}, steady_models,
+                  restart={"stop_after_s": 1.5, "down_s": 0.3})  # fmt: skip
+    trace = run["trace"]
+    assert len(run["controllers"]) == 2 and "stop" in run["controllers"][0] and "start" in run["controllers"][1]
+    following = trace.following
+    gaps = np.flatnonzero(following[:-1] & ~following[1:])  # last tick of each intervention
+    assert gaps.size >= 1, "the controller never let go"
+    resumed = np.flatnonzero(~following[:-1] & following[1:]) + 1
+    resumed = resumed[resumed > gaps[0]]
+    assert resumed.size >= 1, "the restarted controller never took over again"
+    k = resumed[0]
+    max_step = SteerLimitsConfig().max_rate_radps * 0.01
+    # it starts from the angle the axle reported, then moves no faster than the envelope
+    assert abs(trace.delta_cmd_rad[k] - trace.delta_actual_rad[k - 1]) <= max_step + 2e-4
+    sc.assert_in_envelope(trace)
+    # the axle followed the driver while no controller ran: from the final inactive command on
+    assert not np.any(following[gaps[0] + 1 : k])
+    assert run["summary"]["timing"]["lockstep_timeouts"] >= 10  # the simulator went on without a controller
+
+
+# -- (e) flood ---------------------------------------------------------------------------------------
+
+
+def test_under_the_frame_flood_the_loop_keeps_up(tmp_path: Path, transport: str, steady_models: Path) -> None:
+    run = run_hil(tmp_path, transport, {**sc.STEADY, "flood": {"rate_hz": 5000.0}}, steady_models)
+    summary, trace = run["summary"], run["trace"]
+    stop = run["controllers"][0]["stop"]
+    sent = summary["flood"]["frames_sent"]
+    wall_s = trace.steps * 0.01  # lock-step: the run lasted about its simulated time
+    assert sent >= 0.9 * 5000 * wall_s
+    # the controller drained the flood with everything else, and never needed more than its deadline
+    assert stop["frames_received"] >= 0.9 * (sent + summary["bus"]["frames_sent"])
+    assert not np.any(trace.ctrl_mode[trace.t_s > 0.5] == Mode.FAULT)
+    assert np.all(trace.following[trace.t_s > 1.0])
+    print(f"flood HIL on {transport}: {sent} foreign frames, controller overruns {stop['overruns']}, "
+          f"max compute {stop['max_compute_s'] * 1e3:.2f} ms over {stop['ticks']} ticks")
+    assert stop["overruns"] == 0
