@@ -39,12 +39,12 @@ def check_record_path(path: str | Path, max_bytes: int = 0) -> Path:
     suffix = path.suffix.lower()
     if suffix not in SUFFIXES:
         raise RecorderError(f"{path}: log format {suffix or '(none)'} not supported; use one of {', '.join(SUFFIXES)}")
-    if suffix == ".mf4" and importlib.util.find_spec("asammdf") is None:
-        raise RecorderError(f"{path}: .mf4 needs the asammdf package; use .blf, .asc or .log")
     if max_bytes < 0:
         raise RecorderError(f"{path}: max_bytes must be >= 0, got {max_bytes}")
     if max_bytes and suffix not in ROTATING_SUFFIXES:
         raise RecorderError(f"{path}: rotation (max_bytes) works for {', '.join(ROTATING_SUFFIXES)} only")
+    if suffix == ".mf4" and importlib.util.find_spec("asammdf") is None:
+        raise RecorderError(f"{path}: .mf4 needs the asammdf package; use .blf, .asc or .log")
     return path
 
 

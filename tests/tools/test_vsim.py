@@ -4,6 +4,7 @@ runner, and the HIL scenarios (a)-(e) in one process (virtual bus, virtual time)
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import math
 from pathlib import Path
@@ -373,7 +374,12 @@ def test_the_flood_keeps_its_rate_with_ids_outside_the_dbc() -> None:
 # -- recording ---------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("suffix", [".blf", ".asc", ".log", ".mf4"])
+HAS_ASAMMDF = importlib.util.find_spec("asammdf") is not None
+
+
+@pytest.mark.parametrize(
+    "suffix", [".blf", ".asc", ".log", pytest.param(".mf4", marks=pytest.mark.skipif(not HAS_ASAMMDF, reason="no asammdf"))]
+)
 def test_the_recorder_writes_every_format_readably(tmp_path: Path, suffix: str) -> None:
     path = tmp_path / f"bus{suffix}"
     sent = [CODEC.encode("REACHSTEER_Command", {"delta_f_cmd_rad": 0.001 * k, "cmd_active": 1, "gamma": 0.5})
@@ -409,6 +415,13 @@ def test_the_recorder_rotates_long_recordings(tmp_path: Path) -> None:
 def test_the_recorder_refuses_what_it_cannot_write(tmp_path: Path, name: str, max_bytes: int, match: str) -> None:
     with pytest.raises(RecorderError, match=match):
         BusRecorder(tmp_path / name, max_bytes=max_bytes)
+
+
+def test_mf4_without_asammdf_is_refused_by_name(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "asammdf" else real(name, *a))
+    with pytest.raises(RecorderError, match="asammdf"):
+        BusRecorder(tmp_path / "bus.mf4")
 
 
 def test_the_simulator_records_what_it_sent_and_received(tmp_path: Path, steady_models: Path) -> None:
