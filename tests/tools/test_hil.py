@@ -108,8 +108,8 @@ def run_hil(tmp_path: Path, transport: str, sim_raw: dict[str, Any], models_dir:
             controller_extra: dict[str, Any] | None = None, restart: dict[str, float] | None = None,
             timeout_s: float = 60.0) -> dict[str, Any]:  # fmt: skip
     out = tmp_path / "out"
-    # as on the car: the loop thread at SCHED_FIFO, so other processes on these 2 cores cannot delay a tick
-    controller_cfg = {**sc.controller_raw(models_dir, _bus(transport)), "realtime": {"sched_fifo_priority": 50},
+    # as deployed (deploy/controller.toml): SCHED_FIFO 80 and mlockall, so other processes on these 2 cores cannot delay a tick
+    controller_cfg = {**sc.controller_raw(models_dir, _bus(transport)), "realtime": {"sched_fifo_priority": 80, "mlockall": True},
                       **(controller_extra or {})}  # fmt: skip
     if transport == "udp_multicast":  # the interface hears its own frames (and filters only in software)
         controller_cfg["loop"] = {"own_echo": True}

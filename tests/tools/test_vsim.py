@@ -666,3 +666,38 @@ def test_the_controller_takes_an_exact_copy_of_its_last_frame_as_the_interfaces_
     finally:
         bus.shutdown()
         mirror.shutdown()
+
+
+def test_the_trace_saves_loads_and_plots_as_an_episode(listened_run: dict[str, Any], tmp_path: Path) -> None:
+    from reachsteer.tools.plots import plot_episodes
+    from reachsteer.tools.vsim.trace import Trace
+
+    trace = listened_run["result"].trace
+    back = Trace.load(trace.save(tmp_path / "run.npz"))
+    assert back.steps == trace.steps and np.array_equal(back.x, trace.x, equal_nan=True)
+    assert np.array_equal(back.following, trace.following) and back.obstacle_a_m == trace.obstacle_a_m
+    traj = back.trajectory()
+    assert traj.x.shape == (1, trace.steps, 6) and np.array_equal(traj.u_f[0, :, 0], trace.delta_actual_rad)
+    assert np.all(np.isnan(traj.u_m)) and np.all(traj.gamma == 0.0)  # driver alone: no command followed
+    png = plot_episodes([("driver alone", traj)], tmp_path / "run.png")
+    assert png.stat().st_size > 10_000
+
+
+class _DeadBus(can.BusABC):
+    """Receives nothing but errors; sends fine."""
+
+    def __init__(self) -> None:
+        super().__init__(channel="dead")
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        pass
+
+    def _recv_internal(self, timeout: float | None):  # noqa: ANN202
+        raise can.CanOperationError("interface went down")
+
+
+def test_a_failing_interface_is_counted_not_raised() -> None:
+    cfg = _virtual({**sc.SCENARIO_B, "duration_s": 0.2}, "dead")
+    with VehicleSimulator(cfg, _DeadBus()) as sim:
+        res = sim.run()
+    assert res.summary["bus"]["receive_errors"] == res.trace.steps

@@ -275,8 +275,17 @@ class VehicleSimulator:
         self._rx_last_s = max(self._rx_last_s, self._t_last_s + elapsed)
         return self._rx_last_s
 
+    def _recv(self, timeout_s: float) -> can.Message | None:
+        """One frame, or None; a failing interface is counted, never raised (the run goes on)."""
+        try:
+            return self.bus.recv(timeout=timeout_s)
+        except can.CanError:
+            self.counts["receive_errors"] += 1
+            time.sleep(min(timeout_s, self.period_s))  # as if nothing came: no busy loop on a dead interface
+            return None
+
     def _drain(self) -> None:
-        while (msg := self.bus.recv(timeout=0.0)) is not None:
+        while (msg := self._recv(0.0)) is not None:
             self.handle_rx(msg, self._rx_stamp())
 
     def handle_rx(self, msg: can.Message, t_s: float) -> bool:
@@ -342,7 +351,7 @@ class VehicleSimulator:
                 for msg in self.flood.frames(now - self._wall0_s, self._t_last_s):
                     self._send(msg, self._rx_stamp(), "flood_sent")
                 wake = min(wake, now + _FLOOD_SLOT_S)
-            msg = self.bus.recv(timeout=max(wake - self._wall(), 0.0))
+            msg = self._recv(max(wake - self._wall(), 0.0))
             if msg is None:
                 continue
             is_command = self.handle_rx(msg, self._rx_stamp())
@@ -360,7 +369,7 @@ class VehicleSimulator:
         """Hold t = 0 until the controller's first frame (so the scenario's timeline starts with it)."""
         deadline = self._wall() + timeout_s
         while (left := deadline - self._wall()) > 0.0:
-            msg = self.bus.recv(timeout=left)
+            msg = self._recv(left)
             if msg is not None and msg.arbitration_id in self._controller_ids and not msg.is_extended_id:
                 log.info("controller_seen", frame_id=hex(msg.arbitration_id))
                 return True

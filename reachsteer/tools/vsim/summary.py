@@ -93,6 +93,7 @@ def summarise(sim: VehicleSimulator, tr: Trace, outcome: dict[str, Any]) -> dict
             "frames_sent": sim.counts["frames_sent"],
             "frames_received": sim.counts["frames_received"],
             "send_errors": sim.counts["send_errors"],
+            "receive_errors": sim.counts["receive_errors"],
             "saturated_signals": dict(sim.saturated),
         },
         "timing": {
@@ -153,7 +154,7 @@ def format_table(summary: dict[str, Any]) -> str:
         rows.append(("flood", f"{summary['flood']['rate_hz']:g} frames/s", f"{summary['flood']['frames_sent']} sent"))
     rows += [
         ("bus", "frames sent / received", f"{b['frames_sent']} / {b['frames_received']}"),
-        ("", "send errors", b["send_errors"]),
+        ("", "send / receive errors", f"{b['send_errors']} / {b['receive_errors']}"),
         ("", "saturated signals", b["saturated_signals"]),
         ("timing", "ticks", tm["ticks"]),
         ("", "step time median / p99 / max [us]",
