@@ -12,7 +12,9 @@ import importlib
 import sys
 
 # name -> (module, one-line help). Order is the order shown in --help.
-COMMANDS: dict[str, tuple[str, str]] = {}
+COMMANDS: dict[str, tuple[str, str]] = {
+    "dataset": ("reachsteer.training.reach.command", "build reachability transition datasets (simulation, CAN logs)"),
+}
 
 
 def _build_parser(argv: list[str]) -> argparse.ArgumentParser:

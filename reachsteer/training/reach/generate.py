@@ -1,0 +1,402 @@
+"""Simulated collision-avoidance episodes -> reachability transition dataset.
+
+The simulation runs in the obstacle frame (ellipse centre at the origin, major axis along x,
+road along x as well up to the initial yaw), so the vehicle state *is* the obstacle-frame state.
+A batch of episodes is stepped together through the vehicle kernel at sim_dt (10 ms) for the full
+horizon, regardless of collisions; `transitions.build_transitions` then cuts each episode at its
+end (docs/dataset.md). Simulating past a collision is what makes translation augmentation
+possible: a copy of the trajectory shifted along x meets the obstacle elsewhere, or not at all.
+
+Determinism: batch i draws everything from SeedSequence(seed, spawn_key=(i,)), and batches are
+written in order, so the dataset's bytes depend on the config (seed included) only, not on the
+number of worker processes.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import dataclasses
+import math
+import multiprocessing
+import subprocess
+from collections import deque
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import structlog
+from numpy.typing import NDArray
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+from tqdm import tqdm
+
+from reachsteer import __version__
+from reachsteer.training.reach.augment import mirror_batch, translate_states
+from reachsteer.training.reach.dataset import FIELDS, DatasetManifest, ShardWriter
+from reachsteer.training.reach.strategies import (
+    SCRIPTED,
+    Range,
+    ScriptedDriver,
+    ScriptedRanges,
+    check_ranges,
+    sample_plan,
+)
+from reachsteer.training.reach.transitions import OUTCOMES, EpisodeRules, build_transitions, outcome_counts
+from reachsteer.training.sim.vehicle import VehicleParams, step
+
+log = structlog.get_logger(__name__)
+
+STRATEGIES: tuple[str, ...] = SCRIPTED
+SOURCES: tuple[str, ...] = ("original", "translated", "mirrored")
+
+
+class InitialRanges(BaseModel):
+    """Uniform ranges of the initial conditions (obstacle frame)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    speed_mps: Range = (8.0, 16.0)
+    friction: Range = Field((0.75, 0.9), description="tire-road mu, per episode (Table II)")
+    lateral_offset_m: Range = Field((-7.0, 7.0), description="initial y_rel of the CG")
+    yaw_rad: Range = (-0.15, 0.15)
+    vy_mps: Range = (-0.2, 0.2)
+    yaw_rate_radps: Range = (-0.05, 0.05)
+    start_time_gap_s: Range = Field(
+        (0.2, 4.0), description="initial distance from the CG to the ellipse's near tip, over the initial speed"
+    )
+
+    @model_validator(mode="after")
+    def _ordered(self) -> InitialRanges:
+        check_ranges(self)
+        if self.speed_mps[0] <= 0.0 or self.start_time_gap_s[0] < 0.0:
+            raise ValueError("speed_mps must be > 0 and start_time_gap_s >= 0")
+        return self
+
+
+class ObstacleRanges(BaseModel):
+    """Ellipse semi-axes: a ~ U(a_m), b ~ U(b_m[0], min(b_m[1], a)); held-out sizes never drawn."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    a_m: Range = (4.0, 10.0)
+    b_m: Range = (2.5, 6.0)
+    held_out: list[tuple[float, float]] = Field(
+        default_factory=lambda: [(6.5, 4.5)], description="(a, b) kept out of training for validation"
+    )
+    held_out_margin_m: float = Field(0.25, ge=0.0, description="no drawn size within this of a held-out one (both axes)")
+
+    @model_validator(mode="after")
+    def _ordered(self) -> ObstacleRanges:
+        check_ranges(self)
+        if self.b_m[0] <= 0.0 or self.b_m[0] > self.a_m[1]:
+            raise ValueError("b_m must start above 0 and not above a_m's upper bound")
+        return self
+
+
+class AugmentConfig(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    mirror: bool = Field(True, description="add the mirror image of every episode")
+    translations: int = Field(2, ge=0, description="shifted copies per episode (new start gap drawn as for originals)")
+
+
+class GenerateConfig(BaseModel):
+    """Everything that determines a generated dataset (recorded in the manifest's recipe)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    episodes: int = Field(1000, ge=1, description="simulated (original) episodes")
+    seed: int = Field(0, ge=0)
+    batch_size: int = Field(1024, ge=1, description="episodes per call of the vehicle kernel")
+    sim_dt_s: float = Field(0.01, gt=0.0)
+    decision_dt_s: float = Field(0.1, gt=0.0, description="time between x and x_next; a multiple of sim_dt_s")
+    horizon_s: float = Field(7.0, gt=0.0, description="time limit of an episode")
+    initial: InitialRanges = Field(default_factory=InitialRanges)
+    obstacle: ObstacleRanges = Field(default_factory=ObstacleRanges)
+    strategy_weights: dict[str, float] = Field(
+        default_factory=lambda: {"nothing": 0.08, "swerve": 0.47, "brake": 0.15, "brake_steer": 0.30}
+    )
+    scripted: ScriptedRanges = Field(default_factory=ScriptedRanges)
+    augment: AugmentConfig = Field(default_factory=AugmentConfig)
+    rules: EpisodeRules = Field(default_factory=EpisodeRules)
+
+    @model_validator(mode="after")
+    def _consistent(self) -> GenerateConfig:
+        ratio = self.decision_dt_s / self.sim_dt_s
+        if abs(ratio - round(ratio)) > 1e-6 or round(ratio) < 1:
+            raise ValueError(f"decision_dt_s ({self.decision_dt_s}) must be a whole multiple of sim_dt_s ({self.sim_dt_s})")
+        if self.horizon_s < self.decision_dt_s:
+            raise ValueError("horizon_s must cover at least one decision interval")
+        unknown = set(self.strategy_weights) - set(STRATEGIES)
+        if unknown:
+            raise ValueError(f"strategy_weights: unknown strategies {sorted(unknown)}; known: {list(STRATEGIES)}")
+        w = list(self.strategy_weights.values())
+        if any(not math.isfinite(x) or x < 0.0 for x in w) or sum(w) <= 0.0:
+            raise ValueError("strategy_weights must be finite, >= 0 and not all zero")
+        return self
+
+    @property
+    def steps_per_decision(self) -> int:
+        return round(self.decision_dt_s / self.sim_dt_s)
+
+    @property
+    def fine_steps(self) -> int:
+        return self.steps_per_decision * int(self.horizon_s / self.decision_dt_s + 1e-9)
+
+    @property
+    def n_batches(self) -> int:
+        return -(-self.episodes // self.batch_size)
+
+
+@dataclasses.dataclass(frozen=True)
+class EpisodeBatch:
+    """Sampled episode set-up, arrays [E]."""
+
+    strategy: NDArray[np.str_]
+    x0: NDArray[np.float64]  # [E, 6] obstacle-frame initial state
+    friction: NDArray[np.float64]
+    a_m: NDArray[np.float64]
+    b_m: NDArray[np.float64]
+
+
+def sample_obstacles(rng: np.random.Generator, n: int, cfg: ObstacleRanges) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    a = np.empty(n)
+    b = np.empty(n)
+    todo = np.arange(n)
+    while len(todo):
+        a[todo] = rng.uniform(*cfg.a_m, size=len(todo))
+        b[todo] = rng.uniform(cfg.b_m[0], np.minimum(cfg.b_m[1], a[todo]))
+        held = np.zeros(len(todo), dtype=bool)
+        for ha, hb in cfg.held_out:
+            held |= (np.abs(a[todo] - ha) <= cfg.held_out_margin_m) & (np.abs(b[todo] - hb) <= cfg.held_out_margin_m)
+        todo = todo[held]
+    return a, b
+
+
+def start_x_m(rng: np.random.Generator, speed_mps: NDArray[np.float64], a_m: NDArray[np.float64], cfg: InitialRanges) -> NDArray[np.float64]:
+    """Initial x_rel: the near tip of the ellipse lies speed * time_gap ahead of the CG."""
+    return -(a_m + speed_mps * rng.uniform(*cfg.start_time_gap_s, size=len(a_m)))
+
+
+def sample_episodes(rng: np.random.Generator, n: int, cfg: GenerateConfig) -> EpisodeBatch:
+    names = list(cfg.strategy_weights)
+    p = np.array([cfg.strategy_weights[k] for k in names])
+    strategy = np.array(names)[rng.choice(len(names), size=n, p=p / p.sum())]
+    a, b = sample_obstacles(rng, n, cfg.obstacle)
+    ini = cfg.initial
+    speed = rng.uniform(*ini.speed_mps, size=n)
+    x0 = np.stack(
+        [
+            start_x_m(rng, speed, a, ini),
+            rng.uniform(*ini.lateral_offset_m, size=n),
+            rng.uniform(*ini.yaw_rad, size=n),
+            speed,
+            rng.uniform(*ini.vy_mps, size=n),
+            rng.uniform(*ini.yaw_rate_radps, size=n),
+        ],
+        axis=-1,
+    )
+    return EpisodeBatch(strategy, x0, rng.uniform(*ini.friction, size=n), a, b)
+
+
+def simulate(
+    x0: NDArray[np.float64],
+    friction: NDArray[np.float64],
+    policy: Callable[[float, NDArray[np.float64]], NDArray[np.float64]],
+    params: VehicleParams,
+    sim_dt_s: float,
+    n_fine: int,
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Step all episodes together: policy(t_s, x[E, 6]) -> u[E, 2] held for sim_dt_s.
+
+    Returns states[E, n_fine + 1, 6] and the applied inputs[E, n_fine, 2], clipped to the
+    vehicle's steering and torque limits so that the recorded input is the one that acted.
+    """
+    n = len(x0)
+    states = np.empty((n, n_fine + 1, 6))
+    inputs = np.empty((n, n_fine, 2))
+    lo = np.array([-params.max_steer_rad, -params.max_brake_torque_nm])
+    hi = np.array([params.max_steer_rad, params.max_drive_torque_nm])
+    x = np.asarray(x0, dtype=np.float64)
+    states[:, 0] = x
+    for i in range(n_fine):
+        u = np.clip(policy(i * sim_dt_s, x), lo, hi)
+        inputs[:, i] = u
+        x = step(x, u, params, sim_dt_s, friction)
+        states[:, i + 1] = x
+    return states, inputs
+
+
+def full_brake_torque_nm(params: VehicleParams) -> float:
+    """Torque that decelerates the car at 1 g: the scale of the brake_fraction range."""
+    return params.mass_kg * params.gravity_mps2 * params.wheel_radius_m
+
+
+def _mixed_policy(
+    rng: np.random.Generator, episodes: EpisodeBatch, cfg: GenerateConfig, params: VehicleParams
+) -> Callable[[float, NDArray[np.float64]], NDArray[np.float64]]:
+    plan = sample_plan(rng, episodes.strategy, cfg.scripted, full_brake_torque_nm(params))
+    scripted = ScriptedDriver(plan)
+
+    def policy(t_s: float, x: NDArray[np.float64]) -> NDArray[np.float64]:
+        return scripted.action(t_s, cfg.sim_dt_s)
+
+    return policy
+
+
+def _empty_stats() -> dict[str, Any]:
+    return {
+        "episodes": {src: dict.fromkeys((*OUTCOMES, "starts_in_collision"), 0) for src in SOURCES},
+        "by_strategy": {s: dict.fromkeys(OUTCOMES, 0) for s in STRATEGIES},
+        "transitions": dict.fromkeys(SOURCES, 0),
+        "transitions_of_collision_episodes": 0,
+        "done": 0,
+        "h_next_nonneg": 0,
+    }
+
+
+def _add(stats: dict[str, Any], src: str, outcome: NDArray[np.int64], n_trans: NDArray[np.int64], batch: dict[str, NDArray[Any]]) -> None:
+    for k, v in outcome_counts(outcome).items():
+        stats["episodes"][src][k] += v
+    stats["transitions"][src] += int(n_trans.sum())
+    stats["transitions_of_collision_episodes"] += int(n_trans[outcome == 0].sum())
+    stats["done"] += int(batch["done"].sum())
+    stats["h_next_nonneg"] += int((batch["h_next"] >= 0.0).sum())
+
+
+def generate_batch(cfg: GenerateConfig, index: int, params: VehicleParams | None = None) -> tuple[dict[str, NDArray[Any]], dict[str, Any]]:
+    """Transitions and statistics of batch `index` (episodes index*batch_size ...), deterministic."""
+    params = params or VehicleParams()
+    rng = np.random.default_rng(np.random.SeedSequence(cfg.seed, spawn_key=(index,)))
+    n = min(cfg.batch_size, cfg.episodes - index * cfg.batch_size)
+    episodes = sample_episodes(rng, n, cfg)
+    policy = _mixed_policy(rng, episodes, cfg, params)
+    states, inputs = simulate(episodes.x0, episodes.friction, policy, params, cfg.sim_dt_s, cfg.fine_steps)
+
+    stats = _empty_stats()
+    parts: list[dict[str, NDArray[Any]]] = []
+    spd = cfg.steps_per_decision
+
+    def emit(src: str, st: NDArray[np.float64]) -> None:
+        batch, outcome, n_trans = build_transitions(st, inputs, episodes.a_m, episodes.b_m, spd, cfg.rules)
+        _add(stats, src, outcome, n_trans, batch)
+        parts.append(batch)
+        if src == "original":
+            for s in STRATEGIES:
+                sel = episodes.strategy == s
+                for i, name in enumerate(OUTCOMES):
+                    stats["by_strategy"][s][name] += int(np.sum(outcome[sel] == i))
+        if cfg.augment.mirror:
+            _add(stats, "mirrored", outcome, n_trans, batch)
+            parts.append(mirror_batch(batch))
+
+    emit("original", states)
+    for _ in range(cfg.augment.translations):
+        new_x0 = start_x_m(rng, episodes.x0[:, 3], episodes.a_m, cfg.initial)
+        emit("translated", translate_states(states, new_x0 - episodes.x0[:, 0]))
+    merged = {k: np.concatenate([p[k] for p in parts]).astype(FIELDS[k][0], copy=False) for k in FIELDS}
+    return merged, stats
+
+
+def _merge(total: dict[str, Any], part: dict[str, Any]) -> None:
+    for key, value in part.items():
+        if isinstance(value, dict):
+            _merge(total.setdefault(key, {}), value)
+        else:
+            total[key] = total.get(key, 0) + value
+
+
+def summarize(stats: dict[str, Any], episodes_simulated: int) -> dict[str, Any]:
+    """Counts plus the shares the issue asks for (collision mix, augmented share)."""
+    ep = stats["episodes"]
+    tr = stats["transitions"]
+    total = sum(tr.values())
+
+    def coll_share(counts: dict[str, int]) -> float:
+        n = sum(counts[o] for o in OUTCOMES)
+        return round(counts["collision"] / n, 6) if n else 0.0
+
+    all_eps = {o: sum(ep[s][o] for s in SOURCES) for o in OUTCOMES}
+    return {
+        **stats,
+        "episodes_simulated": episodes_simulated,
+        "transitions_total": total,
+        "augmented_share": round((tr["translated"] + tr["mirrored"]) / total, 6) if total else 0.0,
+        "collision_episode_share": {"original": coll_share(ep["original"]), "all": coll_share(all_eps)},
+        "collision_transition_share": round(stats["transitions_of_collision_episodes"] / total, 6) if total else 0.0,
+    }
+
+
+def git_commit(path: Path | None = None) -> dict[str, Any]:
+    """Commit of the source tree this code runs from ('unknown' outside a git checkout)."""
+    root = path or Path(__file__).resolve().parents[3]
+    try:
+        head = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True, check=True)
+        status = subprocess.run(
+            ["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
+            capture_output=True,
+            text=True,
+            check=True,
+        )
+    except (OSError, subprocess.CalledProcessError):
+        return {"git_commit": "unknown", "git_dirty": None}
+    return {"git_commit": head.stdout.strip(), "git_dirty": bool(status.stdout.strip())}
+
+
+def recipe(cfg: GenerateConfig, params: VehicleParams) -> dict[str, Any]:
+    return {
+        "generator": "reachsteer.training.reach.generate",
+        "reachsteer_version": __version__,
+        **git_commit(),
+        "config": cfg.model_dump(mode="json"),
+        "vehicle_params": dataclasses.asdict(params),
+        "held_out_obstacle_sizes_m": [list(s) for s in cfg.obstacle.held_out],
+        "u_definition": "mean of the inputs applied over the interval's sim_dt steps",
+    }
+
+
+def _batches(cfg: GenerateConfig, workers: int) -> Iterator[tuple[dict[str, NDArray[Any]], dict[str, Any]]]:
+    """Batch results in index order; up to 2 * workers batches in flight."""
+    if workers <= 1:
+        for i in range(cfg.n_batches):
+            yield generate_batch(cfg, i)
+        return
+    methods = multiprocessing.get_all_start_methods()
+    ctx = multiprocessing.get_context("fork" if "fork" in methods else "spawn")
+    with cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
+        pending: deque[cf.Future[Any]] = deque()
+        nxt = 0
+        while nxt < cfg.n_batches or pending:
+            while nxt < cfg.n_batches and len(pending) < 2 * workers:
+                pending.append(pool.submit(generate_batch, cfg, nxt))
+                nxt += 1
+            yield pending.popleft().result()
+
+
+def generate(
+    cfg: GenerateConfig,
+    out: Path | str,
+    workers: int = 1,
+    shard_size: int = 1_000_000,
+    overwrite: bool = False,
+    progress: bool = True,
+) -> DatasetManifest:
+    """Generate the dataset described by cfg into folder `out`; returns its manifest."""
+    params = VehicleParams()
+    writer = ShardWriter(out, decision_dt_s=cfg.decision_dt_s, shard_size=shard_size, overwrite=overwrite)
+    log.info("dataset_generate_start", out=str(out), episodes=cfg.episodes, seed=cfg.seed, workers=workers)
+    totals: dict[str, Any] = {}
+    with tqdm(total=cfg.episodes, unit="ep", desc="episodes", disable=not progress) as bar:
+        for batch, stats in _batches(cfg, workers):
+            writer.append(batch)
+            _merge(totals, stats)
+            bar.update(sum(stats["episodes"]["original"].values()))
+            bar.set_postfix(transitions=sum(totals["transitions"].values()), refresh=False)
+    manifest = writer.close(recipe=recipe(cfg, params), stats=summarize(totals, cfg.episodes))
+    log.info(
+        "dataset_generate_done",
+        out=str(out),
+        transitions=manifest.n_transitions,
+        collision_episode_share=manifest.stats["collision_episode_share"],
+    )
+    return manifest

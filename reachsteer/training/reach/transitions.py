@@ -1,0 +1,145 @@
+"""Fine (10 ms) trajectories in the obstacle frame -> decision-step transitions (x, u, x', h, h', done).
+
+One code path for simulated episodes, their augmented copies and recorded CAN logs, so all
+data obeys the same rules (documented in docs/dataset.md):
+
+* A transition spans `steps_per_decision` fine steps (decision_dt = steps_per_decision * sim_dt).
+  x is the state at the start of the interval, x' at its end, and u is the mean of the inputs
+  applied over the interval's fine steps (exact for inputs held over the interval).
+* Collision ends the episode at the first fine step i with h(x_i) >= 0: that transition is cut short,
+  x' = x_i (the impact state), h' = h(x_i) >= 0, u is the mean over the steps it covered, done = True.
+  An episode whose first state already collides yields no transitions.
+* Checked at decision boundaries, terminal (done = True, x' the full-interval state, h' < 0):
+  "passed" - the CG is beyond the ellipse's tip along the major axis, moving away, and h is
+  falling along the velocity (for a straight continuation h then falls for ever, so V_h(x') = h(x'));
+  "stopped" - vx <= v_stop_mps (a stopped car stays where it is, so again V_h(x') = h(x')).
+* Truncation (done = False, the learner bootstraps V_h(x')): the vehicle is more than
+  roi_lateral_m beside the ellipse (|y_rel| > b + roi_lateral_m), or the trajectory has no full
+  interval left (time limit, end of a log segment).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+from pydantic import BaseModel, ConfigDict, Field
+
+from reachsteer.controller.geometry import h_ellipse, vh_features
+
+OUTCOMES: tuple[str, ...] = ("collision", "passed", "stopped", "left_roi", "time_limit")
+_EMPTY_START = -1  # outcome code for an episode that starts in collision (no transitions)
+_ORIGIN = np.zeros(2)
+
+
+class EpisodeRules(BaseModel):
+    """When an episode ends, and whether its last transition is terminal."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    v_stop_mps: float = Field(0.5, ge=0.0, description="vx at or below this is 'stopped' (terminal)")
+    roi_lateral_m: float = Field(8.0, gt=0.0, description="|y_rel| > b + this truncates the episode")
+
+
+def build_transitions(
+    states: NDArray[np.float64],
+    inputs: NDArray[np.float64],
+    a_m: NDArray[np.float64],
+    b_m: NDArray[np.float64],
+    steps_per_decision: int,
+    rules: EpisodeRules,
+    n_steps: NDArray[np.int64] | None = None,
+) -> tuple[dict[str, NDArray[Any]], NDArray[np.int64], NDArray[np.int64]]:
+    """Transitions of a batch of episodes.
+
+    states[E, T+1, 6]: fine-step states in the obstacle frame ([x_rel, y_rel, yaw_rel, vx, vy, r]).
+    inputs[E, T, 2]: the input applied from fine step i to i+1.  a_m, b_m[E]: ellipse semi-axes.
+    n_steps[E]: valid fine steps per episode (default T).
+    Returns (batch in dataset.FIELDS layout, outcome index into OUTCOMES per episode or -1 for an
+    episode that starts in collision, number of transitions per episode).
+    """
+    states = np.asarray(states, dtype=np.float64)
+    inputs = np.asarray(inputs, dtype=np.float64)
+    n_ep, n_fine = states.shape[0], states.shape[1] - 1
+    if states.shape[2:] != (6,) or inputs.shape != (n_ep, n_fine, 2):
+        raise ValueError(f"states {states.shape} / inputs {inputs.shape}: expected [E, T+1, 6] / [E, T, 2]")
+    a = np.asarray(a_m, dtype=np.float64).reshape(n_ep)
+    b = np.asarray(b_m, dtype=np.float64).reshape(n_ep)
+    if n_steps is None:
+        n_steps = np.full(n_ep, n_fine, dtype=np.int64)
+    n_steps = np.minimum(np.asarray(n_steps, dtype=np.int64), n_fine)
+    n = int(steps_per_decision)
+    if n < 1:
+        raise ValueError(f"steps_per_decision must be >= 1, got {steps_per_decision}")
+    k_max = n_fine // n
+    k_avail = n_steps // n  # full intervals per episode
+    if k_max == 0:
+        raise ValueError(f"trajectories of {n_fine} fine steps hold no decision interval of {n} steps")
+    ep = np.arange(n_ep)
+
+    h_fine = h_ellipse(states[..., 0], states[..., 1], a[:, None], b[:, None])  # [E, T+1]
+    fine_idx = np.arange(n_fine + 1)
+    in_range = fine_idx[None, :] <= (k_avail * n)[:, None]
+    hit = (h_fine >= 0.0) & in_range
+    collided = hit.any(axis=1)
+    c_step = np.where(collided, hit.argmax(axis=1), n_fine + 1)
+
+    # Boundary checks at decision states k = 1..k_max.
+    dec = states[:, n : k_max * n + 1 : n]  # [E, k_max, 6]
+    x, y, yaw, vx, vy = (dec[..., i] for i in range(5))
+    vel_x = vx * np.cos(yaw) - vy * np.sin(yaw)  # CG velocity in the obstacle frame
+    vel_y = vx * np.sin(yaw) + vy * np.cos(yaw)
+    dh_dt = -2.0 * (x * vel_x / a[:, None] ** 2 + y * vel_y / b[:, None] ** 2)
+    passed = (np.abs(x) > a[:, None]) & (x * vel_x > 0.0) & (dh_dt <= 0.0)
+    stopped = vx <= rules.v_stop_mps
+    left = np.abs(y) > b[:, None] + rules.roi_lateral_m
+    ends = passed | stopped | left
+    k_idx = np.arange(1, k_max + 1)
+    ends &= k_idx[None, :] <= k_avail[:, None]
+    has_end = ends.any(axis=1)
+    k_end = np.where(has_end, ends.argmax(axis=1) + 1, k_avail)  # decision index of the last x'
+    kk = np.maximum(k_end - 1, 0)
+    end_code = np.where(has_end, np.select([passed[ep, kk], stopped[ep, kk]], [1, 2], 3), 4)
+
+    # A collision within the episode's intervals (at or before the boundary end) wins.
+    coll_used = collided & (c_step <= k_end * n) & (c_step > 0)
+    n_trans = np.where(coll_used, (c_step - 1) // n + 1, k_end)
+    outcome = np.where(coll_used, 0, end_code)
+    start_hit = collided & (c_step == 0)
+    n_trans = np.where(start_hit, 0, n_trans)
+    outcome = np.where(start_hit, _EMPTY_START, outcome).astype(np.int64)
+    n_trans = n_trans.astype(np.int64)
+
+    # Gather rows (episode e, interval k) for k < n_trans[e].
+    e_row = np.repeat(ep, n_trans)
+    k_row = np.arange(n_trans.sum()) - np.repeat(np.cumsum(n_trans) - n_trans, n_trans)
+    i0 = k_row * n
+    i1 = (k_row + 1) * n
+    last = k_row == n_trans[e_row] - 1
+    is_coll = last & coll_used[e_row]
+    i1 = np.where(is_coll, c_step[e_row], i1)
+    cum_u = np.concatenate([np.zeros((n_ep, 1, 2)), np.cumsum(inputs, axis=1)], axis=1)
+    u = (cum_u[e_row, i1] - cum_u[e_row, i0]) / (i1 - i0)[:, None]
+    done = is_coll | (last & np.isin(outcome[e_row], (1, 2)))
+    a_row, b_row = a[e_row], b[e_row]
+    batch = {
+        "x": _features(states[e_row, i0], a_row, b_row),
+        "u": u,
+        "x_next": _features(states[e_row, i1], a_row, b_row),
+        "h": h_fine[e_row, i0],
+        "h_next": h_fine[e_row, i1],
+        "done": done,
+    }
+    return batch, outcome, n_trans
+
+
+def _features(s: NDArray[np.float64], a: NDArray[np.float64], b: NDArray[np.float64]) -> NDArray[np.float32]:
+    """Obstacle-frame state rows (the obstacle sits at the origin, yaw 0) -> VH_FEATURES rows."""
+    return vh_features(s, _ORIGIN, 0.0, a, b).astype(np.float32)
+
+
+def outcome_counts(outcome: NDArray[np.int64]) -> dict[str, int]:
+    counts = {name: int(np.sum(outcome == i)) for i, name in enumerate(OUTCOMES)}
+    counts["starts_in_collision"] = int(np.sum(outcome == _EMPTY_START))
+    return counts

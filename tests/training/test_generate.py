@@ -1,0 +1,208 @@
+import hashlib
+import json
+
+import numpy as np
+import pytest
+from pydantic import ValidationError
+
+from reachsteer.training.reach.augment import mirror_batch, translate_states
+from reachsteer.training.reach.dataset import FIELDS, TransitionDataset
+from reachsteer.training.reach.generate import (
+    GenerateConfig,
+    full_brake_torque_nm,
+    generate,
+    generate_batch,
+    sample_obstacles,
+    simulate,
+)
+from reachsteer.training.reach.strategies import ScriptedDriver, sample_plan
+from reachsteer.training.reach.transitions import OUTCOMES, EpisodeRules, build_transitions
+from reachsteer.training.sim.vehicle import VehicleParams
+
+RULES = EpisodeRules()
+N = 10  # fine steps per decision
+
+
+def _line(x0, y0, vx, vy_world, n_fine, dt=0.01, decel=0.0):
+    """Point-mass trajectory, yaw 0: states[1, T+1, 6] and zero inputs, for hand-checkable cases."""
+    t = np.arange(n_fine + 1) * dt
+    v = np.maximum(vx - decel * t, 0.0)
+    x = x0 + np.concatenate([[0.0], np.cumsum(v[:-1] * dt)])
+    s = np.zeros((1, n_fine + 1, 6))
+    s[0, :, 0] = x
+    s[0, :, 1] = y0 + vy_world * t
+    s[0, :, 3] = v
+    s[0, :, 4] = vy_world
+    u = np.zeros((1, n_fine, 2))
+    u[0, :, 0] = np.linspace(0.0, 0.1, n_fine)  # a ramp, so the interval mean is checkable
+    return s, u
+
+
+def _first_hit(s, a, b):
+    for i, (x, y) in enumerate(s[0, :, :2]):
+        if 1.0 - (x / a) ** 2 - (y / b) ** 2 >= 0.0:
+            return i
+    return None
+
+
+def test_collision_cuts_the_interval_at_the_impact_step():
+    s, u = _line(-20.03, 0.5, 10.0, 0.0, 300)
+    batch, outcome, n_trans = build_transitions(s, u, [5.0], [4.0], N, RULES)
+    hit = _first_hit(s, 5.0, 4.0)
+    assert outcome[0] == OUTCOMES.index("collision")
+    assert n_trans[0] == (hit - 1) // N + 1 == len(batch["h"])
+    np.testing.assert_allclose(batch["x_next"][-1, :2], s[0, hit, :2], rtol=1e-6)
+    assert batch["h_next"][-1] >= 0.0 and np.all(batch["h_next"][:-1] < 0.0)
+    assert batch["done"][-1] and not batch["done"][:-1].any()
+    k = n_trans[0] - 1
+    np.testing.assert_allclose(batch["u"][-1, 0], u[0, k * N : hit, 0].mean(), rtol=1e-6)
+    np.testing.assert_allclose(batch["u"][0, 0], u[0, :N, 0].mean(), rtol=1e-6)
+    # Full intervals: x_next of one transition is x of the next.
+    np.testing.assert_array_equal(batch["x_next"][:-2], batch["x"][1:-1])
+
+
+def test_passing_is_terminal_once_beyond_the_tip_and_moving_away():
+    s, u = _line(-20.03, 4.5, 10.0, 0.0, 600)  # lateral offset 4.5 > b: never hits
+    batch, outcome, n_trans = build_transitions(s, u, [5.0], [4.0], N, RULES)
+    k_ref = next(k for k in range(1, 61) if s[0, k * N, 0] > 5.0)
+    assert outcome[0] == OUTCOMES.index("passed") and n_trans[0] == k_ref
+    assert batch["done"][-1] and batch["done"].sum() == 1
+    assert batch["x_next"][-1, 0] > 5.0 and np.all(batch["h_next"] < 0.0)
+
+
+def test_stopping_is_terminal_and_leaving_or_time_limit_truncate():
+    s, u = _line(-40.0, 0.0, 10.0, 0.0, 400, decel=8.0)  # stops after 12.5 m, 1.25 s
+    batch, outcome, n_trans = build_transitions(s, u, [5.0], [4.0], N, RULES)
+    k_ref = next(k for k in range(1, 41) if s[0, k * N, 3] <= RULES.v_stop_mps)
+    assert outcome[0] == OUTCOMES.index("stopped") and n_trans[0] == k_ref and batch["done"][-1]
+
+    s, u = _line(-40.0, 3.0, 10.0, 6.0, 400)  # drifts sideways out of the region
+    batch, outcome, n_trans = build_transitions(s, u, [5.0], [4.0], N, RULES)
+    k_ref = next(k for k in range(1, 41) if abs(s[0, k * N, 1]) > 4.0 + RULES.roi_lateral_m)
+    assert outcome[0] == OUTCOMES.index("left_roi") and n_trans[0] == k_ref and not batch["done"].any()
+
+    s, u = _line(-80.0, 0.0, 10.0, 0.0, 200)  # 2 s are not enough to reach the obstacle
+    batch, outcome, n_trans = build_transitions(s, u, [5.0], [4.0], N, RULES)
+    assert outcome[0] == OUTCOMES.index("time_limit") and n_trans[0] == 20 and not batch["done"].any()
+
+    # Only the first n_steps of a trajectory count (a log segment that ends early).
+    batch, outcome, n_trans = build_transitions(s, u, [5.0], [4.0], N, RULES, n_steps=np.array([95]))
+    assert n_trans[0] == 9
+
+
+def test_episode_starting_in_collision_yields_nothing():
+    s, u = _line(0.0, 0.0, 10.0, 0.0, 100)
+    batch, outcome, n_trans = build_transitions(s, u, [5.0], [4.0], N, RULES)
+    assert n_trans[0] == 0 and outcome[0] == -1 and len(batch["h"]) == 0
+
+
+def _run(plan, x0, n_fine=400):
+    drv = ScriptedDriver(plan)
+    return simulate(x0, np.full(len(x0), 0.8), lambda t, x: drv.action(t, 0.01), VehicleParams(), 0.01, n_fine)
+
+
+def _rows_close(b1, b2, atol=1e-4):
+    assert len(b1["h"]) == len(b2["h"])
+    for k in FIELDS:
+        np.testing.assert_allclose(b1[k].astype(np.float64), b2[k].astype(np.float64), atol=atol, err_msg=k)
+
+
+def test_mirror_and_translation_match_direct_simulation():
+    rng = np.random.default_rng(5)
+    n = 64
+    kinds = rng.choice(["swerve", "brake_steer", "nothing"], size=n)
+    plan = sample_plan(rng, kinds, GenerateConfig().scripted, full_brake_torque_nm(VehicleParams()))
+    a, b = np.full(n, 7.0), np.full(n, 4.0)
+    x0 = np.column_stack(
+        [rng.uniform(-40, -15, n), rng.uniform(-5, 5, n), rng.uniform(-0.1, 0.1, n), rng.uniform(8, 16, n),
+         rng.uniform(-0.2, 0.2, n), rng.uniform(-0.05, 0.05, n)]
+    )
+    states, inputs = _run(plan, x0)
+    base, outcome, _ = build_transitions(states, inputs, a, b, N, RULES)
+    assert len(set(outcome.tolist())) >= 2  # the check covers more than one kind of ending
+
+    # Mirror: simulate the mirrored start with mirrored steering.
+    mx0 = x0 * np.array([1, -1, -1, 1, -1, -1])
+    mplan = type(plan)(**{**plan.__dict__, "steer_dir": -plan.steer_dir})
+    ms, mi = _run(mplan, mx0)
+    direct, m_outcome, _ = build_transitions(ms, mi, a, b, N, RULES)
+    np.testing.assert_array_equal(m_outcome, outcome)
+    _rows_close(mirror_batch(base), direct)
+
+    # Translation: start further away or closer, same manoeuvre; h recomputed, not copied.
+    dx = rng.uniform(-8.0, 8.0, n)
+    shifted, s_outcome, _ = build_transitions(translate_states(states, dx), inputs, a, b, N, RULES)
+    ts, ti = _run(plan, x0 + np.column_stack([dx, np.zeros((n, 5))]))
+    direct, d_outcome, _ = build_transitions(ts, ti, a, b, N, RULES)
+    np.testing.assert_array_equal(s_outcome, d_outcome)
+    _rows_close(shifted, direct)
+    assert not np.array_equal(s_outcome, outcome)  # the shift changed some endings
+
+
+def _tiny(**kw):
+    return GenerateConfig(episodes=300, batch_size=128, seed=11, horizon_s=5.0, **kw)
+
+
+def _digest(root):
+    h = hashlib.sha256()
+    for p in sorted(root.rglob("*")):
+        if p.is_file():
+            h.update(p.relative_to(root).as_posix().encode())
+            h.update(p.read_bytes())
+    return h.hexdigest()
+
+
+def test_same_seed_same_bytes_any_worker_count(tmp_path):
+    generate(_tiny(), tmp_path / "a", workers=1, shard_size=5000, progress=False)
+    generate(_tiny(), tmp_path / "b", workers=2, shard_size=5000, progress=False)
+    assert _digest(tmp_path / "a") == _digest(tmp_path / "b")
+    generate(_tiny().model_copy(update={"seed": 12}), tmp_path / "c", workers=1, shard_size=5000, progress=False)
+    assert _digest(tmp_path / "a") != _digest(tmp_path / "c")
+
+
+def test_manifest_recipe_and_stats_describe_the_data(tmp_path):
+    cfg = _tiny()
+    m = generate(cfg, tmp_path / "ds", workers=1, shard_size=4000, progress=False)
+    ds = TransitionDataset(tmp_path / "ds")
+    assert ds.manifest.decision_dt_s == pytest.approx(0.1)
+    assert ds.manifest.recipe["config"] == json.loads(cfg.model_dump_json())
+    assert ds.manifest.recipe["git_commit"]
+    st = m.stats
+    assert st["transitions_total"] == len(ds) == sum(st["transitions"].values())
+    done = sum(int(s["done"].sum()) for s in ds.iter_shards())
+    h_hit = sum(int((s["h_next"] >= 0).sum()) for s in ds.iter_shards())
+    assert st["done"] == done and st["h_next_nonneg"] == h_hit
+    assert sum(st["episodes"]["original"][o] for o in OUTCOMES) + st["episodes"]["original"]["starts_in_collision"] == 300
+    # Every h_next >= 0 is a terminal transition; every terminal is a collision, pass or stop.
+    for s in ds.iter_shards():
+        assert np.all(s["done"][s["h_next"] >= 0])
+        np.testing.assert_allclose(s["h"], 1 - (s["x"][:, 0] / s["x"][:, 6]) ** 2 - (s["x"][:, 1] / s["x"][:, 7]) ** 2, rtol=1e-5, atol=1e-5)
+    n_orig = st["transitions"]["original"]
+    assert st["transitions"]["mirrored"] == n_orig + st["transitions"]["translated"]
+    assert st["augmented_share"] == pytest.approx(1 - n_orig / st["transitions_total"], abs=1e-6)
+    assert 0.0 < st["collision_episode_share"]["original"] < 1.0
+
+
+def test_held_out_obstacle_size_is_never_drawn():
+    cfg = GenerateConfig()
+    a, b = sample_obstacles(np.random.default_rng(0), 200_000, cfg.obstacle)
+    near = (np.abs(a - 6.5) <= 0.25) & (np.abs(b - 4.5) <= 0.25)
+    assert not near.any() and np.all(b <= a)
+    assert a.min() < 5.0 and a.max() > 8.0 and b.min() < 4.0 and b.max() > 5.0  # covers 5x4 .. 8x5 and beyond
+    batch, _ = generate_batch(GenerateConfig(episodes=256, batch_size=256, horizon_s=2.0), 0)
+    assert not ((np.abs(batch["x"][:, 6] - 6.5) <= 0.25) & (np.abs(batch["x"][:, 7] - 4.5) <= 0.25)).any()
+
+
+@pytest.mark.parametrize(
+    ("update", "field"),
+    [
+        ({"decision_dt_s": 0.015}, "decision_dt_s"),
+        ({"initial": {"speed_mps": (16.0, 8.0)}}, "speed_mps"),
+        ({"strategy_weights": {"teleport": 1.0}}, "teleport"),
+        ({"scripted": {"steer_rate_radps": (0.0, 1.0)}}, "steer_rate_radps"),
+        ({"episodes": 0}, "episodes"),
+    ],
+)
+def test_bad_config_names_the_field(update, field):
+    with pytest.raises(ValidationError, match=field):
+        GenerateConfig(**update)
