@@ -41,13 +41,20 @@ from reachsteer.training.reach.strategies import (
     check_ranges,
     sample_plan,
 )
-from reachsteer.training.reach.transitions import OUTCOMES, EpisodeRules, build_transitions, outcome_counts
+from reachsteer.training.reach.transitions import (
+    OUTCOMES,
+    EpisodeRules,
+    add_stats,
+    build_transitions,
+    empty_stats,
+    merge_stats,
+    summarize,
+)
 from reachsteer.training.sim.vehicle import VehicleParams, step
 
 log = structlog.get_logger(__name__)
 
 STRATEGIES: tuple[str, ...] = SCRIPTED
-SOURCES: tuple[str, ...] = ("original", "translated", "mirrored")
 
 
 class InitialRanges(BaseModel):
@@ -244,26 +251,6 @@ def _mixed_policy(
     return policy
 
 
-def _empty_stats() -> dict[str, Any]:
-    return {
-        "episodes": {src: dict.fromkeys((*OUTCOMES, "starts_in_collision"), 0) for src in SOURCES},
-        "by_strategy": {s: dict.fromkeys(OUTCOMES, 0) for s in STRATEGIES},
-        "transitions": dict.fromkeys(SOURCES, 0),
-        "transitions_of_collision_episodes": 0,
-        "done": 0,
-        "h_next_nonneg": 0,
-    }
-
-
-def _add(stats: dict[str, Any], src: str, outcome: NDArray[np.int64], n_trans: NDArray[np.int64], batch: dict[str, NDArray[Any]]) -> None:
-    for k, v in outcome_counts(outcome).items():
-        stats["episodes"][src][k] += v
-    stats["transitions"][src] += int(n_trans.sum())
-    stats["transitions_of_collision_episodes"] += int(n_trans[outcome == 0].sum())
-    stats["done"] += int(batch["done"].sum())
-    stats["h_next_nonneg"] += int((batch["h_next"] >= 0.0).sum())
-
-
 def generate_batch(cfg: GenerateConfig, index: int, params: VehicleParams | None = None) -> tuple[dict[str, NDArray[Any]], dict[str, Any]]:
     """Transitions and statistics of batch `index` (episodes index*batch_size ...), deterministic."""
     params = params or VehicleParams()
@@ -273,13 +260,13 @@ def generate_batch(cfg: GenerateConfig, index: int, params: VehicleParams | None
     policy = _mixed_policy(rng, episodes, cfg, params)
     states, inputs = simulate(episodes.x0, episodes.friction, policy, params, cfg.sim_dt_s, cfg.fine_steps)
 
-    stats = _empty_stats()
+    stats = empty_stats(STRATEGIES)
     parts: list[dict[str, NDArray[Any]]] = []
     spd = cfg.steps_per_decision
 
     def emit(src: str, st: NDArray[np.float64]) -> None:
         batch, outcome, n_trans = build_transitions(st, inputs, episodes.a_m, episodes.b_m, spd, cfg.rules)
-        _add(stats, src, outcome, n_trans, batch)
+        add_stats(stats, src, outcome, n_trans, batch)
         parts.append(batch)
         if src == "original":
             for s in STRATEGIES:
@@ -287,7 +274,7 @@ def generate_batch(cfg: GenerateConfig, index: int, params: VehicleParams | None
                 for i, name in enumerate(OUTCOMES):
                     stats["by_strategy"][s][name] += int(np.sum(outcome[sel] == i))
         if cfg.augment.mirror:
-            _add(stats, "mirrored", outcome, n_trans, batch)
+            add_stats(stats, "mirrored", outcome, n_trans, batch)
             parts.append(mirror_batch(batch))
 
     emit("original", states)
@@ -296,35 +283,6 @@ def generate_batch(cfg: GenerateConfig, index: int, params: VehicleParams | None
         emit("translated", translate_states(states, new_x0 - episodes.x0[:, 0]))
     merged = {k: np.concatenate([p[k] for p in parts]).astype(FIELDS[k][0], copy=False) for k in FIELDS}
     return merged, stats
-
-
-def _merge(total: dict[str, Any], part: dict[str, Any]) -> None:
-    for key, value in part.items():
-        if isinstance(value, dict):
-            _merge(total.setdefault(key, {}), value)
-        else:
-            total[key] = total.get(key, 0) + value
-
-
-def summarize(stats: dict[str, Any], episodes_simulated: int) -> dict[str, Any]:
-    """Counts plus the shares the issue asks for (collision mix, augmented share)."""
-    ep = stats["episodes"]
-    tr = stats["transitions"]
-    total = sum(tr.values())
-
-    def coll_share(counts: dict[str, int]) -> float:
-        n = sum(counts[o] for o in OUTCOMES)
-        return round(counts["collision"] / n, 6) if n else 0.0
-
-    all_eps = {o: sum(ep[s][o] for s in SOURCES) for o in OUTCOMES}
-    return {
-        **stats,
-        "episodes_simulated": episodes_simulated,
-        "transitions_total": total,
-        "augmented_share": round((tr["translated"] + tr["mirrored"]) / total, 6) if total else 0.0,
-        "collision_episode_share": {"original": coll_share(ep["original"]), "all": coll_share(all_eps)},
-        "collision_transition_share": round(stats["transitions_of_collision_episodes"] / total, 6) if total else 0.0,
-    }
 
 
 def git_commit(path: Path | None = None) -> dict[str, Any]:
@@ -389,10 +347,10 @@ def generate(
     with tqdm(total=cfg.episodes, unit="ep", desc="episodes", disable=not progress) as bar:
         for batch, stats in _batches(cfg, workers):
             writer.append(batch)
-            _merge(totals, stats)
+            merge_stats(totals, stats)
             bar.update(sum(stats["episodes"]["original"].values()))
             bar.set_postfix(transitions=sum(totals["transitions"].values()), refresh=False)
-    manifest = writer.close(recipe=recipe(cfg, params), stats=summarize(totals, cfg.episodes))
+    manifest = writer.close(recipe=recipe(cfg, params), stats=summarize(totals, episodes_simulated=cfg.episodes))
     log.info(
         "dataset_generate_done",
         out=str(out),

@@ -29,6 +29,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from reachsteer.controller.geometry import h_ellipse, vh_features
 
 OUTCOMES: tuple[str, ...] = ("collision", "passed", "stopped", "left_roi", "time_limit")
+SOURCES: tuple[str, ...] = ("original", "translated", "mirrored")  # where a transition came from
 _EMPTY_START = -1  # outcome code for an episode that starts in collision (no transitions)
 _ORIGIN = np.zeros(2)
 
@@ -143,3 +144,57 @@ def outcome_counts(outcome: NDArray[np.int64]) -> dict[str, int]:
     counts = {name: int(np.sum(outcome == i)) for i, name in enumerate(OUTCOMES)}
     counts["starts_in_collision"] = int(np.sum(outcome == _EMPTY_START))
     return counts
+
+
+def empty_stats(strategies: tuple[str, ...] = ()) -> dict[str, Any]:
+    """Counters of a dataset (plain dicts of ints, so worker processes can send them)."""
+    return {
+        "episodes": {src: dict.fromkeys((*OUTCOMES, "starts_in_collision"), 0) for src in SOURCES},
+        "by_strategy": {s: dict.fromkeys(OUTCOMES, 0) for s in strategies},
+        "transitions": dict.fromkeys(SOURCES, 0),
+        "transitions_of_collision_episodes": 0,
+        "done": 0,
+        "h_next_nonneg": 0,
+    }
+
+
+def add_stats(
+    stats: dict[str, Any], source: str, outcome: NDArray[np.int64], n_trans: NDArray[np.int64], batch: dict[str, NDArray[Any]]
+) -> None:
+    for k, v in outcome_counts(outcome).items():
+        stats["episodes"][source][k] += v
+    stats["transitions"][source] += int(n_trans.sum())
+    stats["transitions_of_collision_episodes"] += int(n_trans[outcome == 0].sum())
+    stats["done"] += int(batch["done"].sum())
+    stats["h_next_nonneg"] += int((batch["h_next"] >= 0.0).sum())
+
+
+def merge_stats(total: dict[str, Any], part: dict[str, Any]) -> None:
+    for key, value in part.items():
+        if isinstance(value, dict):
+            merge_stats(total.setdefault(key, {}), value)
+        else:
+            total[key] = total.get(key, 0) + value
+
+
+def summarize(stats: dict[str, Any], **extra: Any) -> dict[str, Any]:
+    """Counts plus the shares the manifest reports (collision mix, augmented share)."""
+    ep = stats["episodes"]
+    tr = stats["transitions"]
+    total = sum(tr.values())
+
+    def share(num: int, den: int) -> float:
+        return round(num / den, 6) if den else 0.0
+
+    def coll_share(counts: dict[str, int]) -> float:
+        return share(counts["collision"], sum(counts[o] for o in OUTCOMES))
+
+    all_eps = {o: sum(ep[s][o] for s in SOURCES) for o in OUTCOMES}
+    return {
+        **stats,
+        **extra,
+        "transitions_total": total,
+        "augmented_share": share(tr["translated"] + tr["mirrored"], total),
+        "collision_episode_share": {"original": coll_share(ep["original"]), "all": coll_share(all_eps)},
+        "collision_transition_share": share(stats["transitions_of_collision_episodes"], total),
+    }
