@@ -18,7 +18,6 @@ import concurrent.futures as cf
 import dataclasses
 import math
 import multiprocessing
-import subprocess
 from collections import deque
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -33,6 +32,7 @@ from tqdm import tqdm
 from reachsteer import __version__
 from reachsteer.training.reach.augment import mirror_batch, translate_states
 from reachsteer.training.reach.dataset import FIELDS, DatasetManifest, ShardWriter
+from reachsteer.training.reach.provenance import git_commit
 from reachsteer.training.reach.strategies import (
     SCRIPTED,
     Range,
@@ -283,22 +283,6 @@ def generate_batch(cfg: GenerateConfig, index: int, params: VehicleParams | None
         emit("translated", translate_states(states, new_x0 - episodes.x0[:, 0]))
     merged = {k: np.concatenate([p[k] for p in parts]).astype(FIELDS[k][0], copy=False) for k in FIELDS}
     return merged, stats
-
-
-def git_commit(path: Path | None = None) -> dict[str, Any]:
-    """Commit of the source tree this code runs from ('unknown' outside a git checkout)."""
-    root = path or Path(__file__).resolve().parents[3]
-    try:
-        head = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True, check=True)
-        status = subprocess.run(
-            ["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
-            capture_output=True,
-            text=True,
-            check=True,
-        )
-    except (OSError, subprocess.CalledProcessError):
-        return {"git_commit": "unknown", "git_dirty": None}
-    return {"git_commit": head.stdout.strip(), "git_dirty": bool(status.stdout.strip())}
 
 
 def recipe(cfg: GenerateConfig, params: VehicleParams) -> dict[str, Any]:

@@ -41,7 +41,7 @@ class ScriptedRanges(BaseModel):
     counter_ratio: Range = Field((0.0, 1.2), description="counter-steer amplitude / swerve amplitude")
     counter_hold_s: Range = (0.2, 1.5)
     brake_onset_s: Range = (0.0, 1.8)
-    brake_fraction: Range = Field((0.3, 1.1), description="brake torque / (m g r_wheel)")
+    brake_fraction: Range = Field((0.3, 0.95), description="brake torque / (m g r_wheel); 0.95 stays inside the DBC torque range")
     brake_build_s: Range = Field((0.1, 0.4), description="time for the brake torque to build up")
 
     @model_validator(mode="after")
