@@ -206,3 +206,25 @@ def test_held_out_obstacle_size_is_never_drawn():
 def test_bad_config_names_the_field(update, field):
     with pytest.raises(ValidationError, match=field):
         GenerateConfig(**update)
+
+
+def test_cli_generate_info_and_errors(tmp_path, capsys):
+    from reachsteer.cli import main
+
+    cfg = tmp_path / "recipe.toml"
+    cfg.write_text('horizon_s = 3.0\nbatch_size = 32\n[augment]\ntranslations = 1\n')
+    argv = ["dataset", "generate", "--out", str(tmp_path / "ds"), "--episodes", "40", "--seed", "4"]
+    assert main(argv + ["--config", str(cfg), "--workers", "1", "--no-progress"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    ds = TransitionDataset(tmp_path / "ds")
+    assert summary["transitions"] == len(ds) > 0
+    rc = ds.manifest.recipe["config"]
+    assert (rc["episodes"], rc["seed"], rc["horizon_s"], rc["augment"]["translations"]) == (40, 4, 3.0, 1)
+    assert main(["dataset", "info", str(tmp_path / "ds")]) == 0
+    assert json.loads(capsys.readouterr().out)["transitions"] == len(ds)
+    # An existing dataset is not replaced by accident; a bad field is named.
+    assert main(argv + ["--workers", "1", "--no-progress"]) == 1
+    assert "already holds a dataset" in capsys.readouterr().err
+    cfg.write_text("horizon_s = -1.0\n")
+    assert main(argv + ["--config", str(cfg), "--overwrite", "--no-progress"]) == 1
+    assert "horizon_s" in capsys.readouterr().err

@@ -55,11 +55,26 @@ def _load_config(path: Path | None) -> dict[str, Any]:
     return json.loads(text)
 
 
+def _configure_logging() -> None:
+    """JSON log lines on stderr; stdout carries only the command's JSON summary."""
+    import structlog
+
+    structlog.configure(
+        processors=[
+            structlog.processors.add_log_level,
+            structlog.processors.TimeStamper(fmt="iso", utc=True),
+            structlog.processors.JSONRenderer(),
+        ],
+        logger_factory=structlog.PrintLoggerFactory(file=sys.stderr),
+    )
+
+
 def main(args: argparse.Namespace) -> int:
     from pydantic import ValidationError
 
     from reachsteer.training.reach.dataset import DatasetError
 
+    _configure_logging()
     try:
         if args.dataset_command == "generate":
             return _generate(args)
