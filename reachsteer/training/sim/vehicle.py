@@ -12,11 +12,15 @@ Design (docs/vehicle.md has the reasoning and the parameter sources):
   (abs_force_fraction of the peak mu*Fz). The slip ratio that produces that force is eq 26/28
   inverted (`wheel_states`). Combined slip: friction ellipse, the lateral force is scaled by
   sqrt(1 - (Fx/(mu*Fz))^2).
-- Static plus dynamic load transfer from the longitudinal demand and the centripetal
-  acceleration r*vx (the state carries no acceleration, and roll dynamics lag it anyway).
-- Integration: linearly implicit Euler in (vy, r) with the tires' secant stiffness as the
-  Jacobian (stable at standstill and at 10 ms), explicit vx with a no-reversal rule for
-  brakes and resistances, trapezoidal pose update. eq 30 is the explicit limit of this.
+- Static plus dynamic load transfer: a_x as the fixed point of loads -> capped longitudinal
+  forces -> a_x, a_y = r*vx (the state carries no acceleration; roll dynamics lag the rest).
+- Brakes and rolling resistance oppose each wheel's rolling direction, ramped in over
+  standstill_band_mps (continuous Coulomb friction): a braked car at rest stays at rest.
+- Integration: one linearly implicit theta-step per sub-step in (vx, vy, r), the Jacobian
+  from the tires' tangent cornering stiffness (clipped at 0 past the peak) and the brakes'
+  secant coefficient; theta = 1/2 (second order) except for modes stiffer than 2/h (low
+  speed), where theta rises just enough to keep them from flipping sign. Trapezoidal pose
+  update. eq 30 is the explicit Euler limit of this.
 """
 
 from __future__ import annotations
@@ -158,9 +162,44 @@ _PACKED_FIELDS: tuple[str, ...] = tuple(f.name for f in dataclasses.fields(Vehic
 assert _PACKED_FIELDS[_P_G] == "gravity_mps2" and _PACKED_FIELDS[_P_KX] == "slip_stiffness_coeff"
 
 # Rows of the per-wheel scratch the force routine fills: normal load, slip angle,
-# longitudinal and lateral tire force (wheel frame), wheel-plane speed.
-_W_FZ, _W_ALPHA, _W_FX, _W_FY, _W_VL = range(5)
-_W_ROWS = 5
+# longitudinal and lateral tire force (wheel frame), wheel-plane speed, and two
+# intermediates: drive-minus-brake force and the signed rolling-resistance coefficient.
+_W_FZ, _W_ALPHA, _W_FX, _W_FY, _W_VL, _W_FDRV, _W_RR = range(7)
+WHEEL_ROWS = 7
+_LOAD_ITERATIONS = 3  # fixed point a_x -> loads -> ABS-capped forces -> a_x contracts by ~0.15
+
+
+@numba.njit(cache=True)
+def _wheel_geometry(i, cd, sd, p):  # noqa: ANN001, ANN202 - numba kernel
+    """(x_i, y_i, cos, sin of the wheel angle, is_front) for wheel i in FL, FR, RL, RR."""
+    if i < 2:
+        half_track = 0.5 * p[_P_WF]
+        return p[_P_LA], half_track if i == 0 else -half_track, cd, sd, True
+    half_track = 0.5 * p[_P_WR]
+    return -p[_P_LB], half_track if i == 2 else -half_track, 1.0, 0.0, False
+
+
+@numba.njit(cache=True)
+def _wheel_load(i, ax, ay, p):  # noqa: ANN001, ANN202 - numba kernel
+    """Static plus transferred normal load of wheel i for body accelerations ax, ay.
+
+    Transfers are capped where a wheel would lift, so the four loads always sum to m*g.
+    """
+    m = p[_P_M]
+    g = p[_P_G]
+    wheelbase = p[_P_LA] + p[_P_LB]
+    h = p[_P_H]
+    fz_static_f = 0.5 * m * g * p[_P_LB] / wheelbase
+    fz_static_r = 0.5 * m * g * p[_P_LA] / wheelbase
+    dfz_long = min(max(0.5 * m * ax * h / wheelbase, -fz_static_f), fz_static_r)
+    if i < 2:
+        fz_axle = fz_static_f - dfz_long
+        dfz_lat = m * ay * h * p[_P_ROLLF] / p[_P_WF]
+    else:
+        fz_axle = fz_static_r + dfz_long
+        dfz_lat = m * ay * h * (1.0 - p[_P_ROLLF]) / p[_P_WR]
+    dfz_lat = min(max(dfz_lat, -fz_axle), fz_axle)
+    return fz_axle - dfz_lat if i % 2 == 0 else fz_axle + dfz_lat
 
 
 @numba.njit(cache=True)
@@ -169,16 +208,11 @@ def _forces(vx, vy, r, delta, torque, mu, p, wheel):  # noqa: ANN001, ANN202 - n
 
     The one implementation of the forces: step, derivatives and wheel_states all call it.
     Fills wheel[_W_*, 0..3] (FL, FR, RL, RR). Returns (Fx, Fy, Mz, D00, D01, D02, D11, D12, D22):
-    D is the symmetric matrix with (Fx, Fy, Mz) ~ -D @ (vx, vy, r) for the dissipative forces
-    (tire side force, brakes, rolling resistance, drag), built from secant coefficients
-    (force / speed), so it is positive semi-definite; the step kernel uses it as the Jacobian.
+    D is the symmetric positive semi-definite matrix with d(Fx, Fy, Mz)/d(vx, vy, r) ~ -D for
+    the dissipative forces: tire side force (tangent stiffness, >= 0), brakes and rolling
+    resistance (secant: force / speed), drag. The step uses it as the Jacobian.
     """
     m = p[_P_M]
-    la = p[_P_LA]
-    lb = p[_P_LB]
-    wheelbase = la + lb
-    h = p[_P_H]
-    g = p[_P_G]
     rw = p[_P_RW]
     eta = p[_P_ABS]
     cy = p[_P_CY]
@@ -191,26 +225,35 @@ def _forces(vx, vy, r, delta, torque, mu, p, wheel):  # noqa: ANN001, ANN202 - n
     brake_nm = min(max(-torque, 0.0), p[_P_TBMAX])
     cd = math.cos(delta)
     sd = math.sin(delta)
-
-    # Load transfer from estimated accelerations: the longitudinal demand (capped at what
-    # the tires can carry) and the centripetal part r*vx of the lateral acceleration.
-    # Transfers are capped where a wheel would lift, so the four loads always sum to m*g.
-    a_cap = eta * mu * g
-    ax_est = (drive_nm - brake_nm * min(max(vx / band, -1.0), 1.0)) / (rw * m)
-    ax_est = min(max(ax_est, -a_cap), a_cap)
-    ay_est = min(max(r * vx, -mu * g), mu * g)
-    fz_static_f = 0.5 * m * g * lb / wheelbase
-    fz_static_r = 0.5 * m * g * la / wheelbase
-    dfz_long = 0.5 * m * ax_est * h / wheelbase
-    dfz_long = min(max(dfz_long, -fz_static_f), fz_static_r)
-    fz_axle_f = fz_static_f - dfz_long  # per wheel, before lateral transfer
-    fz_axle_r = fz_static_r + dfz_long
-    dfz_lat_f = m * ay_est * h * p[_P_ROLLF] / p[_P_WF]
-    dfz_lat_f = min(max(dfz_lat_f, -fz_axle_f), fz_axle_f)
-    dfz_lat_r = m * ay_est * h * (1.0 - p[_P_ROLLF]) / p[_P_WR]
-    dfz_lat_r = min(max(dfz_lat_r, -fz_axle_r), fz_axle_r)
-
     drag_coeff = 0.5 * p[_P_RHO] * p[_P_CDA] * abs(vx)
+
+    # Longitudinal demand per wheel: a quasi-static wheel passes its torque to the road; brake
+    # and rolling resistance oppose the rolling, ramped in over a small speed band (Coulomb
+    # friction made continuous at standstill).
+    for i in range(4):
+        xi, yi, ci, si, front = _wheel_geometry(i, cd, sd, p)
+        v_long = ci * vx + si * vy + (xi * si - yi * ci) * r
+        roll_dir = min(max(v_long / band, -1.0), 1.0)
+        drive_share = p[_P_DRIVEF] if front else 1.0 - p[_P_DRIVEF]
+        brake_share = p[_P_BRAKEF] if front else 1.0 - p[_P_BRAKEF]
+        wheel[_W_VL, i] = v_long
+        wheel[_W_FDRV, i] = 0.5 * (drive_nm * drive_share - brake_nm * brake_share * roll_dir) / rw
+        wheel[_W_RR, i] = p[_P_FRR] * roll_dir
+
+    # Load transfer: a_x from the ABS/TCS-capped longitudinal forces it itself shapes (fixed
+    # point), a_y = r*vx, the centripetal part (exact in steady cornering; the state carries
+    # no acceleration and roll dynamics lag the rest).
+    ay = min(max(r * vx, -mu * p[_P_G]), mu * p[_P_G])
+    ax = 0.0
+    for _ in range(_LOAD_ITERATIONS):
+        fx_total = -drag_coeff * vx
+        for i in range(4):
+            fz = _wheel_load(i, ax, ay, p)
+            cap = eta * mu * fz
+            fx_i = min(max(wheel[_W_FDRV, i] - wheel[_W_RR, i] * fz, -cap), cap)
+            fx_total += fx_i * (cd if i < 2 else 1.0)
+        ax = fx_total / m
+
     fx_sum = -drag_coeff * vx
     fy_sum = 0.0
     mz = 0.0
@@ -221,48 +264,25 @@ def _forces(vx, vy, r, delta, torque, mu, p, wheel):  # noqa: ANN001, ANN202 - n
     d12 = 0.0
     d22 = 0.0
     for i in range(4):
-        front = i < 2
-        left = i % 2 == 0
-        if front:
-            xi = la
-            yi = 0.5 * p[_P_WF] if left else -0.5 * p[_P_WF]
-            fz = fz_axle_f + (-dfz_lat_f if left else dfz_lat_f)
-            fz0 = fz_static_f
-            ky_coeff = p[_P_KYF]
-            ci = cd
-            si = sd
-            t_drive = drive_nm * 0.5 * p[_P_DRIVEF]
-            t_brake = brake_nm * 0.5 * p[_P_BRAKEF]
-        else:
-            xi = -lb
-            yi = 0.5 * p[_P_WR] if left else -0.5 * p[_P_WR]
-            fz = fz_axle_r + (-dfz_lat_r if left else dfz_lat_r)
-            fz0 = fz_static_r
-            ky_coeff = p[_P_KYR]
-            ci = 1.0
-            si = 0.0
-            t_drive = drive_nm * 0.5 * (1.0 - p[_P_DRIVEF])
-            t_brake = brake_nm * 0.5 * (1.0 - p[_P_BRAKEF])
-
+        xi, yi, ci, si, front = _wheel_geometry(i, cd, sd, p)
+        fz = _wheel_load(i, ax, ay, p)
+        fz0 = _wheel_load(i, 0.0, 0.0, p)
         # wheel-centre velocity in the wheel frame; (ci, si, lever_*) map (vx, vy, r) onto it
         lever_long = xi * si - yi * ci
         lever_lat = xi * ci + yi * si
-        v_long = ci * vx + si * vy + lever_long * r
+        v_long = wheel[_W_VL, i]
         v_lat = -si * vx + ci * vy + lever_lat * r
         u_reg = max(abs(v_long), vmin)
         alpha = -math.atan(v_lat / u_reg)
 
-        # longitudinal: quasi-static wheel; brake and rolling resistance oppose the rolling,
-        # ramped over a small speed band (Coulomb friction made continuous at standstill)
-        roll_dir = min(max(v_long / band, -1.0), 1.0)
-        demand = t_drive / rw - (t_brake / rw + p[_P_FRR] * fz) * roll_dir
         fmax = mu * fz
         cap = eta * fmax
-        fx = min(max(demand, -cap), cap)
-        c_long = abs(fx) / max(abs(v_long), band) if (t_drive == 0.0 and fx * v_long < 0.0) else 0.0
+        fx = min(max(wheel[_W_FDRV, i] - wheel[_W_RR, i] * fz, -cap), cap)
+        resistive = fx * v_long < 0.0 and not (drive_nm > 0.0 and wheel[_W_FDRV, i] > 0.0)
+        c_long = abs(fx) / max(abs(v_long), band) if resistive else 0.0
 
         # lateral: eqs 27/29 with B from the load-dependent cornering stiffness
-        ky_norm = ky_coeff * max(1.0 - p[_P_KYDEG] * (fz - fz0) / fz0, 0.2)
+        ky_norm = (p[_P_KYF] if front else p[_P_KYR]) * max(1.0 - p[_P_KYDEG] * (fz - fz0) / fz0, 0.2)
         b = ky_norm / (cy * mu)
         ellipse = math.sqrt(max(1.0 - (fx / fmax) ** 2, 0.0)) if fmax > 0.0 else 0.0
         frac, slope = mf_fraction_and_slope(b * alpha, cy, ey)
@@ -288,80 +308,87 @@ def _forces(vx, vy, r, delta, torque, mu, p, wheel):  # noqa: ANN001, ANN202 - n
         wheel[_W_ALPHA, i] = alpha
         wheel[_W_FX, i] = fx
         wheel[_W_FY, i] = fy
-        wheel[_W_VL, i] = v_long
 
     return fx_sum, fy_sum, mz, d00, d01, d02, d11, d12, d22
 
 
 @numba.njit(cache=True)
-def _step_kernel(x, u, mu, p, dt_s, n_sub, out):  # noqa: ANN001, ANN202 - numba kernel
+def advance_nb(x_in, delta, torque, mu, p, dt_s, n_sub, wheel, x_out):  # noqa: ANN001, ANN201 - numba kernel
+    """One vehicle, one step, for use inside other numba kernels (e.g. a fused driver loop).
+
+    x_in, x_out: float64[6] (may be the same array); p: VehicleParams.packed; n_sub from
+    substeps(params, dt_s); wheel: float64[WHEEL_ROWS, 4] scratch, reusable across calls.
+    Inputs are not validated here: `step` is the checked entry point.
+    """
     m = p[_P_M]
     iz = p[_P_IZ]
     h = dt_s / n_sub
-    wheel = np.empty((_W_ROWS, 4))
+    px = x_in[0]
+    py = x_in[1]
+    yaw = x_in[2]
+    vx = x_in[3]
+    vy = x_in[4]
+    r = x_in[5]
+    for _ in range(n_sub):
+        fx, fy, mz, d00, d01, d02, d11, d12, d22 = _forces(vx, vy, r, delta, torque, mu, p, wheel)
+        f0 = h * (fx / m + r * vy)
+        f1 = h * (fy / m - r * vx)
+        f2 = h * mz / iz
+        # Linearly implicit theta step: (I - theta*h*J) dv = h*f, J = -diag(1/m, 1/m, 1/Iz) D
+        # + body-frame terms. theta = 1/2 (second order) unless the stiffest mode (bounded
+        # by the trace) has h*lambda > 2, then the smallest theta that keeps every mode's
+        # amplification in [0, 1): no sign flips, no numerical oscillation.
+        h_lam = h * (d00 / m + d11 / m + d22 / iz)
+        th = 1.0 - 1.0 / h_lam if h_lam > 2.0 else 0.5
+        th *= h
+        a00 = 1.0 + th * d00 / m
+        a01 = th * (d01 / m - r)
+        a02 = th * (d02 / m - vy)
+        a10 = th * (d01 / m + r)
+        a11 = 1.0 + th * d11 / m
+        a12 = th * (d12 / m + vx)
+        a20 = th * d02 / iz
+        a21 = th * d12 / iz
+        a22 = 1.0 + th * d22 / iz
+        c00 = a11 * a22 - a12 * a21
+        c01 = a02 * a21 - a01 * a22
+        c02 = a01 * a12 - a02 * a11
+        inv_det = 1.0 / (a00 * c00 + a10 * c01 + a20 * c02)
+        vx_new = vx + (c00 * f0 + c01 * f1 + c02 * f2) * inv_det
+        vy_new = vy + ((a12 * a20 - a10 * a22) * f0 + (a00 * a22 - a02 * a20) * f1 + (a02 * a10 - a00 * a12) * f2) * inv_det
+        r_new = r + ((a10 * a21 - a11 * a20) * f0 + (a01 * a20 - a00 * a21) * f1 + (a00 * a11 - a01 * a10) * f2) * inv_det
+        if not torque > 0.0 and vx * vx_new < 0.0:
+            vx_new = 0.0  # without drive nothing reverses the travel direction
+        # flush speeds far below any physical meaning: exact standstill, no denormals
+        vx_new = vx_new if abs(vx_new) > 1e-9 else 0.0
+        vy_new = vy_new if abs(vy_new) > 1e-9 else 0.0
+        r_new = r_new if abs(r_new) > 1e-9 else 0.0
+        yaw_new = yaw + 0.5 * h * (r + r_new)
+        yaw_mid = 0.5 * (yaw + yaw_new)
+        vx_mid = 0.5 * (vx + vx_new)
+        vy_mid = 0.5 * (vy + vy_new)
+        c = math.cos(yaw_mid)
+        s = math.sin(yaw_mid)
+        px += h * (vx_mid * c - vy_mid * s)
+        py += h * (vx_mid * s + vy_mid * c)
+        yaw = yaw_new
+        vx = vx_new
+        vy = vy_new
+        r = r_new
+    x_out[0] = px
+    x_out[1] = py
+    x_out[2] = yaw
+    x_out[3] = vx
+    x_out[4] = vy
+    x_out[5] = r
+
+
+@numba.njit(cache=True)
+def _step_kernel(x, u, mu, p, dt_s, n_sub, out):  # noqa: ANN001, ANN202 - numba kernel
+    wheel = np.empty((WHEEL_ROWS, 4))
     n_mu = mu.shape[0]
     for k in range(x.shape[0]):
-        px = x[k, 0]
-        py = x[k, 1]
-        yaw = x[k, 2]
-        vx = x[k, 3]
-        vy = x[k, 4]
-        r = x[k, 5]
-        delta = u[k, 0]
-        torque = u[k, 1]
-        mu_k = mu[k if n_mu > 1 else 0]
-        for _ in range(n_sub):
-            fx, fy, mz, d00, d01, d02, d11, d12, d22 = _forces(vx, vy, r, delta, torque, mu_k, p, wheel)
-            f0 = h * (fx / m + r * vy)
-            f1 = h * (fy / m - r * vx)
-            f2 = h * mz / iz
-            # Linearly implicit theta step: (I - theta*h*J) dv = h*f, J = -diag(1/m, 1/m, 1/Iz) D
-            # + body-frame terms. theta = 1/2 (second order) unless the stiffest mode (bounded
-            # by the trace) has h*lambda > 2, then the smallest theta that keeps every mode's
-            # amplification in [0, 1): no sign flips, no numerical oscillation.
-            h_lam = h * (d00 / m + d11 / m + d22 / iz)
-            th = 1.0 - 1.0 / h_lam if h_lam > 2.0 else 0.5
-            th *= h
-            a00 = 1.0 + th * d00 / m
-            a01 = th * (d01 / m - r)
-            a02 = th * (d02 / m - vy)
-            a10 = th * (d01 / m + r)
-            a11 = 1.0 + th * d11 / m
-            a12 = th * (d12 / m + vx)
-            a20 = th * d02 / iz
-            a21 = th * d12 / iz
-            a22 = 1.0 + th * d22 / iz
-            c00 = a11 * a22 - a12 * a21
-            c01 = a02 * a21 - a01 * a22
-            c02 = a01 * a12 - a02 * a11
-            inv_det = 1.0 / (a00 * c00 + a10 * c01 + a20 * c02)
-            vx_new = vx + (c00 * f0 + c01 * f1 + c02 * f2) * inv_det
-            vy_new = vy + ((a12 * a20 - a10 * a22) * f0 + (a00 * a22 - a02 * a20) * f1 + (a02 * a10 - a00 * a12) * f2) * inv_det
-            r_new = r + ((a10 * a21 - a11 * a20) * f0 + (a01 * a20 - a00 * a21) * f1 + (a00 * a11 - a01 * a10) * f2) * inv_det
-            if not torque > 0.0 and vx * vx_new < 0.0:
-                vx_new = 0.0  # without drive nothing reverses the travel direction
-            # flush speeds far below any physical meaning: exact standstill, no denormals
-            vx_new = vx_new if abs(vx_new) > 1e-9 else 0.0
-            vy_new = vy_new if abs(vy_new) > 1e-9 else 0.0
-            r_new = r_new if abs(r_new) > 1e-9 else 0.0
-            yaw_new = yaw + 0.5 * h * (r + r_new)
-            yaw_mid = 0.5 * (yaw + yaw_new)
-            vx_mid = 0.5 * (vx + vx_new)
-            vy_mid = 0.5 * (vy + vy_new)
-            c = math.cos(yaw_mid)
-            s = math.sin(yaw_mid)
-            px += h * (vx_mid * c - vy_mid * s)
-            py += h * (vx_mid * s + vy_mid * c)
-            yaw = yaw_new
-            vx = vx_new
-            vy = vy_new
-            r = r_new
-        out[k, 0] = px
-        out[k, 1] = py
-        out[k, 2] = yaw
-        out[k, 3] = vx
-        out[k, 4] = vy
-        out[k, 5] = r
+        advance_nb(x[k], u[k, 0], u[k, 1], mu[k if n_mu > 1 else 0], p, dt_s, n_sub, wheel, out[k])
 
 
 @numba.njit(cache=True)
@@ -424,6 +451,11 @@ def _prepare(x: ArrayLike, u: ArrayLike, params: VehicleParams, mu: ArrayLike | 
     return _Batch(lead, xf, uf, muf)
 
 
+def substeps(params: VehicleParams, dt_s: float) -> int:
+    """Number of equal sub-steps `step` splits dt_s into (each <= params.max_substep_s)."""
+    return max(1, math.ceil(dt_s / params.max_substep_s - 1e-9))
+
+
 def step(
     x: ArrayLike, u: ArrayLike, params: VehicleParams, dt_s: float, mu: ArrayLike | None = None
 ) -> NDArray[np.float64]:
@@ -437,7 +469,7 @@ def step(
     if not (math.isfinite(dt) and dt > 0.0):
         raise ValueError(f"dt_s must be finite and > 0, got {dt_s!r}")
     batch = _prepare(x, u, params, mu)
-    n_sub = max(1, math.ceil(dt / params.max_substep_s - 1e-9))
+    n_sub = substeps(params, dt)
     out = np.empty_like(batch.x)
     _step_kernel(batch.x, batch.u, batch.mu, params.packed, dt, n_sub, out)
     return out.reshape(batch.lead + (STATE_DIM,))
@@ -454,7 +486,7 @@ def derivatives(
     n = batch.x.shape[0]
     xdot = np.empty((n, STATE_DIM))
     accel = np.empty((n, 2))
-    wheels = np.empty((n, _W_ROWS, 4))
+    wheels = np.empty((n, WHEEL_ROWS, 4))
     _derivative_kernel(batch.x, batch.u, batch.mu, params.packed, xdot, accel, wheels)
     return xdot.reshape(batch.lead + (STATE_DIM,)), accel.reshape(batch.lead + (2,))
 
@@ -481,7 +513,7 @@ def wheel_states(
     """
     batch = _prepare(x, u, params, mu)
     n = batch.x.shape[0]
-    wheels = np.empty((n, _W_ROWS, 4))
+    wheels = np.empty((n, WHEEL_ROWS, 4))
     _derivative_kernel(batch.x, batch.u, batch.mu, params.packed, np.empty((n, STATE_DIM)), np.empty((n, 2)), wheels)
     mu_w = np.broadcast_to(batch.mu.reshape(-1, 1), (n, 4))
     slip = _slip_ratio_kernel(wheels[:, _W_FX], wheels[:, _W_FZ], np.ascontiguousarray(mu_w), params.packed)
