@@ -228,3 +228,39 @@ def test_cli_generate_info_and_errors(tmp_path, capsys):
     cfg.write_text("horizon_s = -1.0\n")
     assert main(argv + ["--config", str(cfg), "--overwrite", "--no-progress"]) == 1
     assert "horizon_s" in capsys.readouterr().err
+
+
+def test_driver_strategy_reproduces_the_episode_runner():
+    """A driver-model episode of the generator equals the project's episode runner for the same
+    driver, insight, perception distance and obstacle (the runner starts at the origin instead)."""
+    import dataclasses
+
+    from reachsteer.training.reach.generate import EpisodeBatch, _mixed_policy
+    from reachsteer.training.sim.driver import DriverParams
+    from reachsteer.training.sim.episode import run_episodes
+    from reachsteer.training.sim.scenario import ScenarioParams
+
+    fixed = {"t_m_s": 0.4, "t_n1_s": 0.2, "t_n2_s": 0.1, "k_lambda": 12.0, "l_s_m": 20.0, "sigma_rad": 0.0, "alpha_vd": 1.0}
+    cfg = GenerateConfig(driver={"params": {k: (v, v) for k, v in fixed.items()}, "cai": (0.4, 0.4), "perception_gap_m": (15.0, 15.0)})
+    a, b, v0, start_gap, y0, mu = 8.0, 5.0, 12.5, 27.5, 1.0, 0.8
+    episodes = EpisodeBatch(
+        strategy=np.array(["driver"]),
+        x0=np.array([[-(a + start_gap), y0, 0.0, v0, 0.0, 0.0]]),
+        friction=np.array([mu]),
+        a_m=np.array([a]),
+        b_m=np.array([b]),
+    )
+    params = VehicleParams()
+    policy = _mixed_policy(np.random.default_rng(0), episodes, cfg, params)
+    states, inputs = simulate(episodes.x0, episodes.friction, policy, params, 0.01, 300)
+
+    capped = dataclasses.replace(params, max_brake_torque_nm=0.95 * full_brake_torque_nm(params))
+    scenario = ScenarioParams(obstacle_a_m=a, obstacle_b_m=b, obstacle_y_m=-y0, gap_m=15.0, v0_mps=v0, pre_event_s=(start_gap - 15.0) / v0, mu=mu)
+    ref = run_episodes(scenario, DriverParams(**fixed), 0.4, vehicle_params=capped, duration_s=3.0)
+    n = 300 if not ref.outcome.collided[0] else int(round(ref.outcome.t_collision_s[0] / 0.01))
+    np.testing.assert_allclose(inputs[0, :n], ref.trajectory.u_d[0, :n], atol=1e-9)
+    track = states[0, : n + 1].copy()
+    track[:, 0] += a + start_gap  # the runner's car starts at X = 0
+    track[:, 1] -= y0
+    np.testing.assert_allclose(track, ref.trajectory.x[0, : n + 1], atol=1e-6)
+    assert np.ptp(inputs[0, :n, 0]) > 0.02  # the driver did steer

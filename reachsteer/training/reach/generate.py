@@ -50,11 +50,13 @@ from reachsteer.training.reach.transitions import (
     merge_stats,
     summarize,
 )
+from reachsteer.training.sim.driver import ROBUSTNESS_RANGES, DriverModel, DriverParams, Obstacle
 from reachsteer.training.sim.vehicle import VehicleParams, step
+from reachsteer.training.sim.vh_proxy import GeometricVh
 
 log = structlog.get_logger(__name__)
 
-STRATEGIES: tuple[str, ...] = SCRIPTED
+STRATEGIES: tuple[str, ...] = (*SCRIPTED, "driver")
 
 
 class InitialRanges(BaseModel):
@@ -107,6 +109,38 @@ class AugmentConfig(BaseModel):
     translations: int = Field(2, ge=0, description="shifted copies per episode (new start gap drawn as for originals)")
 
 
+class DriverRanges(BaseModel):
+    """The driver-model strategy (training/sim/driver.py, paper eqs 13-20) with random drivers.
+
+    `params` are uniform ranges of DriverParams fields (default: driver.ROBUSTNESS_RANGES, T_m up
+    to 0.75 s); the driver perceives the obstacle once the CG is `perception_gap_m` or less before
+    its near tip (along the obstacle's x) and then avoids it with insight CAI ~ U(cai); the
+    preferred side is left or right 50/50. V_h inside the driver model is the geometric proxy
+    (`vh_proxy.GeometricVh`, each episode's friction) until a learned network is plugged in.
+    """
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    params: dict[str, Range] = Field(default_factory=lambda: dict(ROBUSTNESS_RANGES))
+    cai: Range = Field((0.2, 0.9), description="collision-avoidance insight (paper V.A: U(0.2, 0.9))")
+    perception_gap_m: Range = Field((5.0, 40.0), description="CG to near tip when the obstacle is perceived")
+
+    @model_validator(mode="after")
+    def _valid(self) -> DriverRanges:
+        check_ranges(self)
+        unknown = set(self.params) - set(DriverParams.model_fields)
+        if unknown:
+            raise ValueError(f"params: unknown DriverParams fields {sorted(unknown)}")
+        for name, (lo, hi) in self.params.items():
+            if not lo <= hi:
+                raise ValueError(f"params.{name}: lower bound {lo} exceeds upper bound {hi}")
+            DriverParams(**{name: lo})  # the driver model's own limits name the field
+            DriverParams(**{name: hi})
+        if not 0.0 <= self.cai[0] and self.cai[1] <= 1.0:
+            raise ValueError("cai must lie in [0, 1]")
+        return self
+
+
 class GenerateConfig(BaseModel):
     """Everything that determines a generated dataset (recorded in the manifest's recipe)."""
 
@@ -121,9 +155,10 @@ class GenerateConfig(BaseModel):
     initial: InitialRanges = Field(default_factory=InitialRanges)
     obstacle: ObstacleRanges = Field(default_factory=ObstacleRanges)
     strategy_weights: dict[str, float] = Field(
-        default_factory=lambda: {"nothing": 0.08, "swerve": 0.47, "brake": 0.15, "brake_steer": 0.30}
+        default_factory=lambda: {"nothing": 0.06, "swerve": 0.38, "brake": 0.12, "brake_steer": 0.24, "driver": 0.20}
     )
     scripted: ScriptedRanges = Field(default_factory=ScriptedRanges)
+    driver: DriverRanges = Field(default_factory=DriverRanges)
     augment: AugmentConfig = Field(default_factory=AugmentConfig)
     rules: EpisodeRules = Field(default_factory=EpisodeRules)
 
@@ -239,14 +274,48 @@ def full_brake_torque_nm(params: VehicleParams) -> float:
     return params.mass_kg * params.gravity_mps2 * params.wheel_radius_m
 
 
+def _driver_policy(
+    rng: np.random.Generator, episodes: EpisodeBatch, idx: NDArray[np.int64], cfg: GenerateConfig, params: VehicleParams
+) -> Callable[[NDArray[np.float64]], NDArray[np.float64]]:
+    """Driver-model inputs for the episodes `idx` of the batch: f(x_all[E, 6]) -> u[len(idx), 2]."""
+    n = len(idx)
+    ranges = cfg.driver
+    draws = {k: rng.uniform(lo, hi, size=n) for k, (lo, hi) in ranges.params.items()}
+    side = np.where(rng.random(n) < 0.5, "left", "right")
+    drivers = [DriverParams(**{k: float(v[i]) for k, v in draws.items()}, preferred_side=side[i]) for i in range(n)]
+    cai = rng.uniform(*ranges.cai, size=n)
+    gap = rng.uniform(*ranges.perception_gap_m, size=n)
+    seeds = rng.integers(0, 2**62, size=n)
+    a, b = episodes.a_m[idx], episodes.b_m[idx]
+    obstacle = Obstacle(np.zeros((n, 2)), np.zeros(n), a, b)
+    # Braking torque capped like the scripted brakes: beyond about m g r the ABS adds nothing.
+    torque_limits = (-cfg.scripted.brake_fraction[1] * full_brake_torque_nm(params), params.max_drive_torque_nm)
+    model = DriverModel(drivers, n, cfg.sim_dt_s, GeometricVh(mu=episodes.friction[idx]), seeds, torque_limits)
+    model.reset(episodes.x0[idx], episodes.x0[idx, 3])
+    perceived = np.zeros(n, dtype=bool)
+
+    def act(x: NDArray[np.float64]) -> NDArray[np.float64]:
+        xs = x[idx]
+        perceived[:] |= -xs[:, 0] - a <= gap
+        return model.step(xs, obstacle, perceived, cai).u_d
+
+    return act
+
+
 def _mixed_policy(
     rng: np.random.Generator, episodes: EpisodeBatch, cfg: GenerateConfig, params: VehicleParams
 ) -> Callable[[float, NDArray[np.float64]], NDArray[np.float64]]:
-    plan = sample_plan(rng, episodes.strategy, cfg.scripted, full_brake_torque_nm(params))
+    """One policy for the batch: scripted plans everywhere, driver-model inputs where drawn."""
+    plan = sample_plan(rng, np.where(episodes.strategy == "driver", "nothing", episodes.strategy), cfg.scripted, full_brake_torque_nm(params))
     scripted = ScriptedDriver(plan)
+    idx = np.flatnonzero(episodes.strategy == "driver")
+    driver = _driver_policy(rng, episodes, idx, cfg, params) if len(idx) else None
 
     def policy(t_s: float, x: NDArray[np.float64]) -> NDArray[np.float64]:
-        return scripted.action(t_s, cfg.sim_dt_s)
+        u = scripted.action(t_s, cfg.sim_dt_s)
+        if driver is not None:
+            u[idx] = driver(x)
+        return u
 
     return policy
 
