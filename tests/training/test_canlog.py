@@ -33,7 +33,7 @@ def episodes():
     plan = sample_plan(rng, kinds, GenerateConfig().scripted, full_brake_torque_nm(params))
     x0 = np.array([[-30.0, 1.0, 0.05, 12.5, 0.0, 0.0], [-28.0, -2.0, -0.05, 14.0, 0.1, 0.02], [-40.0, 0.5, 0.0, 10.0, 0.0, 0.0]])
     drv = ScriptedDriver(plan)
-    states, inputs = simulate(x0, np.full(3, 0.8), lambda t, x: drv.action(t, DT), params, DT, N_FINE)
+    states, inputs = simulate(x0, np.full(3, 0.8), lambda t, x, active: drv.action(t, DT), params, DT, N_FINE)
     return states, inputs
 
 

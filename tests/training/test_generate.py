@@ -98,7 +98,7 @@ def test_episode_starting_in_collision_yields_nothing():
 
 def _run(plan, x0, n_fine=400):
     drv = ScriptedDriver(plan)
-    return simulate(x0, np.full(len(x0), 0.8), lambda t, x: drv.action(t, 0.01), VehicleParams(), 0.01, n_fine)
+    return simulate(x0, np.full(len(x0), 0.8), lambda t, x, active: drv.action(t, 0.01), VehicleParams(), 0.01, n_fine)
 
 
 def _rows_close(b1, b2, atol=1e-4):
@@ -264,3 +264,15 @@ def test_driver_strategy_reproduces_the_episode_runner():
     track[:, 1] -= y0
     np.testing.assert_allclose(track, ref.trajectory.x[0, : n + 1], atol=1e-6)
     assert np.ptp(inputs[0, :n, 0]) > 0.02  # the driver did steer
+
+
+def test_stopping_ended_episodes_early_changes_no_transition(monkeypatch):
+    from reachsteer.training.reach import transitions
+
+    cfg = GenerateConfig(episodes=200, batch_size=200, seed=8)
+    early, early_stats = generate_batch(cfg, 0)
+    monkeypatch.setattr(transitions.EndTracker, "update", lambda self, i, x: np.zeros(len(x), dtype=bool))
+    full, full_stats = generate_batch(cfg, 0)
+    assert early_stats == full_stats and sum(full_stats["episodes"]["translated"].values()) == 400
+    for k in FIELDS:
+        np.testing.assert_array_equal(early[k], full[k], err_msg=k)

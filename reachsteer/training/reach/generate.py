@@ -43,6 +43,7 @@ from reachsteer.training.reach.strategies import (
 )
 from reachsteer.training.reach.transitions import (
     OUTCOMES,
+    EndTracker,
     EpisodeRules,
     add_stats,
     build_transitions,
@@ -241,30 +242,47 @@ def sample_episodes(rng: np.random.Generator, n: int, cfg: GenerateConfig) -> Ep
     return EpisodeBatch(strategy, x0, rng.uniform(*ini.friction, size=n), a, b)
 
 
+Policy = Callable[[float, NDArray[np.float64], NDArray[np.bool_]], NDArray[np.float64]]
+
+
 def simulate(
     x0: NDArray[np.float64],
     friction: NDArray[np.float64],
-    policy: Callable[[float, NDArray[np.float64]], NDArray[np.float64]],
+    policy: Policy,
     params: VehicleParams,
     sim_dt_s: float,
     n_fine: int,
+    tracker: EndTracker | None = None,
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """Step all episodes together: policy(t_s, x[E, 6]) -> u[E, 2] held for sim_dt_s.
+    """Step all episodes together: policy(t_s, x[E, 6], active[E]) -> u[E, 2] held for sim_dt_s.
 
     Returns states[E, n_fine + 1, 6] and the applied inputs[E, n_fine, 2], clipped to the
     vehicle's steering and torque limits so that the recorded input is the one that acted.
+    With a tracker, episodes that have ended in all their copies are no longer stepped (their
+    state is held; no transition reads it) and the loop stops when none is left.
     """
     n = len(x0)
     states = np.empty((n, n_fine + 1, 6))
-    inputs = np.empty((n, n_fine, 2))
+    inputs = np.zeros((n, n_fine, 2))
     lo = np.array([-params.max_steer_rad, -params.max_brake_torque_nm])
     hi = np.array([params.max_steer_rad, params.max_drive_torque_nm])
+    friction = np.asarray(friction, dtype=np.float64)
     x = np.asarray(x0, dtype=np.float64)
     states[:, 0] = x
+    active = np.ones(n, dtype=bool)
     for i in range(n_fine):
-        u = np.clip(policy(i * sim_dt_s, x), lo, hi)
+        if tracker is not None:
+            active = ~tracker.update(i, x)
+            if not active.any():
+                states[:, i + 1 :] = x[:, None]
+                break
+        u = np.clip(policy(i * sim_dt_s, x, active), lo, hi)
         inputs[:, i] = u
-        x = step(x, u, params, sim_dt_s, friction)
+        if active.all():
+            x = step(x, u, params, sim_dt_s, friction)
+        else:
+            x = x.copy()
+            x[active] = step(x[active], u[active], params, sim_dt_s, friction[active])
         states[:, i + 1] = x
     return states, inputs
 
@@ -295,6 +313,7 @@ def _driver_policy(
     perceived = np.zeros(n, dtype=bool)
 
     def act(x: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Steps every driver (the model has no per-car skip); the caller skips when none is active."""
         xs = x[idx]
         perceived[:] |= -xs[:, 0] - a <= gap
         return model.step(xs, obstacle, perceived, cai).u_d
@@ -304,16 +323,16 @@ def _driver_policy(
 
 def _mixed_policy(
     rng: np.random.Generator, episodes: EpisodeBatch, cfg: GenerateConfig, params: VehicleParams
-) -> Callable[[float, NDArray[np.float64]], NDArray[np.float64]]:
+) -> Policy:
     """One policy for the batch: scripted plans everywhere, driver-model inputs where drawn."""
     plan = sample_plan(rng, np.where(episodes.strategy == "driver", "nothing", episodes.strategy), cfg.scripted, full_brake_torque_nm(params))
     scripted = ScriptedDriver(plan)
     idx = np.flatnonzero(episodes.strategy == "driver")
     driver = _driver_policy(rng, episodes, idx, cfg, params) if len(idx) else None
 
-    def policy(t_s: float, x: NDArray[np.float64]) -> NDArray[np.float64]:
+    def policy(t_s: float, x: NDArray[np.float64], active: NDArray[np.bool_]) -> NDArray[np.float64]:
         u = scripted.action(t_s, cfg.sim_dt_s)
-        if driver is not None:
+        if driver is not None and active[idx].any():
             u[idx] = driver(x)
         return u
 
@@ -327,11 +346,18 @@ def generate_batch(cfg: GenerateConfig, index: int, params: VehicleParams | None
     n = min(cfg.batch_size, cfg.episodes - index * cfg.batch_size)
     episodes = sample_episodes(rng, n, cfg)
     policy = _mixed_policy(rng, episodes, cfg, params)
-    states, inputs = simulate(episodes.x0, episodes.friction, policy, params, cfg.sim_dt_s, cfg.fine_steps)
+    spd = cfg.steps_per_decision
+    # Shifted copies redraw the start gap as originals do; drawn first so that the simulation
+    # can stop each episode once every copy of it has ended.
+    shifts = np.column_stack(
+        [np.zeros(n)]
+        + [start_x_m(rng, episodes.x0[:, 3], episodes.a_m, cfg.initial) - episodes.x0[:, 0] for _ in range(cfg.augment.translations)]
+    )
+    tracker = EndTracker(shifts, episodes.a_m, episodes.b_m, spd, cfg.rules)
+    states, inputs = simulate(episodes.x0, episodes.friction, policy, params, cfg.sim_dt_s, cfg.fine_steps, tracker)
 
     stats = empty_stats(STRATEGIES)
     parts: list[dict[str, NDArray[Any]]] = []
-    spd = cfg.steps_per_decision
 
     def emit(src: str, st: NDArray[np.float64]) -> None:
         batch, outcome, n_trans = build_transitions(st, inputs, episodes.a_m, episodes.b_m, spd, cfg.rules)
@@ -347,9 +373,8 @@ def generate_batch(cfg: GenerateConfig, index: int, params: VehicleParams | None
             parts.append(mirror_batch(batch))
 
     emit("original", states)
-    for _ in range(cfg.augment.translations):
-        new_x0 = start_x_m(rng, episodes.x0[:, 3], episodes.a_m, cfg.initial)
-        emit("translated", translate_states(states, new_x0 - episodes.x0[:, 0]))
+    for j in range(1, shifts.shape[1]):
+        emit("translated", translate_states(states, shifts[:, j]))
     merged = {k: np.concatenate([p[k] for p in parts]).astype(FIELDS[k][0], copy=False) for k in FIELDS}
     return merged, stats
 

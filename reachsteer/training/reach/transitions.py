@@ -88,13 +88,7 @@ def build_transitions(
 
     # Boundary checks at decision states k = 1..k_max.
     dec = states[:, n : k_max * n + 1 : n]  # [E, k_max, 6]
-    x, y, yaw, vx, vy = (dec[..., i] for i in range(5))
-    vel_x = vx * np.cos(yaw) - vy * np.sin(yaw)  # CG velocity in the obstacle frame
-    vel_y = vx * np.sin(yaw) + vy * np.cos(yaw)
-    dh_dt = -2.0 * (x * vel_x / a[:, None] ** 2 + y * vel_y / b[:, None] ** 2)
-    passed = (np.abs(x) > a[:, None]) & (x * vel_x > 0.0) & (dh_dt <= 0.0)
-    stopped = vx <= rules.v_stop_mps
-    left = np.abs(y) > b[:, None] + rules.roi_lateral_m
+    passed, stopped, left = boundary_ends(dec, a[:, None], b[:, None], rules)
     ends = passed | stopped | left
     k_idx = np.arange(1, k_max + 1)
     ends &= k_idx[None, :] <= k_avail[:, None]
@@ -133,6 +127,48 @@ def build_transitions(
         "done": done,
     }
     return batch, outcome, n_trans
+
+
+def boundary_ends(
+    s: NDArray[np.float64], a: NDArray[np.float64], b: NDArray[np.float64], rules: EpisodeRules
+) -> tuple[NDArray[np.bool_], NDArray[np.bool_], NDArray[np.bool_]]:
+    """(passed, stopped, left_roi) for obstacle-frame states s[..., 6] at decision boundaries."""
+    x, y, yaw, vx, vy = (s[..., i] for i in range(5))
+    vel_x = vx * np.cos(yaw) - vy * np.sin(yaw)  # CG velocity in the obstacle frame
+    vel_y = vx * np.sin(yaw) + vy * np.cos(yaw)
+    dh_dt = -2.0 * (x * vel_x / a**2 + y * vel_y / b**2)
+    passed = (np.abs(x) > a) & (x * vel_x > 0.0) & (dh_dt <= 0.0)
+    stopped = vx <= rules.v_stop_mps
+    left = np.abs(y) > b + rules.roi_lateral_m
+    return passed, stopped, left
+
+
+class EndTracker:
+    """While a batch is simulated: which episodes have ended in every copy shifted along x by
+    shifts_m[E, C] (copy 0 is usually the original, shift 0), by build_transitions' rules.
+
+    Such an episode need not be simulated further: no copy of it reads the later states.
+    """
+
+    def __init__(
+        self, shifts_m: NDArray[np.float64], a_m: NDArray[np.float64], b_m: NDArray[np.float64], steps_per_decision: int, rules: EpisodeRules
+    ):
+        self.shifts = np.asarray(shifts_m, dtype=np.float64)
+        self.a = np.asarray(a_m, dtype=np.float64)[:, None]
+        self.b = np.asarray(b_m, dtype=np.float64)[:, None]
+        self.n = int(steps_per_decision)
+        self.rules = rules
+        self.ended = np.zeros(self.shifts.shape, dtype=bool)
+
+    def update(self, i: int, x: NDArray[np.float64]) -> NDArray[np.bool_]:
+        """Record fine-step state i (x[E, 6], obstacle frame, unshifted); returns ended-in-all-copies[E]."""
+        xs = x[:, None, :].repeat(self.shifts.shape[1], axis=1)
+        xs[..., 0] += self.shifts
+        self.ended |= h_ellipse(xs[..., 0], xs[..., 1], self.a, self.b) >= 0.0
+        if i > 0 and i % self.n == 0:
+            passed, stopped, left = boundary_ends(xs, self.a, self.b, self.rules)
+            self.ended |= passed | stopped | left
+        return self.ended.all(axis=1)
 
 
 def _features(s: NDArray[np.float64], a: NDArray[np.float64], b: NDArray[np.float64]) -> NDArray[np.float32]:
