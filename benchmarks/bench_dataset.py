@@ -10,8 +10,8 @@ the worker count (what the simulation alone costs at perfect scaling); `write` -
 same number of bytes (what storing the data alone costs on this disk). Reported: median
 transitions per second including augmentation and writing, generation time over each baseline,
 the projected time for the paper's 31 million samples, and the peak resident memory of the main
-process and of the largest worker (resource.getrusage; the total is at most main + workers x
-worker).  --target N picks the episode count that gives about N transitions.
+process and of the largest worker (resource.getrusage), and the peak of their sum (sampled
+from /proc every 0.2 s).  --target N picks the episode count that gives about N transitions.
 """
 
 from __future__ import annotations
@@ -24,6 +24,7 @@ import resource
 import shutil
 import statistics
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -35,6 +36,48 @@ from reachsteer.training.sim.vehicle import VehicleParams, step
 
 PAPER_SAMPLES = 31_000_000
 BYTES_PER_TRANSITION = sum(np.dtype(dt).itemsize * (w or 1) for dt, w in FIELDS.values())
+
+
+class PeakRss:
+    """Samples the summed resident memory of this process and its children (Linux /proc)."""
+
+    def __init__(self, period_s: float = 0.2):
+        self.period_s = period_s
+        self.peak_mib = 0.0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    @staticmethod
+    def _rss_mib(pid: int | str) -> float:
+        try:
+            for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1]) / 1024
+        except OSError:
+            pass
+        return 0.0
+
+    def _children(self) -> list[str]:
+        out: list[str] = []
+        for task in Path("/proc/self/task").iterdir():
+            try:
+                out += (task / "children").read_text().split()
+            except OSError:
+                pass
+        return out
+
+    def _run(self) -> None:
+        while not self._stop.wait(self.period_s):
+            total = self._rss_mib("self") + sum(self._rss_mib(c) for c in self._children())
+            self.peak_mib = max(self.peak_mib, total)
+
+    def __enter__(self) -> PeakRss:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join()
 
 
 def _baseline_write_s(n: int, root: Path) -> float:
@@ -98,14 +141,17 @@ def main() -> None:
         for r in range(args.repeats):
             out = scratch / f"ds{r}"
             cfg = GenerateConfig(episodes=episodes, seed=args.seed + r)
-            t0 = time.perf_counter()
-            m = generate(cfg, out, workers=args.workers, progress=False)
-            gen_s = time.perf_counter() - t0
+            with PeakRss() as rss:
+                t0 = time.perf_counter()
+                m = generate(cfg, out, workers=args.workers, progress=False)
+                gen_s = time.perf_counter() - t0
             n = m.n_transitions
             shutil.rmtree(out)
             base_s = _baseline_write_s(n, scratch / "baseline")
             phys_s = _physics_s(cfg, args.workers)
-            runs.append({"transitions": n, "gen_s": gen_s, "baseline_write_s": base_s, "physics_s": phys_s, "stats": m.stats})
+            runs.append(
+                {"transitions": n, "gen_s": gen_s, "baseline_write_s": base_s, "physics_s": phys_s, "peak_total_mib": rss.peak_mib, "stats": m.stats}
+            )
             print(
                 f"run {r}: {n} transitions in {gen_s:.1f} s ({n / gen_s:,.0f}/s); "
                 f"baselines: physics {phys_s:.1f} s, write {base_s:.1f} s"
@@ -130,11 +176,15 @@ def main() -> None:
         "generation_over_physics_baseline": round(phys_ratio, 2),
         "generation_over_write_baseline": round(ratio, 2),
         "projected_s_for_31M": round(PAPER_SAMPLES / rate, 1),
+        "peak_rss_sum_main_and_workers_mib": round(max(run["peak_total_mib"] for run in runs), 1),
         "peak_rss_main_mib": round(main_kib / 1024, 1),
         "peak_rss_largest_worker_mib": round(child_kib / 1024, 1),
         "collision_episode_share": last["collision_episode_share"],
         "collision_transition_share": last["collision_transition_share"],
         "augmented_share": last["augmented_share"],
+        "episodes_by_source": last["episodes"],
+        "original_episodes_by_strategy": last["by_strategy"],
+        "transitions_by_source": last["transitions"],
     }
     print(json.dumps(result, indent=2))
     if args.json:
