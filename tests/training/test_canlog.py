@@ -174,3 +174,23 @@ def test_missing_log_and_bad_config_are_refused(tmp_path):
     with pytest.raises(ValueError, match="translate_m"):
         LogImportConfig(translate_m=(5.0, -5.0))
 
+
+
+def test_cli_from_log(tmp_path, episodes, capsys):
+    import json
+
+    from reachsteer.cli import main
+
+    states, inputs = episodes
+    logs = [tmp_path / "a.blf", tmp_path / "b.asc"]
+    for p in logs:
+        _write(p, _frames(CanCodec(), states, inputs))
+    cfg = tmp_path / "import.json"
+    cfg.write_text(json.dumps({"mirror": False}))
+    assert main(["dataset", "from-log", *map(str, logs), "--out", str(tmp_path / "ds"), "--config", str(cfg), "--no-progress"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    ds = TransitionDataset(tmp_path / "ds")
+    assert summary["transitions"] == len(ds) == 2 * _direct(states, inputs, LogImportConfig().rules)[2].sum()
+    assert [entry["log"] for entry in ds.manifest.stats["logs"]] == ["a.blf", "b.asc"]
+    assert main(["dataset", "from-log", str(tmp_path / "missing.blf"), "--out", str(tmp_path / "ds2")]) == 1
+    assert "missing.blf" in capsys.readouterr().err

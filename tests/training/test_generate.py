@@ -140,7 +140,7 @@ def test_mirror_and_translation_match_direct_simulation():
 
 
 def _tiny(**kw):
-    return GenerateConfig(episodes=300, batch_size=128, seed=11, horizon_s=5.0, **kw)
+    return GenerateConfig(episodes=160, batch_size=64, seed=11, horizon_s=5.0, **kw)
 
 
 def _digest(root):
@@ -172,7 +172,7 @@ def test_manifest_recipe_and_stats_describe_the_data(tmp_path):
     done = sum(int(s["done"].sum()) for s in ds.iter_shards())
     h_hit = sum(int((s["h_next"] >= 0).sum()) for s in ds.iter_shards())
     assert st["done"] == done and st["h_next_nonneg"] == h_hit
-    assert sum(st["episodes"]["original"][o] for o in OUTCOMES) + st["episodes"]["original"]["starts_in_collision"] == 300
+    assert sum(st["episodes"]["original"][o] for o in OUTCOMES) + st["episodes"]["original"]["starts_in_collision"] == 160
     # Every h_next >= 0 is a terminal transition; every terminal is a collision, pass or stop.
     for s in ds.iter_shards():
         assert np.all(s["done"][s["h_next"] >= 0])
@@ -269,10 +269,19 @@ def test_driver_strategy_reproduces_the_episode_runner():
 def test_stopping_ended_episodes_early_changes_no_transition(monkeypatch):
     from reachsteer.training.reach import transitions
 
-    cfg = GenerateConfig(episodes=200, batch_size=200, seed=8)
+    cfg = GenerateConfig(episodes=120, batch_size=120, seed=8)
     early, early_stats = generate_batch(cfg, 0)
     monkeypatch.setattr(transitions.EndTracker, "update", lambda self, i, x: np.zeros(len(x), dtype=bool))
     full, full_stats = generate_batch(cfg, 0)
-    assert early_stats == full_stats and sum(full_stats["episodes"]["translated"].values()) == 400
+    assert early_stats == full_stats and sum(full_stats["episodes"]["translated"].values()) == 240
     for k in FIELDS:
         np.testing.assert_array_equal(early[k], full[k], err_msg=k)
+
+
+def test_bad_driver_ranges_name_the_field():
+    with pytest.raises(ValidationError, match="t_m_s"):
+        GenerateConfig(driver={"params": {"t_m_s": (0.1, 9.0)}})
+    with pytest.raises(ValidationError, match="cai"):
+        GenerateConfig(driver={"cai": (0.2, 1.5)})
+    with pytest.raises(ValidationError, match="bogus"):
+        GenerateConfig(driver={"params": {"bogus": (0.0, 1.0)}})

@@ -2,10 +2,11 @@
 
 The simulation runs in the obstacle frame (ellipse centre at the origin, major axis along x,
 road along x as well up to the initial yaw), so the vehicle state *is* the obstacle-frame state.
-A batch of episodes is stepped together through the vehicle kernel at sim_dt (10 ms) for the full
-horizon, regardless of collisions; `transitions.build_transitions` then cuts each episode at its
-end (docs/dataset.md). Simulating past a collision is what makes translation augmentation
-possible: a copy of the trajectory shifted along x meets the obstacle elsewhere, or not at all.
+A batch of episodes is stepped together through the vehicle kernel at sim_dt (10 ms), through
+collisions, until every shifted copy of an episode has ended (or the horizon);
+`transitions.build_transitions` then cuts each copy at its own end (docs/dataset.md). Simulating
+past a collision is what makes translation augmentation possible: a copy of the trajectory
+shifted along x meets the obstacle elsewhere, or not at all.
 
 Determinism: batch i draws everything from SeedSequence(seed, spawn_key=(i,)), and batches are
 written in order, so the dataset's bytes depend on the config (seed included) only, not on the
@@ -137,7 +138,7 @@ class DriverRanges(BaseModel):
                 raise ValueError(f"params.{name}: lower bound {lo} exceeds upper bound {hi}")
             DriverParams(**{name: lo})  # the driver model's own limits name the field
             DriverParams(**{name: hi})
-        if not 0.0 <= self.cai[0] and self.cai[1] <= 1.0:
+        if not (0.0 <= self.cai[0] and self.cai[1] <= 1.0):
             raise ValueError("cai must lie in [0, 1]")
         return self
 
