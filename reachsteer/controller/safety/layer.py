@@ -1,6 +1,7 @@
 """The safety layer: between the learned parts (V_h, Q_h, policy, gamma) and the bus.
 
-One call per tick. Order: mode step (with the faults the service found) -> in ACTIVE
+One call per tick. Order: mode step (with the faults the service found, and its own
+finiteness checks of the target, the measured angle and the speed) -> in ACTIVE
 only: CARS shield -> shaping from the measured angle -> final gate. Anything that
 goes wrong on the way makes this tick's command inactive, raises its fault bit and
 puts the mode machine in FAULT at once. It never raises on numeric input (NaN, inf,
@@ -78,8 +79,11 @@ class SafetyLayer:
         state for a batch of angles (required when the shield is enabled).
         """
         flags = FaultFlags(faults)
+        # Checked here too, whatever the service found: a NaN must never reach the shaper as a start.
         if not math.isfinite(target_angle_rad):
             flags |= FaultFlags.NONFINITE_OUTPUT
+        if not (math.isfinite(measured_angle_rad) and math.isfinite(vx_mps)):
+            flags |= FaultFlags.INPUT_INVALID
         bound = self.envelope.angle_bound_rad(vx_mps)
         engage_ok = bound is not None and abs(measured_angle_rad) <= bound
         mode = self._modes.step(armed=armed, intervene=intervene, faults=flags, engage_ok=engage_ok)

@@ -14,7 +14,6 @@ The defaults and their reasoning are in docs/safety.md.
 from __future__ import annotations
 
 import dataclasses
-import math
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 

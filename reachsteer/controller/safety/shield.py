@@ -1,8 +1,9 @@
 """Runtime CARS shield: never send a target that Q_h says leads into the CARS when a better one exists.
 
 The paper enforces "never enter the CARS" only through training rewards. Here, each
-ACTIVE tick, Q_h is evaluated in one batch at the blended target and at a steering
-grid spanning the admissible angles at the current speed. If Q_h(x, u_f) exceeds the
+ACTIVE tick, Q_h is evaluated in one batch at the blended target (clipped into the
+envelope, as the shaper will clip it) and at a steering grid spanning the admissible
+angles at the current speed. If Q_h(x, u_f) exceeds the
 margin, the target becomes the least-unsafe grid angle (argmin Q_h; ties go to the
 angle nearest the blended target), unless the blended target is itself no worse.
 """
@@ -57,7 +58,7 @@ class ShieldResult:
     target_rad: float  # the target to shape toward (the blended one unless replaced)
     replaced: bool  # the shield replaced the blended target
     error: bool  # Q_h raised, had the wrong size or was non-finite: nothing was decided
-    q_target: float  # Q_h(x, u_f) of the blended target (NaN on error)
+    q_target: float  # Q_h(x, u_f) of the blended target, clipped into the envelope (NaN on error)
     q_best: float  # the smallest Q_h on the grid (NaN on error)
 
 
@@ -79,7 +80,7 @@ class CarsShield:
     def apply(self, target_rad: float, bound_rad: float, q_h: QhBatch) -> ShieldResult:
         """One batched Q_h call; bound_rad is the envelope's angle bound at the current speed."""
         cand = self._candidates
-        cand[0] = target_rad
+        cand[0] = min(max(target_rad, -bound_rad), bound_rad)  # where the shaper will take it; keeps Q_h in range
         np.multiply(self._unit_grid, bound_rad, out=cand[1:])
         try:
             q = np.asarray(q_h(self._candidates_view), dtype=np.float64).reshape(-1)

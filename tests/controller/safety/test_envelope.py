@@ -39,7 +39,8 @@ class EnvelopeReference:
         """Front-wheel angle that corners at exactly the lateral limit: L / R + K_us a, R = v^2 / a."""
         v = max(abs(vx), self.lim.min_speed_for_lat_limit_mps)
         a = self.lim.max_lat_accel_mps2
-        return min(self.lim.max_angle_rad, self.lim.wheelbase_m / (v * v / a) + self.lim.understeer_gradient_radpmps2 * a)
+        radius = v * v / a
+        return min(self.lim.max_angle_rad, self.lim.wheelbase_m / radius + self.lim.understeer_gradient_radpmps2 * a)
 
     def step(self) -> float:
         return self.lim.max_rate_radps * self.period_s
@@ -49,11 +50,12 @@ class EnvelopeReference:
         c, r, f = Fraction(cmd), Fraction(ref), Fraction
         v = max(f(abs(vx)), f(self.lim.min_speed_for_lat_limit_mps))
         lat_lhs = v * v * abs(c)
-        lat_rhs = f(self.lim.max_lat_accel_mps2) * (1 + f(TOL)) * (f(self.lim.wheelbase_m) + f(self.lim.understeer_gradient_radpmps2) * v * v)
+        denominator = f(self.lim.wheelbase_m) + f(self.lim.understeer_gradient_radpmps2) * v * v
+        lat_rhs = f(self.lim.max_lat_accel_mps2) * (1 + f(TOL)) * denominator
         return [
             f(self.lim.max_angle_rad) + f(TOL) - abs(c),
             f(self.lim.max_rate_radps) * f(self.period_s) + f(TOL) - abs(c - r),
-            (lat_rhs - lat_lhs) / (f(self.lim.wheelbase_m) + f(self.lim.understeer_gradient_radpmps2) * v * v),
+            (lat_rhs - lat_lhs) / denominator,
         ]
 
 
@@ -68,10 +70,11 @@ def gate_case(draw: st.DrawFn, env: Envelope) -> tuple[float, float, float]:
     near_edge = st.tuples(st.sampled_from(edges), st.sampled_from([-1.0, 1.0]), st.floats(-2e-3, 2e-3)).map(
         lambda t: t[0] * t[1] + t[2]
     )
-    cmd = draw(st.one_of(st.floats(-1.2 * lim.max_angle_rad, 1.2 * lim.max_angle_rad), near_edge, nonfinite, finite_big))
+    anywhere = st.floats(-1.2 * lim.max_angle_rad, 1.2 * lim.max_angle_rad)
+    cmd = draw(st.one_of(anywhere, near_edge, nonfinite, finite_big))
     step = ref_model.step()
     near_cmd = st.floats(-2 * step, 2 * step).map(lambda d: cmd + d if math.isfinite(cmd) else d)
-    ref = draw(st.one_of(near_cmd, st.floats(-1.2 * lim.max_angle_rad, 1.2 * lim.max_angle_rad), nonfinite))
+    ref = draw(st.one_of(near_cmd, anywhere, nonfinite))
     return cmd, vx, ref
 
 

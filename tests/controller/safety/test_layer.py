@@ -151,13 +151,31 @@ def test_speed_jump_is_rejected_and_shaping_restarts_from_the_wheel() -> None:
     assert outs[-1].active and outs[-1].command_angle_rad == pytest.approx(0.1 + STEP)
 
 
-@pytest.mark.parametrize("vx", [math.nan, 41.0, -1e9])
-def test_inadmissible_speed_while_active_is_rejected(vx: float) -> None:
+@pytest.mark.parametrize(
+    ("vx", "bit"),
+    [(41.0, FaultFlags.ENVELOPE_REJECT), (-1e9, FaultFlags.ENVELOPE_REJECT), (math.nan, FaultFlags.INPUT_INVALID)],
+)
+def test_inadmissible_speed_while_active_drops_the_command(vx: float, bit: FaultFlags) -> None:
     car = Car(make_layer())
     car.run(N + 2)
     car.vx_mps = vx
     out = car.tick()
-    assert out.mode is Mode.FAULT and out.faults & FaultFlags.ENVELOPE_REJECT and not out.active
+    assert out.mode is Mode.FAULT and out.faults == bit and not out.active
+
+
+def test_nonfinite_measured_angle_while_active_drops_the_command() -> None:
+    car = Car(make_layer())
+    car.run(N + 2)
+    out = car.layer.update(
+        armed=True,
+        intervene=True,
+        faults=FaultFlags.NONE,
+        measured_angle_rad=math.inf,
+        vx_mps=12.5,
+        target_angle_rad=0.0,
+    )
+    assert out.mode is Mode.FAULT and out.faults == FaultFlags.INPUT_INVALID
+    assert not out.active and out.command_angle_rad == 0.0
 
 
 class OvershootingShaper(CommandShaper):
@@ -172,7 +190,12 @@ def test_gate_rejects_what_a_broken_shaper_produces() -> None:
     layer = make_layer(shaper=OvershootingShaper(Envelope(LIMITS, PERIOD_S)))
     outs = [
         layer.update(
-            armed=True, intervene=True, faults=FaultFlags.NONE, measured_angle_rad=0.02, vx_mps=12.5, target_angle_rad=-0.15
+            armed=True,
+            intervene=True,
+            faults=FaultFlags.NONE,
+            measured_angle_rad=0.02,
+            vx_mps=12.5,
+            target_angle_rad=-0.15,
         )
         for _ in range(N)
     ]
@@ -280,7 +303,7 @@ def test_random_ticks_never_raise_and_never_leave_the_envelope(shield_on: bool, 
         assert math.isfinite(out.command_angle_rad)
         assert out.active is (out.mode is Mode.ACTIVE)
         assert out.faults & faults == faults  # what the service reported is never hidden
-        tick_fault = bool(faults) or not math.isfinite(target)
+        tick_fault = bool(faults) or not all(map(math.isfinite, (target, measured, vx)))
         healthy_run = 0 if tick_fault else healthy_run + 1
         if tick_fault:
             assert out.mode is Mode.FAULT

@@ -59,16 +59,25 @@ def tick(
     intervene: bool = False,
     fault: bool = False,
     engage_ok: bool = True,
-    fault_via_target: bool = False,
+    fault_source: str = "service",
 ) -> SafetyOutput:
+    """fault_source: how a fault arrives: a bit from the service, or a NaN the layer finds itself."""
     return layer.update(
         armed=armed,
         intervene=intervene,
-        faults=FaultFlags.INPUT_TIMEOUT if fault and not fault_via_target else FaultFlags.NONE,
-        measured_angle_rad=INSIDE if engage_ok else OUTSIDE,
-        vx_mps=VX,
-        target_angle_rad=math.nan if fault and fault_via_target else 0.0,
+        faults=FaultFlags.INPUT_TIMEOUT if fault and fault_source == "service" else FaultFlags.NONE,
+        measured_angle_rad=math.nan if fault and fault_source == "measured" else INSIDE if engage_ok else OUTSIDE,
+        vx_mps=math.nan if fault and fault_source == "speed" else VX,
+        target_angle_rad=math.nan if fault and fault_source == "target" else 0.0,
     )
+
+
+FAULT_SOURCES = {
+    "service": FaultFlags.INPUT_TIMEOUT,
+    "target": FaultFlags.NONFINITE_OUTPUT,
+    "measured": FaultFlags.INPUT_INVALID,
+    "speed": FaultFlags.INPUT_INVALID,
+}
 
 
 # Ways to reach each (mode, does the next healthy tick complete N healthy ticks?) pre-state.
@@ -163,8 +172,8 @@ def test_every_row_is_reachable() -> None:
 
 
 @pytest.mark.parametrize(("mode", "healthy", "values"), _cases())
-@pytest.mark.parametrize("fault_via_target", [False, True])
-def test_documented_transition(mode: str, healthy: bool, values: dict[str, bool], fault_via_target: bool) -> None:
+@pytest.mark.parametrize("fault_source", sorted(FAULT_SOURCES))
+def test_documented_transition(mode: str, healthy: bool, values: dict[str, bool], fault_source: str) -> None:
     (row,) = _matching_rows(mode, values)
     to_mode, *extra = row["to"].split(" + ")
     for setup in PRE_STATES[(mode, healthy)]:
@@ -177,14 +186,13 @@ def test_documented_transition(mode: str, healthy: bool, values: dict[str, bool]
             intervene=values["intervene"],
             fault=values["fault"],
             engage_ok=values["engage_ok"],
-            fault_via_target=fault_via_target,
+            fault_source=fault_source,
         )
         assert out.mode is Mode[to_mode], (setup.__name__, row)
         assert out.active is (out.mode is Mode.ACTIVE)
         assert bool(out.faults & FaultFlags.ENGAGE_BLOCKED) is ("ENGAGE_BLOCKED" in extra)
         if values["fault"]:
-            expected_bit = FaultFlags.NONFINITE_OUTPUT if fault_via_target else FaultFlags.INPUT_TIMEOUT
-            assert out.faults & expected_bit
+            assert out.faults & FAULT_SOURCES[fault_source]
 
 
 def test_recovery_needs_exactly_n_healthy_ticks_and_arming() -> None:
@@ -215,7 +223,12 @@ def test_latched_faults_are_reported_until_fault_is_left() -> None:
     layer = make_layer()
     _active(layer)
     out = layer.update(
-        armed=True, intervene=True, faults=FaultFlags.DEADLINE_OVERRUN, measured_angle_rad=0.0, vx_mps=VX, target_angle_rad=0.0
+        armed=True,
+        intervene=True,
+        faults=FaultFlags.DEADLINE_OVERRUN,
+        measured_angle_rad=0.0,
+        vx_mps=VX,
+        target_angle_rad=0.0,
     )
     assert out.faults == FaultFlags.DEADLINE_OVERRUN
     for _ in range(N - 1):
@@ -234,7 +247,8 @@ def test_unnamed_fault_bits_are_faults() -> None:
 
 
 FAULT_BITS = st.sampled_from(
-    [FaultFlags.NONE] * 6 + [FaultFlags.INPUT_TIMEOUT, FaultFlags.MODEL_ERROR, FaultFlags.SHIELD_ACTIVE, FaultFlags(1 << 20)]
+    [FaultFlags.NONE] * 6
+    + [FaultFlags.INPUT_TIMEOUT, FaultFlags.MODEL_ERROR, FaultFlags.SHIELD_ACTIVE, FaultFlags(1 << 20)]
 )
 TICK = st.tuples(st.booleans(), st.booleans(), FAULT_BITS, st.booleans())
 

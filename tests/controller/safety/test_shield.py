@@ -159,6 +159,15 @@ def test_a_broken_q_h_is_an_error_not_a_decision(fn, why: str) -> None:
     assert not result.replaced and result.target_rad == 0.05
 
 
+def test_q_h_never_sees_an_angle_outside_the_envelope() -> None:
+    shield = CarsShield(ShieldParams(enabled=True, q_margin=0.0, grid_points=N))
+    q = CountingQh(lambda a: (a - 0.1) ** 2 + 0.1)
+    result = shield.apply(1e300, BOUND, q)  # an absurd but finite blended target
+    assert np.all(np.abs(q.seen[0]) <= BOUND) and q.seen[0][0] == BOUND
+    assert result.replaced and result.q_target == pytest.approx((BOUND - 0.1) ** 2 + 0.1)
+    assert shield.apply(-1e300, BOUND, q).q_target == pytest.approx((-BOUND - 0.1) ** 2 + 0.1)
+
+
 def test_column_output_of_an_onnx_model_is_accepted() -> None:
     shield = CarsShield(ShieldParams(enabled=True, q_margin=0.0, grid_points=N))
     result = shield.apply(0.0, BOUND, lambda a: ((a - 0.1) ** 2 + 0.1)[:, None])  # shape [n, 1]
