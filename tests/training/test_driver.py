@@ -224,6 +224,8 @@ def test_bad_inputs_are_rejected():
         d.step(np.zeros((2, 6)), far_obstacle(1), [False], [0.5])
     with pytest.raises(ValueError, match="cai"):
         d.step(x, far_obstacle(1), [False], [1.5])
+    with pytest.raises(ValueError, match="finite"):
+        d.step(np.full((1, 6), np.nan), far_obstacle(1), [False], [0.5])
     with pytest.raises(ValueError, match="entries"):
         DriverModel([DriverParams()] * 2, 3, DT, GeometricVh(), 0, LIMITS)
     with pytest.raises(ValueError, match="torque_limits_nm"):

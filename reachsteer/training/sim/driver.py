@@ -312,6 +312,8 @@ class DriverModel:
         arr = np.asarray(x, dtype=np.float64)
         if arr.shape != (self.batch, 6):
             raise ValueError(f"x must have shape ({self.batch}, 6), got {arr.shape}")
+        if not np.all(np.isfinite(arr)):
+            raise ValueError("x must be finite")
         return arr
 
     def _lane_preview(self, x: F64) -> F64:
