@@ -2,10 +2,11 @@
 
     PYTHONPATH=. python benchmarks/bench_sim.py [--section vehicle] [--repeats 7] [--json out.json]
 
-Each figure is the median of several repeats, pinned to one core where the OS allows. The
-baseline is one np.sin over an array as long as the batch, so `ratio` (model time / baseline
-time) carries over between machines better than the absolute rate. Add a section by writing
-a function that returns Rows and registering it in SECTIONS.
+Each figure is the median of several repeats, pinned to one core where the OS allows; rates
+use CPU time (wall time is printed too). The baseline is one np.sin over an array as long as
+the batch, so `ratio` (model time / baseline time) carries over between machines better than
+the absolute rate. Add a section by writing a function that returns Rows (see `row`) and
+registering it in SECTIONS.
 """
 
 from __future__ import annotations
@@ -33,36 +34,48 @@ class Row:
     case: str
     batch: int
     call_us: float  # median wall time of one call
-    steps_per_s: float  # batch / call time
-    baseline_us: float  # median time of np.sin over `batch` elements, same run
-    ratio: float  # call_us / baseline_us
+    cpu_us: float  # median CPU time of one call: what the process ran, not its waits for the core
+    steps_per_s: float  # batch / cpu_us
+    baseline_us: float  # median CPU time of np.sin over `batch` elements, same run
+    ratio: float  # cpu_us / baseline_us
 
 
-def median_call_s(fn: Callable[[], object], repeats: int, repeat_time_s: float = 0.2) -> float:
-    """Median over `repeats` of the mean call time in loops of about repeat_time_s each."""
+@dataclass(frozen=True)
+class Timing:
+    wall_s: float
+    cpu_s: float
+
+
+def median_call(fn: Callable[[], object], repeats: int, repeat_time_s: float = 0.2) -> Timing:
+    """Medians over `repeats` of the mean call time (wall and CPU) in loops of ~repeat_time_s.
+
+    CPU time (time.process_time) leaves out the time the process waited for its core, so on a
+    shared, busy machine it is the better estimate of what one core does.
+    """
     fn()  # warm-up: JIT compilation, caches
     n = 1
     while True:
-        t0 = time.perf_counter()
+        t0 = time.process_time()
         for _ in range(n):
             fn()
-        elapsed = time.perf_counter() - t0
+        elapsed = time.process_time() - t0
         if elapsed >= repeat_time_s / 10:
             break
         n *= 2
     loops = max(1, round(n * repeat_time_s / elapsed))
-    samples = []
+    wall, cpu = [], []
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        w0, c0 = time.perf_counter(), time.process_time()
         for _ in range(loops):
             fn()
-        samples.append((time.perf_counter() - t0) / loops)
-    return statistics.median(samples)
+        wall.append((time.perf_counter() - w0) / loops)
+        cpu.append((time.process_time() - c0) / loops)
+    return Timing(statistics.median(wall), statistics.median(cpu))
 
 
-def baseline_s(batch: int, repeats: int) -> float:
+def baseline(batch: int, repeats: int) -> Timing:
     a = np.linspace(0.0, 1.0, batch)
-    return median_call_s(lambda: np.sin(a), repeats)
+    return median_call(lambda: np.sin(a), repeats)
 
 
 def random_states(batch: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -83,6 +96,11 @@ def random_states(batch: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray, np
     return x, u, mu
 
 
+def row(section: str, case: str, batch: int, call: Timing, base: Timing) -> Row:
+    return Row(section, case, batch, call.wall_s * 1e6, call.cpu_s * 1e6, batch / call.cpu_s, base.cpu_s * 1e6,
+               call.cpu_s / base.cpu_s)
+
+
 def vehicle_section(repeats: int) -> list[Row]:
     params = VehicleParams()
     rows = []
@@ -90,9 +108,9 @@ def vehicle_section(repeats: int) -> list[Row]:
         x, u, mu = random_states(batch)
         if batch == 1:  # the virtual-CAN simulator's call: one vehicle, unbatched arrays
             x, u, mu = x[0], u[0], float(mu[0])
-        call = median_call_s(lambda: step(x, u, params, DT_S, mu), repeats)
-        base = baseline_s(batch, repeats)
-        rows.append(Row("vehicle", "step dt=10ms", batch, call * 1e6, batch / call, base * 1e6, call / base))
+        call = median_call(lambda: step(x, u, params, DT_S, mu), repeats)
+        base = baseline(batch, repeats)
+        rows.append(row("vehicle", "step dt=10ms", batch, call, base))
     return rows
 
 
@@ -126,14 +144,14 @@ def main() -> int:
     pinned = pin_one_core()
     print(f"{platform.processor() or platform.machine()}, numpy {np.__version__}, {pinned}, {args.repeats} repeats (medians)")
     print(f"start: {load_average()}")
-    print(f"{'section':<9} {'case':<14} {'batch':>7} {'call_us':>10} {'steps/s':>12} {'np.sin_us':>10} {'ratio':>8}")
+    print(f"{'section':<9} {'case':<14} {'batch':>7} {'wall_us':>10} {'cpu_us':>10} {'steps/s':>10} {'np.sin_us':>10} {'ratio':>7}")
     rows: list[Row] = []
     for name in args.section or list(SECTIONS):
-        for row in SECTIONS[name](args.repeats):
-            rows.append(row)
+        for r in SECTIONS[name](args.repeats):
+            rows.append(r)
             print(
-                f"{row.section:<9} {row.case:<14} {row.batch:>7} {row.call_us:>10.2f} {row.steps_per_s:>12.3g}"
-                f" {row.baseline_us:>10.3f} {row.ratio:>8.1f}"
+                f"{r.section:<9} {r.case:<14} {r.batch:>7} {r.call_us:>10.2f} {r.cpu_us:>10.2f} {r.steps_per_s:>10.3g}"
+                f" {r.baseline_us:>10.3f} {r.ratio:>7.1f}"
             )
     print(f"end: {load_average()}")
     if args.json:

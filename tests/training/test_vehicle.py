@@ -322,6 +322,7 @@ def test_cornering_stiffness_properties_follow_static_load() -> None:
         (np.zeros(6), np.zeros(2), float("nan"), None, "dt_s"),
         (np.zeros(6), np.zeros(2), float("inf"), None, "dt_s"),
         (np.zeros(6), np.zeros(2), 0.0, None, "dt_s"),
+        (np.zeros(6), np.zeros(2), "10ms", None, "dt_s"),
         (np.zeros(6), np.zeros(2), 0.01, -0.5, "mu"),
         (np.zeros((3, 6)), np.zeros((4, 2)), 0.01, None, "broadcast"),
         (np.full(6, np.nan), np.zeros(2), 0.01, None, "x contains non-finite"),

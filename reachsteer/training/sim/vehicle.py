@@ -486,9 +486,12 @@ def step(
     broadcast over the leading dimensions. Inputs are not modified. dt_s is split into
     ceil(dt_s / params.max_substep_s) equal sub-steps.
     """
-    dt = float(dt_s)
+    try:
+        dt = float(dt_s)
+    except (TypeError, ValueError):
+        dt = math.nan
     if not (math.isfinite(dt) and dt > 0.0):
-        raise ValueError(f"dt_s must be finite and > 0, got {dt_s!r}")
+        raise ValueError(f"dt_s must be a finite number > 0, got {dt_s!r}")
     batch = _prepare(x, u, params, mu)
     n_sub = substeps(params, dt)
     out = np.empty_like(batch.x)
