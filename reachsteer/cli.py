@@ -13,6 +13,7 @@ import sys
 
 # name -> (module, one-line help). Order is the order shown in --help.
 COMMANDS: dict[str, tuple[str, str]] = {
+    "episode": ("reachsteer.tools.episode_cli", "run one driver-only scenario episode, write a PNG and JSON summary"),
     "dataset": ("reachsteer.training.reach.command", "build reachability transition datasets (simulation, CAN logs)"),
 }
 
