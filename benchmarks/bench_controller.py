@@ -25,6 +25,7 @@ import platform
 import sys
 import tempfile
 import time
+from collections import deque
 from pathlib import Path
 
 import can
@@ -76,11 +77,35 @@ def _config(channel: str, shield_q_margin: float):
     })
 
 
+class DirectBus(can.BusABC):
+    """Two ends of an in-process link that hand over the Message objects themselves: unlike
+    python-can's virtual bus (a deepcopy and a locked queue per frame) it costs next to
+    nothing, so a tick on it is the controller's own cost."""
+
+    def __init__(self, inbox: deque, outbox: deque) -> None:
+        self._inbox, self._outbox = inbox, outbox
+        super().__init__(channel="direct")
+
+    @classmethod
+    def pair(cls) -> tuple["DirectBus", "DirectBus"]:
+        a, b = deque(), deque()
+        return cls(a, b), cls(b, a)
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        self._outbox.append(msg)
+
+    def _recv_internal(self, timeout: float | None):
+        return (self._inbox.popleft() if self._inbox else None), False
+
+
 class _Setup:
-    def __init__(self, models, channel: str, clock) -> None:
+    def __init__(self, models, channel: str, clock, bus_kind: str = "virtual") -> None:
         self.cfg = _config(channel, -1e6)
-        self.bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
-        self.car = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
+        if bus_kind == "direct":
+            self.bus, self.car = DirectBus.pair()
+        else:
+            self.bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
+            self.car = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
         self.ctl = Controller(self.cfg, models, self.bus, clock=clock)
         self.vehicle = Vehicle(period_s=self.cfg.loop.period_s)
         self.k = 0
@@ -115,9 +140,9 @@ def _bare(inf: Inference, n: int, tick_calls: bool, grid: np.ndarray) -> np.ndar
     return out * 1e-9
 
 
-def free_running(models, ticks: int) -> dict:
+def free_running(models, ticks: int, bus_kind: str) -> dict:
     clock = FakeClock()
-    s = _Setup(models, "bench-free", clock)
+    s = _Setup(models, f"bench-free-{bus_kind}", clock, bus_kind)
     ctl, period = s.ctl, s.cfg.loop.period_s
     for m in s.vehicle.warm_up():
         s.car.send(m)
@@ -151,6 +176,7 @@ def free_running(models, ticks: int) -> dict:
     s.close()
     b3, bt = np.concatenate(bare3), np.concatenate(bare_tick)
     res = {
+        "bus": bus_kind,
         "tick": _pct(tick),
         "bare_three_networks_one_row": _pct(b3),
         "bare_network_calls_of_a_tick": _pct(bt),
@@ -164,14 +190,10 @@ def free_running(models, ticks: int) -> dict:
     return res
 
 
-def soak(models, seconds: float, rt: bool) -> dict:
+def soak(models, seconds: float) -> dict:
     clock = MonotonicClock()
     s = _Setup(models, "bench-soak", clock)
     ctl, period = s.ctl, s.cfg.loop.period_s
-    applied = []
-    if rt:
-        applied = [o.__dict__ for o in apply_realtime(RealtimeConfig(sched_fifo_priority=80, mlockall=True,
-                                                                        cpu_affinity=(max(os.sched_getaffinity(0)),)))]
     for m in s.vehicle.warm_up():
         s.car.send(m)
     n_max = int(seconds / period) + 10
@@ -205,7 +227,6 @@ def soak(models, seconds: float, rt: bool) -> dict:
     return {
         "seconds": float(st[-1] - st[0]),
         "ticks": int(n),
-        "realtime": applied,
         "start_lateness": _pct(lateness),
         "period_us": {"mean": float(periods.mean() * 1e6), "std": float(periods.std() * 1e6),
                       "min": float(periods.min() * 1e6), "max": float(periods.max() * 1e6)},
@@ -221,18 +242,29 @@ def main() -> int:
     p.add_argument("--ticks", type=int, default=100_000)
     p.add_argument("--soak-s", type=float, default=60.0)
     p.add_argument("--hidden", type=int, nargs="+", default=[256, 256])
-    p.add_argument("--rt", action="store_true", help="SCHED_FIFO 80 + mlockall + last CPU for the soak")
+    p.add_argument("--rt", action="store_true", help="SCHED_FIFO 80 + mlockall + the last CPU, as deployed")
+    p.add_argument("--bus", choices=["virtual", "direct", "both"], default="both",
+                   help="free-running on python-can's virtual bus, on a zero-copy in-process bus, or both")
     p.add_argument("--json", type=Path, help="also write the results here")
     args = p.parse_args()
+    realtime = []
+    if args.rt:
+        cfg = RealtimeConfig(sched_fifo_priority=80, mlockall=True, cpu_affinity=(max(os.sched_getaffinity(0)),))
+        realtime = [o.__dict__ for o in apply_realtime(cfg)]
     with tempfile.TemporaryDirectory() as d:
         models = _models(Path(d), tuple(args.hidden))
         result = {
-            "machine": {"python": platform.python_version(), "cpus": os.cpu_count(), "platform": platform.platform()},
+            "machine": {"python": platform.python_version(), "cpus": os.cpu_count(), "platform": platform.platform(),
+                        "load_avg_1m_at_start": os.getloadavg()[0]},
+            "command": " ".join(sys.argv),
             "hidden": args.hidden,
-            "free_running": free_running(models, args.ticks),
+            "realtime": realtime,
         }
+        for kind in (["virtual", "direct"] if args.bus == "both" else [args.bus]):
+            result[f"free_running_{kind}"] = free_running(models, args.ticks, kind)
         if args.soak_s > 0:
-            result["soak"] = soak(models, args.soak_s, args.rt)
+            result["soak"] = soak(models, args.soak_s)
+        result["machine"]["load_avg_1m_at_end"] = os.getloadavg()[0]
     text = json.dumps(result, indent=2)
     print(text)
     if args.json:

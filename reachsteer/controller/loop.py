@@ -30,8 +30,7 @@ from reachsteer.controller.config import ControllerConfig
 from reachsteer.controller.geometry import vh_features
 from reachsteer.controller.logs import EventLog
 from reachsteer.controller.models import Inference, Models
-from reachsteer.controller.safety import CarsShield, FaultFlags, Mode, SafetyLayer
-from reachsteer.controller.safety.faults import fault_bits
+from reachsteer.controller.safety import INFORMATIONAL, CarsShield, FaultFlags, Mode, SafetyLayer
 
 POSE, MOTION, DRIVER, SBW = "INS_Pose", "INS_Motion", "DRIVER_Input", "SBW_Feedback"
 CENTRE, SHAPE, ARMING = "PERCEPTION_ObstacleCentre", "PERCEPTION_ObstacleShape", "OPERATOR_Arming"
@@ -39,6 +38,19 @@ REQUIRED_INPUTS = (POSE, MOTION, DRIVER, SBW, CENTRE, SHAPE, ARMING)
 COMMAND, STATUS, AUTHORITY = "REACHSTEER_Command", "REACHSTEER_Status", "REACHSTEER_Authority"
 SBW_FOLLOWS = (1, 2)  # DRIVER (accepts commands) and COMMAND; INIT and FAULT cannot follow one
 _TIMEOUT_FAULTS = (RxFault.TIMEOUT, RxFault.NO_DATA)
+
+# The tick accumulates fault bits as plain ints: IntFlag arithmetic costs a microsecond an operation.
+_INPUT_TIMEOUT = int(FaultFlags.INPUT_TIMEOUT)
+_INPUT_INVALID = int(FaultFlags.INPUT_INVALID)
+_MODEL_ERROR = int(FaultFlags.MODEL_ERROR)
+_NONFINITE_OUTPUT = int(FaultFlags.NONFINITE_OUTPUT)
+_DEADLINE_OVERRUN = int(FaultFlags.DEADLINE_OVERRUN)
+_ACTUATOR_FAULT = int(FaultFlags.ACTUATOR_FAULT)
+_SEND_ERROR = int(FaultFlags.SEND_ERROR)
+_INTERNAL_ERROR = int(FaultFlags.INTERNAL_ERROR)
+_POLICY_FALLBACK = int(FaultFlags.POLICY_FALLBACK)
+_SHIELD_ACTIVE = int(FaultFlags.SHIELD_ACTIVE)
+_REAL = 0xFFFF & ~int(INFORMATIONAL)  # the bits that mean FAULT (as safety.faults.fault_bits)
 
 
 class Clock(Protocol):
@@ -58,7 +70,7 @@ class MonotonicClock:
             time.sleep(delay)
 
 
-@dataclasses.dataclass(frozen=True, slots=True)
+@dataclasses.dataclass(slots=True)  # not frozen: a frozen dataclass costs 3 us to build
 class TickOutput:
     """Everything one tick decided; what `publish` sends and what a replay compares."""
 
@@ -113,13 +125,13 @@ class Controller:
         self.last_compute_s = 0.0
         self.max_compute_s = 0.0
         self.frames_drained = 0
-        self._pending = FaultFlags.NONE  # found outside update (deadline, send): reported next tick
+        self._pending = 0  # fault bits found outside update (deadline, send): reported next tick
         self._u_m_prev_rad: float | None = None
         self._obstacle: tuple[float, float, float, float, float] | None = None  # x, y, yaw, a, b
         self._obstacle_present = False
         self._obstacle_consistent_s: float | None = None
         self._last_mode = Mode.OFF
-        self._last_faults = FaultFlags.NONE
+        self._last_faults = 0
         self.last_output: TickOutput | None = None
 
     def _check_command_range(self) -> None:
@@ -136,7 +148,7 @@ class Controller:
     def receive(self, msg: can.Message, now_s: float) -> None:
         """One received frame into the monitor (the replay entry point)."""
         if self.monitor.rx(msg, now_s) is RxFault.TX_ID_CONFLICT:
-            self._pending |= FaultFlags.INPUT_INVALID
+            self._pending |= _INPUT_INVALID
             self.events.add("warning", "tx_id_conflict", now_s, frame_id=f"0x{msg.arbitration_id:X}")
 
     def drain(self, now_s: float) -> int:
@@ -159,20 +171,20 @@ class Controller:
         self.frames_drained += n
         return n
 
-    def _input_faults(self) -> FaultFlags:
-        flags = FaultFlags.NONE
+    def _input_faults(self) -> int:
+        flags = 0
         for name in REQUIRED_INPUTS:
             if not self.monitor.valid(name):
                 timed_out = self.monitor.fault(name) in _TIMEOUT_FAULTS
-                flags |= FaultFlags.INPUT_TIMEOUT if timed_out else FaultFlags.INPUT_INVALID
+                flags |= _INPUT_TIMEOUT if timed_out else _INPUT_INVALID
         return flags
 
-    def _update_obstacle(self, now_s: float) -> FaultFlags:
+    def _update_obstacle(self, now_s: float) -> int:
         """Keep the last consistent description (both frames agree on id and validity); the two
         frames of one update arrive apart, so a short disagreement is normal, a long one is not."""
         centre, shape = self.monitor.values(CENTRE), self.monitor.values(SHAPE)
         if centre is None or shape is None:
-            return FaultFlags.NONE  # already an input fault
+            return 0  # already an input fault
         if centre["obstacle_id"] == shape["obstacle_id"] and centre["obstacle_valid"] == shape["obstacle_valid"]:
             self._obstacle_consistent_s = now_s
             self._obstacle_present = bool(centre["obstacle_valid"])
@@ -180,11 +192,11 @@ class Controller:
                 centre["obstacle_x_m"], centre["obstacle_y_m"], shape["obstacle_yaw_rad"],
                 shape["obstacle_a_m"], shape["obstacle_b_m"],
             )
-            return FaultFlags.NONE
+            return 0
         limit_s = self.codec.spec(SHAPE).cycle_time_s * self.config.monitor.timeout_cycles
         if self._obstacle_consistent_s is None or now_s - self._obstacle_consistent_s > limit_s:
-            return FaultFlags.INPUT_INVALID
-        return FaultFlags.NONE
+            return _INPUT_INVALID
+        return 0
 
     # -- one tick -------------------------------------------------------------------------
 
@@ -201,13 +213,13 @@ class Controller:
     def _update(self, now_s: float) -> TickOutput:
         self.monitor.tick(now_s)
         faults = self._pending | self._input_faults()
-        self._pending = FaultFlags.NONE
+        self._pending = 0
         faults |= self._update_obstacle(now_s)
 
         sbw = self.monitor.values(SBW)
         measured = sbw["delta_f_actual_rad"] if sbw is not None else math.nan
         if sbw is not None and sbw["sbw_status"] not in SBW_FOLLOWS:
-            faults |= FaultFlags.ACTUATOR_FAULT
+            faults |= _ACTUATOR_FAULT
         motion, pose, driver = self.monitor.values(MOTION), self.monitor.values(POSE), self.monitor.values(DRIVER)
         arming = self.monitor.values(ARMING)
         armed = bool(arming is not None and arming["enable_request"])
@@ -219,10 +231,10 @@ class Controller:
         target = driver["delta_d_rad"] if driver is not None else (measured if math.isfinite(measured) else 0.0)
         intervene = False
         q_h = None
-        if not fault_bits(faults) and self._obstacle_present:
+        if not faults & _REAL and self._obstacle_present:
             # No fault bit means every required input is valid, so none of these is None.
             vh, qh_d, caa, cai, gamma, u_m, faults = self._reachability(now_s, pose, motion, driver, measured, faults)
-            if not fault_bits(faults):
+            if not faults & _REAL:
                 intervene = vh > self._authority.vh_activation
                 target = float(blend(gamma, u_m, driver["delta_d_rad"]))
                 q_h = self.inference.qh_grid
@@ -238,7 +250,7 @@ class Controller:
             vh, qh_d, caa, cai, u_m, s.target_angle_rad, s.faults,
         )
 
-    def _reachability(self, now_s: float, pose: Any, motion: Any, driver: Any, measured: float, faults: FaultFlags):
+    def _reachability(self, now_s: float, pose: Any, motion: Any, driver: Any, measured: float, faults: int):
         """V_h, Q_h(x, u_d), CAA, CAI, gamma and u_m for a described obstacle and valid inputs."""
         ox, oy, oyaw, a, b = self._obstacle  # type: ignore[misc]
         vx = motion["vx_mps"]
@@ -253,9 +265,9 @@ class Controller:
             qh_d = inf.qh(delta_d)
         except Exception as e:
             self.events.add("error", "model_error", now_s, error=repr(e))
-            return nan, nan, nan, nan, nan, nan, faults | FaultFlags.MODEL_ERROR
+            return nan, nan, nan, nan, nan, nan, faults | _MODEL_ERROR
         if not (math.isfinite(vh) and math.isfinite(qh_d)):
-            return vh, qh_d, nan, nan, nan, nan, faults | FaultFlags.NONFINITE_OUTPUT
+            return vh, qh_d, nan, nan, nan, nan, faults | _NONFINITE_OUTPUT
         caa_a, cai_a, gamma_a = allocate(vh, qh_d, self._authority)
         caa, cai, gamma = float(caa_a), float(cai_a), float(gamma_a)
         u_prev = self._u_m_prev_rad if self._u_m_prev_rad is not None else measured
@@ -265,16 +277,16 @@ class Controller:
                 u_m = inf.policy(vh, caa, cai, gamma, delta_d, torque_d, u_prev)
             except Exception as e:
                 self.events.add("error", "model_error", now_s, error=repr(e))
-                return vh, qh_d, caa, cai, gamma, nan, faults | FaultFlags.MODEL_ERROR
+                return vh, qh_d, caa, cai, gamma, nan, faults | _MODEL_ERROR
         if not math.isfinite(u_m):
             if self._use_policy:
-                faults |= FaultFlags.POLICY_FALLBACK
+                faults |= _POLICY_FALLBACK
             bound = self.safety.envelope.angle_bound_rad(vx)
             if bound is None:
-                return vh, qh_d, caa, cai, gamma, nan, faults | FaultFlags.NONFINITE_OUTPUT
+                return vh, qh_d, caa, cai, gamma, nan, faults | _NONFINITE_OUTPUT
             best = self._argmin.least_unsafe(delta_d, bound, inf.qh_grid)
             if best.error:
-                return vh, qh_d, caa, cai, gamma, nan, faults | FaultFlags.MODEL_ERROR
+                return vh, qh_d, caa, cai, gamma, nan, faults | _MODEL_ERROR
             u_m = best.target_rad
         self._u_m_prev_rad = u_m
         return vh, qh_d, caa, cai, gamma, u_m, faults
@@ -300,16 +312,17 @@ class Controller:
     def _record(self, out: TickOutput) -> None:
         self.ticks += 1
         self.last_output = out
-        real = fault_bits(out.faults)
+        faults = int(out.faults)
+        real = faults & _REAL
         if out.mode is not self._last_mode:
             self.events.add("info", "mode_change", out.t_s, key=f"mode:{out.mode.name}",
                             **{"from": self._last_mode.name, "to": out.mode.name, "faults": _names(out.faults)})
-        if real & ~fault_bits(self._last_faults):
-            self.events.add("warning", "fault", out.t_s, key=f"fault:{int(real)}",
-                            faults=_names(real), inputs=self._input_report())
-        if out.faults & FaultFlags.POLICY_FALLBACK:
+        if real & ~self._last_faults:
+            self.events.add("warning", "fault", out.t_s, key=f"fault:{real}",
+                            faults=_names(FaultFlags(real)), inputs=self._input_report())
+        if faults & _POLICY_FALLBACK:
             self.events.add("warning", "policy_fallback", out.t_s)
-        self._last_mode, self._last_faults = out.mode, out.faults
+        self._last_mode, self._last_faults = out.mode, faults
 
     def _input_report(self) -> dict[str, str]:
         report = {}
@@ -328,7 +341,7 @@ class Controller:
         try:
             frames.append(enc(STATUS, {
                 "mode": int(out.mode),
-                "shield_active": int(bool(out.faults & FaultFlags.SHIELD_ACTIVE)),
+                "shield_active": 1 if out.faults & _SHIELD_ACTIVE else 0,
                 "fault_bits": int(out.faults) & 0xFFFF,
                 "compute_time_s": self.last_compute_s,
                 "overrun_count": min(self.overruns, 0xFFFF),
@@ -347,7 +360,7 @@ class Controller:
                 "delta_f_cmd_rad": out.command_angle_rad, "cmd_active": int(out.active), "gamma": out.gamma,
             })
         except Exception as e:  # cannot happen inside the envelope; if it does, let go
-            self._pending |= FaultFlags.INTERNAL_ERROR
+            self._pending |= _INTERNAL_ERROR
             self.events.add("error", "command_encode_error", out.t_s, error=repr(e))
             return self.inactive_command()
 
@@ -365,7 +378,7 @@ class Controller:
                 self.bus.send(msg)
             except Exception as e:
                 self.send_errors += 1
-                self._pending |= FaultFlags.SEND_ERROR
+                self._pending |= _SEND_ERROR
                 self.events.add("error", "send_error", out.t_s, error=repr(e))
 
     def step(self) -> TickOutput:
@@ -398,7 +411,7 @@ class Controller:
                 done = clock.now()
                 if done > deadline + period:
                     self.overruns += 1
-                    self._pending |= FaultFlags.DEADLINE_OVERRUN
+                    self._pending |= _DEADLINE_OVERRUN
                     self.events.add("warning", "deadline_overrun", done, late_s=done - deadline - period)
                     k = math.floor((done - t0) / period) + 1
                 else:
