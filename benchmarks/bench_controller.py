@@ -198,6 +198,7 @@ def soak(models, seconds: float) -> dict:
         s.car.send(m)
     n_max = int(seconds / period) + 10
     starts = np.zeros(n_max)
+    deadlines = np.zeros(n_max)
     computes = np.zeros(n_max)
     count = [0]
     t_end = clock.now() + seconds
@@ -209,6 +210,7 @@ def soak(models, seconds: float) -> dict:
         c = count[0]
         if c < n_max:
             starts[c] = ctl.last_start_s
+            deadlines[c] = ctl.last_deadline_s
             computes[c] = ctl.last_compute_s
             count[0] = c + 1
         s.queue_inputs()
@@ -220,9 +222,7 @@ def soak(models, seconds: float) -> dict:
     s.close()
     n = count[0]
     st = starts[:n]
-    t0 = st[0]
-    k = np.round((st - t0) / period)
-    lateness = st - (t0 + k * period)  # start of each tick against its absolute deadline
+    lateness = st - deadlines[:n]  # start of each tick against its absolute deadline
     periods = np.diff(st)
     return {
         "seconds": float(st[-1] - st[0]),
@@ -239,7 +239,7 @@ def soak(models, seconds: float) -> dict:
 
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--ticks", type=int, default=100_000)
+    p.add_argument("--ticks", type=int, default=100_000, help="free-running ticks per bus (0: soak only)")
     p.add_argument("--soak-s", type=float, default=60.0)
     p.add_argument("--hidden", type=int, nargs="+", default=[256, 256])
     p.add_argument("--rt", action="store_true", help="SCHED_FIFO 80 + mlockall + the last CPU, as deployed")
@@ -260,7 +260,7 @@ def main() -> int:
             "hidden": args.hidden,
             "realtime": realtime,
         }
-        for kind in (["virtual", "direct"] if args.bus == "both" else [args.bus]):
+        for kind in (["virtual", "direct"] if args.bus == "both" else [args.bus]) if args.ticks > 0 else []:
             result[f"free_running_{kind}"] = free_running(models, args.ticks, kind)
         if args.soak_s > 0:
             result["soak"] = soak(models, args.soak_s)

@@ -122,6 +122,7 @@ class Controller:
         self.overruns = 0
         self.send_errors = 0
         self.last_start_s = math.nan
+        self.last_deadline_s = math.nan
         self.last_compute_s = 0.0
         self.max_compute_s = 0.0
         self.frames_drained = 0
@@ -282,12 +283,13 @@ class Controller:
             if self._use_policy:
                 faults |= _POLICY_FALLBACK
             bound = self.safety.envelope.angle_bound_rad(vx)
-            if bound is None:
-                return vh, qh_d, caa, cai, gamma, nan, faults | _NONFINITE_OUTPUT
-            best = self._argmin.least_unsafe(delta_d, bound, inf.qh_grid)
-            if best.error:
-                return vh, qh_d, caa, cai, gamma, nan, faults | _MODEL_ERROR
-            u_m = best.target_rad
+            if bound is None:  # too fast for any command: the safety layer keeps it inactive
+                u_m = delta_d
+            else:
+                best = self._argmin.least_unsafe(delta_d, bound, inf.qh_grid)
+                if best.error:
+                    return vh, qh_d, caa, cai, gamma, nan, faults | _MODEL_ERROR
+                u_m = best.target_rad
         self._u_m_prev_rad = u_m
         return vh, qh_d, caa, cai, gamma, u_m, faults
 
@@ -406,6 +408,7 @@ class Controller:
         try:
             while not should_stop():
                 deadline = t0 + k * period
+                self.last_deadline_s = deadline
                 clock.sleep_until(deadline)
                 self.step()
                 done = clock.now()

@@ -254,3 +254,29 @@ def test_the_service_process_notifies_systemd_and_stops_with_an_inactive_frame(t
                 for f in frames if f[0] == codec.spec("REACHSTEER_Status").frame_id]
     assert len(commands) == len(statuses) + 1  # one command per tick, plus the final one
     assert all(s["mode"] == int(Mode.FAULT) for s in statuses)  # no vehicle on this bus: inputs time out
+
+
+def _unit(path: Path) -> dict[str, dict[str, str]]:
+    import configparser
+
+    p = configparser.ConfigParser(strict=False, interpolation=None, delimiters=("=",))
+    p.optionxform = str  # systemd keys are case-sensitive
+    p.read(path)
+    return {s: dict(p[s]) for s in p.sections()}
+
+
+def test_the_systemd_unit_and_network_files() -> None:
+    unit = _unit(REPO / "deploy" / "reachsteer.service")["Service"]
+    assert unit["Type"] == "notify" and unit["Restart"] == "on-failure" and unit["RestartPreventExitStatus"] == "78"
+    assert unit["CPUSchedulingPolicy"] == "fifo" and unit["LimitMEMLOCK"] == "infinity"
+    assert int(unit["LimitRTPRIO"]) >= int(unit["CPUSchedulingPriority"])
+    assert unit["ExecStart"].split()[1:4] == ["run", "--config", "/etc/reachsteer/controller.toml"]
+    assert unit["WatchdogSec"].endswith("s") and float(unit["WatchdogSec"][:-1]) >= 0.5
+    cfg = load_config(EXAMPLE)  # the example config asks for what the unit permits
+    assert cfg.realtime.cpu_affinity == tuple(int(c) for c in unit["CPUAffinity"].split())
+    assert cfg.realtime.sched_fifo_priority <= int(unit["LimitRTPRIO"])
+    can0 = _unit(REPO / "deploy" / "can0.network")
+    assert can0["Match"]["Name"] == "can0" and can0["CAN"]["BitRate"] == "500K"
+    assert _unit(REPO / "deploy" / "vcan0.netdev")["NetDev"] == {"Name": "vcan0", "Kind": "vcan"}
+    # the DBC's bus speed is the one networkd configures
+    assert "500 kbit/s" in CanCodec().dbc_path.read_text()
