@@ -14,6 +14,7 @@ import sys
 # name -> (module, one-line help). Order is the order shown in --help.
 COMMANDS: dict[str, tuple[str, str]] = {
     "run": ("reachsteer.controller.service", "run the shared-steering controller on the CAN bus (100 Hz)"),
+    "episode": ("reachsteer.tools.episode_cli", "run one driver-only scenario episode, write a PNG and JSON summary"),
 }
 
 
