@@ -4,7 +4,6 @@ misbehaving bus could otherwise emit every tick (faults, mode changes, tick exce
 from __future__ import annotations
 
 import logging
-import sys
 from typing import Any, TextIO
 
 import structlog
@@ -13,7 +12,7 @@ LEVELS = {"debug": logging.DEBUG, "info": logging.INFO, "warning": logging.WARNI
 
 
 def configure_logging(level: str = "info", stream: TextIO | None = None) -> None:
-    """One JSON object per line on stdout (journald under systemd)."""
+    """One JSON object per line on stdout (journald under systemd). Global, like all structlog set-up."""
     structlog.configure(
         processors=[
             structlog.processors.add_log_level,
@@ -22,7 +21,8 @@ def configure_logging(level: str = "info", stream: TextIO | None = None) -> None
             structlog.processors.JSONRenderer(sort_keys=False, default=str),
         ],
         wrapper_class=structlog.make_filtering_bound_logger(LEVELS[level]),
-        logger_factory=structlog.PrintLoggerFactory(file=stream or sys.stdout),
+        # None: print to whatever sys.stdout is at the time of each record
+        logger_factory=structlog.PrintLoggerFactory(file=stream),
         cache_logger_on_first_use=False,
     )
 

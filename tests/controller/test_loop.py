@@ -162,20 +162,20 @@ def test_nonfinite_policy_falls_back_to_the_reachability_action(tmp_path: Path) 
 
 
 def test_shield_replaces_a_blend_that_enters_the_cars(models) -> None:
-    # 6 m before the centre: V_h = -3 + 1.5 - 2 = -3.5; a driver steering hard the wrong way
+    # 1 m before the centre: V_h = -0.5 + 1.5 - 2 = -1; a driver steering hard the wrong way
     # (delta_d = 0.45, delta* = -0.16) and a low gamma (CAA's midpoint moved to 0.1) give a
-    # blend with Q_h(x, u_f) > 0.
+    # blend that, even where the envelope clips it, has Q_h(x, u_f) > 0.
     r = make_rig(models, authority={"k_caa2": 0.1})
     try:
-        r.vehicle.values["PERCEPTION_ObstacleCentre"]["obstacle_x_m"] = 126.5
+        r.vehicle.values["PERCEPTION_ObstacleCentre"]["obstacle_x_m"] = 121.5
         r.vehicle.values["DRIVER_Input"]["delta_d_rad"] = 0.45
         outs = r.run(RECOVERY + 3)
         ref = reference(r.vehicle.values, r.ctl.config.authority)
         out = outs[-1]
-        u_f = ref["gamma"] * ref["u_m_policy"] + (1 - ref["gamma"]) * 0.45
+        bound = r.ctl.safety.envelope.angle_bound_rad(15.0)
+        u_f = np.clip(ref["gamma"] * ref["u_m_policy"] + (1 - ref["gamma"]) * 0.45, -bound, bound)
         assert ref["vh"] + om.K_DELTA * (u_f - ref["d_opt"]) ** 2 > 0  # the blend would enter the CARS
         assert out.mode is Mode.ACTIVE and out.faults & FaultFlags.SHIELD_ACTIVE
-        bound = r.ctl.safety.envelope.angle_bound_rad(15.0)
         assert abs(out.target_angle_rad - np.clip(ref["d_opt"], -bound, bound)) < 0.01  # the least-unsafe angle
         assert r.decoded("REACHSTEER_Status")[-1]["shield_active"] == 1
     finally:

@@ -14,6 +14,7 @@ import time
 from pathlib import Path
 
 import pytest
+import structlog
 
 from reachsteer import cli
 from reachsteer.controller.can.codec import CanCodec
@@ -27,6 +28,12 @@ from tests.controller.vehicle import Rig
 
 REPO = Path(__file__).resolve().parents[2]
 EXAMPLE = REPO / "deploy" / "controller.toml"
+
+
+@pytest.fixture(autouse=True)
+def _restore_structlog():
+    yield
+    structlog.reset_defaults()  # `reachsteer run` configures logging globally
 
 
 def test_the_example_config_is_valid_and_its_filters_pass_every_input() -> None:

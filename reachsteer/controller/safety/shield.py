@@ -80,7 +80,8 @@ class CarsShield:
     def least_unsafe(self, target_rad: float, bound_rad: float, q_h: QhBatch) -> ShieldResult:
         """The grid angle with the smallest Q_h (ties: the one nearest target_rad), whatever
         Q_h(x, target) is: the reachability-optimal action. The same one batched call as
-        `apply` (row 0 is target_rad, its Q_h is q_target); `replaced` is always False."""
+        `apply` (row 0 is target_rad clipped into the bound, its Q_h is q_target); `replaced`
+        is always False."""
         cand = self._candidates
         cand[0] = min(max(target_rad, -bound_rad), bound_rad)  # where the shaper will take it; keeps Q_h in range
         np.multiply(self._unit_grid, bound_rad, out=cand[1:])
