@@ -16,6 +16,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "run": ("reachsteer.controller.service", "run the shared-steering controller on the CAN bus (100 Hz)"),
     "episode": ("reachsteer.tools.episode_cli", "run one driver-only scenario episode, write a PNG and JSON summary"),
     "sim": ("reachsteer.tools.vsim.cli", "simulated car on a CAN bus: ECUs, driver model, steer-by-wire, faults, recording"),
+    "dataset": ("reachsteer.training.reach.command", "build reachability transition datasets (simulation, CAN logs)"),
 }
 
 

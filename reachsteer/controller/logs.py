@@ -4,7 +4,6 @@ misbehaving bus could otherwise emit every tick (faults, mode changes, tick exce
 from __future__ import annotations
 
 import logging
-import sys
 from typing import Any, TextIO
 
 import structlog
@@ -12,24 +11,8 @@ import structlog
 LEVELS = {"debug": logging.DEBUG, "info": logging.INFO, "warning": logging.WARNING, "error": logging.ERROR}
 
 
-class CurrentStream:
-    """sys.stdout or sys.stderr as it is at each write, not at configure time: the structlog
-    configuration is process-global and may outlive a replaced stream (tests capture per test)."""
-
-    def __init__(self, name: str = "stdout") -> None:
-        if name not in ("stdout", "stderr"):
-            raise ValueError(f"stream must be 'stdout' or 'stderr', got {name!r}")
-        self.name = name
-
-    def write(self, text: str) -> int:
-        return getattr(sys, self.name).write(text)
-
-    def flush(self) -> None:
-        getattr(sys, self.name).flush()
-
-
-def configure_logging(level: str = "info", stream: TextIO | CurrentStream | None = None) -> None:
-    """One JSON object per line on stdout (journald under systemd)."""
+def configure_logging(level: str = "info", stream: TextIO | None = None) -> None:
+    """One JSON object per line on stdout (journald under systemd). Global, like all structlog set-up."""
     structlog.configure(
         processors=[
             structlog.processors.add_log_level,
@@ -38,7 +21,8 @@ def configure_logging(level: str = "info", stream: TextIO | CurrentStream | None
             structlog.processors.JSONRenderer(sort_keys=False, default=str),
         ],
         wrapper_class=structlog.make_filtering_bound_logger(LEVELS[level]),
-        logger_factory=structlog.PrintLoggerFactory(file=stream or CurrentStream("stdout")),  # type: ignore[arg-type]
+        # None: print to whatever sys.stdout is at the time of each record
+        logger_factory=structlog.PrintLoggerFactory(file=stream),
         cache_logger_on_first_use=False,
     )
 

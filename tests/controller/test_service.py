@@ -14,6 +14,7 @@ import time
 from pathlib import Path
 
 import pytest
+import structlog
 
 from reachsteer import cli
 from reachsteer.controller.can.codec import CanCodec
@@ -27,6 +28,12 @@ from tests.controller.vehicle import Rig
 
 REPO = Path(__file__).resolve().parents[2]
 EXAMPLE = REPO / "deploy" / "controller.toml"
+
+
+@pytest.fixture(autouse=True)
+def _restore_structlog():
+    yield
+    structlog.reset_defaults()  # `reachsteer run` configures logging globally
 
 
 def test_the_example_config_is_valid_and_its_filters_pass_every_input() -> None:
@@ -254,3 +261,29 @@ def test_the_service_process_notifies_systemd_and_stops_with_an_inactive_frame(t
                 for f in frames if f[0] == codec.spec("REACHSTEER_Status").frame_id]
     assert len(commands) == len(statuses) + 1  # one command per tick, plus the final one
     assert all(s["mode"] == int(Mode.FAULT) for s in statuses)  # no vehicle on this bus: inputs time out
+
+
+def _unit(path: Path) -> dict[str, dict[str, str]]:
+    import configparser
+
+    p = configparser.ConfigParser(strict=False, interpolation=None, delimiters=("=",))
+    p.optionxform = str  # systemd keys are case-sensitive
+    p.read(path)
+    return {s: dict(p[s]) for s in p.sections()}
+
+
+def test_the_systemd_unit_and_network_files() -> None:
+    unit = _unit(REPO / "deploy" / "reachsteer.service")["Service"]
+    assert unit["Type"] == "notify" and unit["Restart"] == "on-failure" and unit["RestartPreventExitStatus"] == "78"
+    assert unit["CPUSchedulingPolicy"] == "fifo" and unit["LimitMEMLOCK"] == "infinity"
+    assert int(unit["LimitRTPRIO"]) >= int(unit["CPUSchedulingPriority"])
+    assert unit["ExecStart"].split()[1:4] == ["run", "--config", "/etc/reachsteer/controller.toml"]
+    assert unit["WatchdogSec"].endswith("s") and float(unit["WatchdogSec"][:-1]) >= 0.5
+    cfg = load_config(EXAMPLE)  # the example config asks for what the unit permits
+    assert cfg.realtime.cpu_affinity == tuple(int(c) for c in unit["CPUAffinity"].split())
+    assert cfg.realtime.sched_fifo_priority <= int(unit["LimitRTPRIO"])
+    can0 = _unit(REPO / "deploy" / "can0.network")
+    assert can0["Match"]["Name"] == "can0" and can0["CAN"]["BitRate"] == "500K"
+    assert _unit(REPO / "deploy" / "vcan0.netdev")["NetDev"] == {"Name": "vcan0", "Kind": "vcan"}
+    # the DBC's bus speed is the one networkd configures
+    assert "500 kbit/s" in CanCodec().dbc_path.read_text()

@@ -1,8 +1,9 @@
 """Runtime CARS shield: never send a target that Q_h says leads into the CARS when a better one exists.
 
 The paper enforces "never enter the CARS" only through training rewards. Here, each
-ACTIVE tick, Q_h is evaluated in one batch at the blended target and at a steering
-grid spanning the admissible angles at the current speed. If Q_h(x, u_f) exceeds the
+ACTIVE tick, Q_h is evaluated in one batch at the blended target (clipped into the
+envelope, as the shaper will clip it) and at a steering grid spanning the admissible
+angles at the current speed. If Q_h(x, u_f) exceeds the
 margin, the target becomes the least-unsafe grid angle (argmin Q_h; ties go to the
 angle nearest the blended target), unless the blended target is itself no worse.
 """
@@ -57,7 +58,7 @@ class ShieldResult:
     target_rad: float  # the target to shape toward (the blended one unless replaced)
     replaced: bool  # the shield replaced the blended target
     error: bool  # Q_h raised, had the wrong size or was non-finite: nothing was decided
-    q_target: float  # Q_h(x, u_f) of the blended target (NaN on error)
+    q_target: float  # Q_h(x, u_f) of the blended target, clipped into the envelope (NaN on error)
     q_best: float  # the smallest Q_h on the grid (NaN on error)
 
 
@@ -79,9 +80,10 @@ class CarsShield:
     def least_unsafe(self, target_rad: float, bound_rad: float, q_h: QhBatch) -> ShieldResult:
         """The grid angle with the smallest Q_h (ties: the one nearest target_rad), whatever
         Q_h(x, target) is: the reachability-optimal action. The same one batched call as
-        `apply` (row 0 is target_rad, its Q_h is q_target); `replaced` is always False."""
+        `apply` (row 0 is target_rad clipped into the bound, its Q_h is q_target); `replaced`
+        is always False."""
         cand = self._candidates
-        cand[0] = target_rad
+        cand[0] = min(max(target_rad, -bound_rad), bound_rad)  # where the shaper will take it; keeps Q_h in range
         np.multiply(self._unit_grid, bound_rad, out=cand[1:])
         try:
             q = np.asarray(q_h(self._candidates_view), dtype=np.float64).reshape(-1)

@@ -61,6 +61,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--quiet", action="store_true", help="no table on stderr")
 
 
+class _Stderr:
+    """sys.stderr as it is at each write: the log set-up is process-global and may outlive a
+    replaced stream (tests capture stderr per test)."""
+
+    def write(self, text: str) -> int:
+        return sys.stderr.write(text)
+
+    def flush(self) -> None:
+        sys.stderr.flush()
+
+
 def _literal(text: str) -> Any:
     """A TOML literal (number, bool, quoted string, array), or else the bare text."""
     try:
@@ -131,13 +142,13 @@ def main(args: argparse.Namespace) -> int:
     import structlog
 
     from reachsteer.controller.config import ConfigError
-    from reachsteer.controller.logs import CurrentStream, configure_logging
+    from reachsteer.controller.logs import configure_logging
     from reachsteer.controller.recorder import RecorderError
     from reachsteer.tools.vsim.config import apply_overrides, parse_sim_config, read_toml
     from reachsteer.tools.vsim.sim import VehicleSimulator
     from reachsteer.tools.vsim.summary import format_table
 
-    configure_logging("info", stream=CurrentStream("stderr"))
+    configure_logging("info", stream=_Stderr())  # type: ignore[arg-type]
     log = structlog.get_logger("reachsteer.sim")
     try:
         raw = read_toml(args.config) if args.config is not None else {}
