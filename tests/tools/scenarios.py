@@ -103,7 +103,8 @@ def assert_healthy_intervention(summary: dict[str, Any], trace: Any, slack_ticks
     """The controller became ACTIVE after the event, the axle followed its commands (and only
     them), nothing faulted after start-up, every command stayed in the envelope. The status and
     the command of one controller tick arrive together; `slack_ticks` allows for a status frame
-    that came a tick apart from its command (separate processes)."""
+    that came a tick apart from its command (separate processes; there the envelope is checked
+    on every recorded command frame instead: a tick may have seen two)."""
     c = summary["controller"]
     assert c["seen"] and c["intervention_share_after_event"] > 0.0
     healthy = trace.t_s > 0.5
@@ -117,14 +118,25 @@ def assert_healthy_intervention(summary: dict[str, Any], trace: Any, slack_ticks
     assert np.all(near[following]), "the axle followed a command the controller did not call ACTIVE"
     if slack_ticks == 0:
         assert np.array_equal(following[healthy], active[healthy])
-    assert_in_envelope(trace)
+        assert_in_envelope(trace)
+
+
+MAX_STEP_RAD = SteerLimitsConfig().max_rate_radps * 0.01 + 2e-4  # the envelope's step per tick + one CAN LSB each side
 
 
 def assert_in_envelope(trace: Any) -> None:
-    """Every command the axle followed lies in the controller's envelope, in angle and in rate."""
-    limits = SteerLimitsConfig()
+    """Every command the axle followed lies in the controller's envelope, in angle and in rate
+    (one command per tick: the in-process rig)."""
     f = trace.following
-    assert np.all(np.abs(trace.delta_cmd_rad[f]) <= limits.max_angle_rad + 1e-9)
+    assert np.all(np.abs(trace.delta_cmd_rad[f]) <= SteerLimitsConfig().max_angle_rad + 1e-9)
     both = f[1:] & f[:-1]
-    steps = np.abs(np.diff(trace.delta_cmd_rad))[both]
-    assert np.all(steps <= limits.max_rate_radps * 0.01 + 2e-4)  # + one CAN LSB each side
+    assert np.all(np.abs(np.diff(trace.delta_cmd_rad))[both] <= MAX_STEP_RAD)
+
+
+def assert_commands_in_envelope(commands: list[dict[str, float]]) -> None:
+    """The same on the controller's command frames in the order sent (decoded SI values)."""
+    angle = np.array([c["delta_f_cmd_rad"] for c in commands])
+    active = np.array([c["cmd_active"] == 1 for c in commands])
+    assert np.all(np.abs(angle[active]) <= SteerLimitsConfig().max_angle_rad + 1e-9)
+    both = active[1:] & active[:-1]
+    assert np.all(np.abs(np.diff(angle))[both] <= MAX_STEP_RAD)

@@ -24,7 +24,6 @@ import pytest
 
 from reachsteer.controller.can import CanCodec
 from reachsteer.controller.safety import Mode
-from reachsteer.controller.safety.limits import SteerLimitsConfig
 from reachsteer.tools.vsim.trace import Trace
 from tests.tools import scenarios as sc
 
@@ -134,6 +133,16 @@ def run_hil(tmp_path: Path, transport: str, sim_raw: dict[str, Any], models_dir:
             "result": result}  # fmt: skip
 
 
+def _bus_log(out: Path) -> list[tuple[str, dict[str, float], bool]]:
+    """The simulator's recording, decoded: (message, SI values, received) in order."""
+    return [(d.name, d.values, m.is_rx) for m in can.LogReader(out / "sim.blf")
+            for d in [CODEC.decode(m)]]  # fmt: skip
+
+
+def _commands(out: Path) -> list[dict[str, float]]:
+    return [v for name, v, _ in _bus_log(out) if name == "REACHSTEER_Command"]
+
+
 def _records(path: Path) -> dict[str, dict[str, Any]]:
     """The controller's JSON log records by event (the last of each)."""
     out = {}
@@ -185,6 +194,7 @@ def test_low_insight_driver_with_shared_control(tmp_path: Path, transport: str, 
     run = run_hil(tmp_path, transport, sc.SCENARIO_A, scenario_models, controller_extra={"record": {"path": str(rec)}})
     summary, trace = run["summary"], run["trace"]
     sc.assert_healthy_intervention(summary, trace, slack_ticks=1)
+    sc.assert_commands_in_envelope(_commands(run["out"]))
     assert summary["timing"]["lockstep_timeouts"] <= 2  # the simulator ran at the controller's pace
     stop = run["controllers"][0]["stop"]
     assert stop["ticks"] >= trace.steps and stop["send_errors"] == 0
@@ -201,6 +211,7 @@ def test_high_insight_driver_with_shared_control(tmp_path: Path, transport: str,
     run = run_hil(tmp_path, transport, sc.SCENARIO_B, scenario_models)
     summary = run["summary"]
     sc.assert_healthy_intervention(summary, run["trace"], slack_ticks=1)
+    sc.assert_commands_in_envelope(_commands(run["out"]))
     if sc.real_models_dir() is not None:  # needs the trained V_h/Q_h
         assert summary["outcome"]["collided"] is False
         assert summary["controller"]["gamma_mean_while_following"] < 0.3
@@ -251,12 +262,22 @@ def test_a_controller_restart_mid_run_does_not_jump_the_command(tmp_path: Path, 
     resumed = resumed[resumed > gaps[0]]
     assert resumed.size >= 1, "the restarted controller never took over again"
     k = resumed[0]
-    max_step = SteerLimitsConfig().max_rate_radps * 0.01
-    # it starts from the angle the axle reported, then moves no faster than the envelope
-    assert abs(trace.delta_cmd_rad[k] - trace.delta_actual_rad[k - 1]) <= max_step + 2e-4
-    sc.assert_in_envelope(trace)
     # the axle followed the driver while no controller ran: from the final inactive command on
     assert not np.any(following[gaps[0] + 1 : k])
+    # on the bus: the restarted controller's first active command starts from the angle the axle
+    # reported last, and every command moves no faster than the envelope
+    log = _bus_log(run["out"])
+    sc.assert_commands_in_envelope([v for name, v, _ in log if name == "REACHSTEER_Command"])
+    measured, was_active, engagements = None, False, []
+    for name, v, _ in log:
+        if name == "SBW_Feedback":
+            measured = v["delta_f_actual_rad"]
+        elif name == "REACHSTEER_Command":
+            if v["cmd_active"] and not was_active and measured is not None:
+                engagements.append(v["delta_f_cmd_rad"] - measured)
+            was_active = bool(v["cmd_active"])
+    assert len(engagements) >= 2  # the first controller's, and the restarted one's
+    assert np.all(np.abs(engagements) <= sc.MAX_STEP_RAD), engagements
     assert run["summary"]["timing"]["lockstep_timeouts"] >= 10  # the simulator went on without a controller
 
 
