@@ -9,7 +9,7 @@ flood with the simulator on the same machine.
    otherwise): `reachsteer run` against `reachsteer sim` in real time (both on their own 100 Hz
    deadlines) for --seconds, once without and once with the flood. The controller uses
    realistic networks (random 2 x 256 tanh MLPs; the CARS shield replaces every ACTIVE tick: the
-   most expensive tick) and, as deployed, SCHED_FIFO (--no-rt: the default scheduler). Its
+   most expensive tick) and, as deployed, SCHED_FIFO 80 + mlockall (--no-rt: the default scheduler). Its
    compute time per tick comes from its status frames (every tick's), its overruns from its own
    stop record.
 
@@ -142,7 +142,7 @@ def _inside(work: Path, seconds: float, flood: bool, rt: bool) -> dict[str, Any]
         "authority": {"vh_activation": -15.0},
     }  # fmt: skip
     if rt:
-        controller["realtime"] = {"sched_fifo_priority": 50}
+        controller["realtime"] = {"sched_fifo_priority": 80, "mlockall": True}  # as deploy/controller.toml
     tag = "flood" if flood else "baseline"
     sim: dict[str, Any] = {**sc.STEADY, "clock": "realtime", "duration_s": seconds, "stop_on_collision": False,
                            "wait_for_controller_s": 30.0, "bus": bus, "trace_path": str(work / f"{tag}.npz")}  # fmt: skip
