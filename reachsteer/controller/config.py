@@ -10,7 +10,7 @@ import tomllib
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from reachsteer.controller.authority import AuthorityParams
 from reachsteer.controller.can.monitor import MonitorConfig
@@ -45,6 +45,11 @@ class LoopConfig(_Section):
     max_frames_per_tick: int = Field(
         512, ge=16, description="drain at most this many frames per tick, so a flooded bus cannot starve the loop"
     )
+    own_echo: bool = Field(
+        False,
+        description="the interface delivers our own frames back (udp_multicast does): an exact copy of the "
+        "last frame sent under one of our IDs is taken as that echo, anything else under our IDs stays a conflict",
+    )
 
 
 class ModelsConfig(_Section):
@@ -61,6 +66,20 @@ class LoggingConfig(_Section):
     rate_limit_s: float = Field(1.0, ge=0.0, description="at most one record per kind of fault/event per interval")
 
 
+class RecordConfig(_Section):
+    """Optional bus recording (reachsteer.controller.recorder): every frame drained and sent."""
+
+    path: Path = Field(description="log file; the suffix picks the format: .blf, .asc, .log, .mf4")
+    max_bytes: int = Field(0, ge=0, description="rotate at this size (0: one file; not for .mf4)")
+
+    @model_validator(mode="after")
+    def _writable_format(self) -> RecordConfig:
+        from reachsteer.controller.recorder import check_record_path
+
+        check_record_path(self.path, self.max_bytes)  # RecorderError is a ValueError: names the field
+        return self
+
+
 class ControllerConfig(_Section):
     bus: BusConfig
     dbc: Path | None = Field(None, description="the CAN contract; default: the installed dbc/reachsteer.dbc")
@@ -71,6 +90,7 @@ class ControllerConfig(_Section):
     safety: SafetyConfig = SafetyConfig()
     realtime: RealtimeConfig = RealtimeConfig()
     logging: LoggingConfig = LoggingConfig()
+    record: RecordConfig | None = None
 
     @field_validator("bus", mode="before")
     @classmethod

@@ -30,6 +30,7 @@ from reachsteer.controller.config import ControllerConfig
 from reachsteer.controller.geometry import vh_features
 from reachsteer.controller.logs import EventLog
 from reachsteer.controller.models import Inference, Models
+from reachsteer.controller.recorder import BusRecorder
 from reachsteer.controller.safety import INFORMATIONAL, CarsShield, FaultFlags, Mode, SafetyLayer
 
 POSE, MOTION, DRIVER, SBW = "INS_Pose", "INS_Motion", "DRIVER_Input", "SBW_Feedback"
@@ -98,9 +99,11 @@ class Controller:
         clock: Clock | None = None,
         logger: Any = None,
         codec: CanCodec | None = None,
+        recorder: BusRecorder | None = None,
     ) -> None:
         self.config = config
         self.bus = bus
+        self.recorder = recorder  # records every frame drained (at the tick's time) and sent
         self.clock: Clock = clock or MonotonicClock()
         self.period_s = config.loop.period_s
         self.codec = codec or CanCodec(config.dbc)
@@ -126,6 +129,8 @@ class Controller:
         self.last_compute_s = 0.0
         self.max_compute_s = 0.0
         self.frames_drained = 0
+        self.echoes = 0
+        self._echo: dict[int, bytes] | None = {} if config.loop.own_echo else None  # id -> last frame sent
         self._pending = 0  # fault bits found outside update (deadline, send): reported next tick
         self._u_m_prev_rad: float | None = None
         self._obstacle: tuple[float, float, float, float, float] | None = None  # x, y, yaw, a, b
@@ -163,8 +168,13 @@ class Controller:
                 msg = bus.recv(timeout=0)
                 if msg is None:
                     break
-                self.receive(msg, now_s)
                 n += 1
+                if self._echo is not None and self._echo.get(msg.arbitration_id) == msg.data:
+                    self.echoes += 1
+                    continue
+                self.receive(msg, now_s)
+                if self.recorder is not None:
+                    self.recorder.record(msg, now_s, is_rx=True)
             else:
                 self.events.add("warning", "drain_capped", now_s, frames=n)
         except Exception as e:  # a failing bus shows up as input timeouts; say why once a while
@@ -382,6 +392,11 @@ class Controller:
                 self.send_errors += 1
                 self._pending |= _SEND_ERROR
                 self.events.add("error", "send_error", out.t_s, error=repr(e))
+                continue
+            if self._echo is not None:
+                self._echo[msg.arbitration_id] = bytes(msg.data)
+            if self.recorder is not None:
+                self.recorder.record(msg, out.t_s, is_rx=False)
 
     def step(self) -> TickOutput:
         """drain -> update -> publish at the clock's now; measures the compute time."""
@@ -430,7 +445,10 @@ class Controller:
         if self.bus is None:
             return
         try:
-            self.bus.send(self.inactive_command())
+            msg = self.inactive_command()
+            self.bus.send(msg)
+            if self.recorder is not None:
+                self.recorder.record(msg, self.clock.now(), is_rx=False)
         except Exception as e:
             self.events.add("error", "final_command_send_error", self.clock.now(), error=repr(e))
         self.events.flush()
