@@ -23,10 +23,15 @@ import time
 from pathlib import Path
 
 import can
+from can.util import channel2int
 
 SUFFIXES: tuple[str, ...] = (".blf", ".asc", ".log", ".mf4")
 ROTATING_SUFFIXES: tuple[str, ...] = (".blf", ".asc", ".log")
 MAX_PENDING_FRAMES = 1_000_000  # frames queued for the writer before new ones are dropped
+# BLF and ASC store the channel as a small number that python-can reads from the trailing
+# digits of the channel name; a name such as "rig-<uuid>" would overflow it and kill the file.
+NUMBERED_CHANNEL_SUFFIXES: tuple[str, ...] = (".blf", ".asc")
+MAX_CHANNEL_NUMBER = 254
 
 
 class RecorderError(ValueError):
@@ -57,6 +62,7 @@ class BusRecorder:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.max_bytes = max_bytes
         self.channel = channel
+        self._numbered_channels = self.path.suffix.lower() in NUMBERED_CHANNEL_SUFFIXES
         self._writer: can.Listener = (
             can.SizedRotatingLogger(self.path, max_bytes=max_bytes) if max_bytes else can.Logger(self.path)
         )
@@ -81,6 +87,9 @@ class BusRecorder:
         msg.is_rx = is_rx
         if self.channel is not None:
             msg.channel = self.channel
+        if self._numbered_channels:
+            number = channel2int(msg.channel)
+            msg.channel = number if number is not None and 0 <= number <= MAX_CHANNEL_NUMBER else 0
         self._queue.put(msg)
 
     def _write_loop(self) -> None:

@@ -396,6 +396,20 @@ def test_the_recorder_writes_every_format_readably(tmp_path: Path, suffix: str) 
         assert [m.is_rx for m in back] == [k % 2 == 0 for k in range(50)]
 
 
+@pytest.mark.parametrize("suffix", [".blf", ".asc"])
+def test_the_recorder_survives_channel_names_with_large_trailing_digits(tmp_path: Path, suffix: str) -> None:
+    # BLF/ASC store a small channel number parsed from the name's trailing digits; a bus
+    # named like the in-process rig's ("...-<uuid>") used to overflow it and lose the file.
+    path = tmp_path / f"bus{suffix}"
+    sent = [CODEC.encode("REACHSTEER_Command", {"delta_f_cmd_rad": 0.0, "cmd_active": 0, "gamma": 0.0}) for _ in range(20)]
+    with BusRecorder(path) as rec:
+        for k, m in enumerate(sent):
+            m.channel = "reachsteer-rig-3f2a9c0d41b7499a98765" if k % 2 else "can1"
+            rec.record(m, 0.01 * k, is_rx=False)
+    assert rec.written == 20 and rec.error is None
+    assert len(list(can.LogReader(path))) == 20
+
+
 def test_the_recorder_rotates_long_recordings(tmp_path: Path) -> None:
     path = tmp_path / "long.asc"
     with BusRecorder(path, max_bytes=20_000) as rec:
