@@ -14,6 +14,8 @@ import sys
 # name -> (module, one-line help). Order is the order shown in --help.
 COMMANDS: dict[str, tuple[str, str]] = {
     "run": ("reachsteer.controller.service", "run the shared-steering controller on the CAN bus (100 Hz)"),
+    "replay": ("reachsteer.tools.replay_cli", "run the controller offline on a recorded bus log and diff its outputs"),
+    "demo": ("reachsteer.tools.demo_cli", "simulated sudden obstacle: driver alone vs shared control, with a report"),
 }
 
 

@@ -1,0 +1,156 @@
+"""Per-tick record of a controller: what it saw (the latest accepted inputs) and what it decided.
+
+One row per tick, in columns of 8-byte arrays (a one-hour log is 360,000 ticks). Used by the
+log replay (its CSV and plots) and by the demo (the same plots for the live runs).
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+from array import array
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from reachsteer.controller.loop import (
+    ARMING,
+    CENTRE,
+    DRIVER,
+    MOTION,
+    POSE,
+    SBW,
+    SHAPE,
+    Controller,
+    TickOutput,
+)
+from reachsteer.controller.safety import FaultFlags, Mode
+
+# (column, message, signal): the inputs as the controller's monitor last accepted them.
+INPUT_COLUMNS: tuple[tuple[str, str, str], ...] = (
+    ("x_m", POSE, "x_m"),
+    ("y_m", POSE, "y_m"),
+    ("yaw_rad", MOTION, "yaw_rad"),
+    ("vx_mps", MOTION, "vx_mps"),
+    ("vy_mps", MOTION, "vy_mps"),
+    ("yaw_rate_radps", MOTION, "yaw_rate_radps"),
+    ("delta_d_rad", DRIVER, "delta_d_rad"),  # u_d: the driver's front-wheel angle
+    ("torque_d_nm", DRIVER, "torque_d_nm"),
+    ("delta_actual_rad", SBW, "delta_f_actual_rad"),
+    ("sbw_status", SBW, "sbw_status"),
+    ("obstacle_valid", CENTRE, "obstacle_valid"),
+    ("obstacle_x_m", CENTRE, "obstacle_x_m"),
+    ("obstacle_y_m", CENTRE, "obstacle_y_m"),
+    ("obstacle_yaw_rad", SHAPE, "obstacle_yaw_rad"),
+    ("obstacle_a_m", SHAPE, "obstacle_a_m"),
+    ("obstacle_b_m", SHAPE, "obstacle_b_m"),
+    ("enable_request", ARMING, "enable_request"),
+)
+# The controller's decision (TickOutput). u_f is the command frame's angle: the blended,
+# shielded and shaped command while active, the measured angle while inactive.
+OUTPUT_COLUMNS: tuple[str, ...] = (
+    "v_h", "q_h_driver", "caa", "cai", "gamma", "u_m_rad", "u_f_rad", "target_rad", "cmd_active", "mode", "fault_bits",
+)  # fmt: skip
+# What the log's own controller frames said at this tick (NaN where the log has none).
+LOGGED_COLUMNS: tuple[tuple[str, str], ...] = (
+    ("log_u_f_rad", "delta_f_cmd_rad"),
+    ("log_cmd_active", "cmd_active"),
+    ("log_gamma", "gamma"),
+    ("log_mode", "mode"),
+    ("log_fault_bits", "fault_bits"),
+    ("log_v_h", "v_h"),
+    ("log_q_h_driver", "q_h_driver"),
+    ("log_caa", "caa"),
+    ("log_cai", "cai"),
+)
+NUMERIC_COLUMNS: tuple[str, ...] = (
+    ("t_s", "frames_in") + tuple(c for c, _, _ in INPUT_COLUMNS) + OUTPUT_COLUMNS + tuple(c for c, _ in LOGGED_COLUMNS)
+)
+CSV_COLUMNS: tuple[str, ...] = NUMERIC_COLUMNS + ("mode_name", "fault_names")
+_NAN = math.nan
+
+
+def fault_names(bits: int) -> str:
+    """'INPUT_TIMEOUT|SHIELD_ACTIVE'; bits the enum does not name as 'bitN'."""
+    named = [f.name for f in FaultFlags if f.value and bits & f.value]
+    unnamed = bits & ~sum(int(f) for f in FaultFlags)
+    return "|".join(named + [f"bit{i}" for i in range(16) if unnamed >> i & 1])
+
+
+class TickTable:
+    """Rows appended per tick; `column(name)` as a float64 array; `write_csv` once at the end."""
+
+    def __init__(self) -> None:
+        self._cols: dict[str, array] = {name: array("d") for name in NUMERIC_COLUMNS}
+        self._inputs = tuple((self._cols[c], msg, sig) for c, msg, sig in INPUT_COLUMNS)
+        self._logged = tuple((self._cols[c], sig) for c, sig in LOGGED_COLUMNS)
+
+    def __len__(self) -> int:
+        return len(self._cols["t_s"])
+
+    def add(self, ctl: Controller, out: TickOutput, frames_in: int, logged: dict[str, float] | None = None) -> None:
+        c = self._cols
+        c["t_s"].append(out.t_s)
+        c["frames_in"].append(frames_in)
+        values = ctl.monitor.values
+        for col, msg, sig in self._inputs:
+            v = values(msg)
+            col.append(_NAN if v is None else v[sig])
+        c["v_h"].append(out.vh)
+        c["q_h_driver"].append(out.qh_driver)
+        c["caa"].append(out.caa)
+        c["cai"].append(out.cai)
+        c["gamma"].append(out.gamma)
+        c["u_m_rad"].append(out.u_m_rad)
+        c["u_f_rad"].append(out.command_angle_rad)
+        c["target_rad"].append(out.target_angle_rad)
+        c["cmd_active"].append(1.0 if out.active else 0.0)
+        c["mode"].append(int(out.mode))
+        c["fault_bits"].append(int(out.faults))
+        for col, sig in self._logged:
+            col.append(_NAN if logged is None else logged.get(sig, _NAN))
+
+    def set_logged(self, row: int, logged: dict[str, float]) -> None:
+        """Fill the log's own controller values of an earlier row (they arrive after the tick)."""
+        for col, sig in self._logged:
+            if sig in logged:
+                col[row] = logged[sig]
+
+    def column(self, name: str) -> NDArray[np.float64]:
+        return np.frombuffer(self._cols[name], dtype=np.float64).copy() if len(self) else np.zeros(0)
+
+    def columns(self) -> dict[str, NDArray[np.float64]]:
+        return {name: self.column(name) for name in NUMERIC_COLUMNS}
+
+    def write_csv(self, path: str | Path) -> Path:
+        """Numbers in Python's shortest round-trip form, so two identical runs give identical bytes."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        cols = [self._cols[name] for name in NUMERIC_COLUMNS]
+        i_mode, i_bits = NUMERIC_COLUMNS.index("mode"), NUMERIC_COLUMNS.index("fault_bits")
+        ints = {NUMERIC_COLUMNS.index(n) for n in ("frames_in", "cmd_active", "mode", "fault_bits", "sbw_status",
+                                                     "obstacle_valid", "enable_request")}  # fmt: skip
+        with path.open("w", newline="", encoding="utf-8") as f:
+            w = csv.writer(f, lineterminator="\n")
+            w.writerow(CSV_COLUMNS)
+            for row in zip(*cols):
+                cells: list[Any] = [_cell(v, i in ints) for i, v in enumerate(row)]
+                cells.append(Mode(int(row[i_mode])).name)
+                cells.append(fault_names(int(row[i_bits])))
+                w.writerow(cells)
+        return path
+
+
+def _cell(v: float, integer: bool) -> str:
+    if v != v:  # NaN: nothing known
+        return ""
+    return str(int(v)) if integer else repr(v)
+
+
+def read_csv(path: str | Path) -> dict[str, NDArray[np.float64]]:
+    """The numeric columns of a tick CSV (empty cells as NaN): for tests and comparisons."""
+    with Path(path).open(encoding="utf-8", newline="") as f:
+        rows = list(csv.DictReader(f))
+    return {name: np.array([float(r[name]) if r[name] != "" else np.nan for r in rows]) for name in NUMERIC_COLUMNS}
