@@ -27,7 +27,7 @@ F64 = NDArray[np.float64]
 VhFn = Callable[[F64], F64]  # features [N, len(VH_FEATURES)] -> V_h [N]
 # The paper's Fig. 12 colours: final input green, driver blue (dashed), machine red.
 FINAL, DRIVER, MACHINE, GAMMA = "tab:green", "tab:blue", "tab:red", "0.3"
-_RUN_COLOURS = ("tab:blue", "tab:green", "tab:purple", "tab:orange")
+_RUN_COLOURS = ("0.25", "tab:green", "tab:purple", "tab:orange")  # the first run dark grey
 _ACTIVE = int(Mode.ACTIVE)
 
 
@@ -159,7 +159,7 @@ def draw_vh(ax: Any, runs: Sequence[Run], vh_activation: float) -> None:
         _shade_active(ax, run, colour)
     ax.axhline(0.0, color="tab:red", lw=0.9, label="CARS boundary (V_h = 0)")
     ax.axhline(vh_activation, color="tab:orange", lw=0.9, ls="--", label=f"intervention threshold ({vh_activation:g})")
-    ax.set(xlabel="t [s]", ylabel="V_h (> 0: crash unavoidable)", title="reachability value")
+    ax.set(xlabel="t [s]", ylabel="V_h (> 0: crash unavoidable)", title="reachability value", xlim=_time_span(runs))
     ax.legend(loc="upper left", fontsize=7)
 
 
@@ -174,12 +174,17 @@ def draw_steering(ax: Any, run: Run, others: Sequence[Run] = ()) -> None:
         ax.plot(t, np.degrees(run.c["u_m_rad"]), color=MACHINE, lw=1.0, label="machine u_m")
     ax.plot(t, np.degrees(run.final_rad), color=FINAL, lw=1.6, label="final u_f")
     ax.plot(t, np.degrees(run.c["delta_actual_rad"]), color="k", lw=0.7, ls=":", label="wheel angle (SbW)")
-    ax.set(xlabel="t [s]", ylabel="front-wheel angle [deg]", title=f"steering: {run.label}")
+    ax.set(xlabel="t [s]", ylabel="front-wheel angle [deg]", title=f"steering: {run.label}", xlim=_time_span([run, *others]))
     ax.legend(loc="upper left", fontsize=7, ncol=2)
     g = ax.twinx()
     g.plot(t, run.c["gamma"], color=GAMMA, lw=1.0, label="gamma")
     g.set(ylabel="machine weight gamma", ylim=(0.0, 1.05))
     g.legend(loc="upper right", fontsize=7)
+
+
+def _time_span(runs: Sequence[Run]) -> tuple[float, float]:
+    t = np.concatenate([r.c["t_s"] for r in runs])
+    return (0.0, float(t.max())) if t.size else (0.0, 1.0)
 
 
 def _shade_active(ax: Any, run: Run, colour: str) -> None:

@@ -5,6 +5,7 @@ logs still give their expected outputs."""
 
 from __future__ import annotations
 
+import gzip
 import json
 import math
 import textwrap
@@ -345,3 +346,47 @@ def test_the_engine_needs_a_resolved_tick_source(config, models) -> None:
 def test_read_log_yields_every_frame(live) -> None:
     path, _, msgs = live
     assert sum(1 for _ in read_log(path)) == len(msgs)
+
+
+# -- committed reference logs (benchmarks/make_replay_refs.py) -------------------------------------
+
+REF_DIR = Path(__file__).parent / "data" / "replay"
+REFERENCES: dict[str, dict] = json.loads((REF_DIR / "references.json").read_text())
+_INTEGER_COLUMNS = ("frames_in", "sbw_status", "obstacle_valid", "enable_request", "cmd_active", "mode", "fault_bits",
+                    "log_cmd_active", "log_mode", "log_fault_bits")  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def fixture_models(tmp_path_factory) -> dict[str, Path]:
+    from tests.tools import scenarios as sc
+
+    root = tmp_path_factory.mktemp("ref-models")
+    return {"default": om.write_default_models(root / "default"), "steady": sc.steady_models(root / "steady")}
+
+
+@pytest.mark.parametrize("name", sorted(REFERENCES))
+def test_reference_log_gives_its_expected_outputs(name: str, fixture_models, tmp_path: Path) -> None:
+    ref = REFERENCES[name]
+    log = REF_DIR / ref["log"]
+    assert log.stat().st_size < 200_000
+    directory = fixture_models[ref["models"]]
+    nets = load_models(directory, require_policy=True)
+    assert nets.hashes() == ref["models_sha256"], "the fixture networks changed: regenerate with benchmarks/make_replay_refs.py"
+    cfg = parse_config({"bus": {"interface": "virtual"}, **ref["controller_config"]})
+    result = replay_log(log, cfg, nets)
+    assert result.summary["ticks_from"] == ref["ticks_from"] and len(result.table) == ref["ticks"]
+    assert result.summary["frames"] == ref["frames"]
+    if ref["diff_ticks"] is None:
+        assert result.diff is None
+    else:  # the recorded controller's own frames: same inputs, same outputs
+        assert result.diff["matched"], result.diff["first_mismatch"]
+        assert result.diff["compared_ticks"] == ref["diff_ticks"]
+    with gzip.open(REF_DIR / ref["expected"], "rt", encoding="utf-8") as f:
+        expected_path = tmp_path / "expected.csv"
+        expected_path.write_text(f.read(), encoding="utf-8")
+    want, got = read_csv(expected_path), read_csv(result.write(tmp_path / "out")["ticks"])
+    for column in want:
+        if column in _INTEGER_COLUMNS:
+            np.testing.assert_array_equal(got[column], want[column], err_msg=column)
+        else:  # float32 networks may round differently on another CPU; decisions above are exact
+            np.testing.assert_allclose(got[column], want[column], rtol=1e-6, atol=1e-9, err_msg=column)
