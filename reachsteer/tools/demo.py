@@ -103,6 +103,21 @@ def run_one(key: str, label: str, armed: bool, config: ControllerConfig, models:
     return DemoRun(key, label, summary, table, result.trace.trajectory(), collision)
 
 
+SCENARIO_TEXT = (f"sudden {SCENARIO['obstacle_a_m']:g} x {SCENARIO['obstacle_b_m']:g} m obstacle {SCENARIO['gap_m']:g} m "
+                 f"ahead at {SCENARIO['v0_mps']:g} m/s; driver CAI {DRIVER_CAI}, T_m {DRIVER['t_m_s']} s")
+
+
+def is_fixture(models: Models) -> bool:
+    """The service tests' analytic networks (their manifest says so), not trained ones."""
+    return bool(models.manifest.vh.training.config.get("fixture"))
+
+
+def models_text(models: Models) -> str:
+    return f"networks {models.directory.name}/ (V_h {models.vh.sha256[:10]})" + (
+        ": FIXTURE networks from the tests, not trained" if is_fixture(models) else ""
+    )
+
+
 def _f(v: Any, fmt: str = ".3g", unit: str = "") -> str:
     if v is None:
         return "–"
@@ -155,19 +170,20 @@ def write_report(out_dir: Path, runs: list[DemoRun], config: ControllerConfig, m
         paths[f"{r.key}_ticks"] = r.table.write_csv(out_dir / f"{r.key}_ticks.csv")
     plot_runs = [Run.from_table(r.label, r.table, r.collision_xy_m) for r in runs]
     shared = next(i for i, r in enumerate(runs) if r.key == "shared_control")
-    paths.update(write_run_plots(plot_runs, out_dir, network_vh(models.vh), config.authority.vh_activation, steering_run=shared))
-    paths["episodes"] = plot_episodes([(r.label, r.trajectory) for r in runs], out_dir / "episodes.png",
-                                      title="sudden obstacle, low-insight driver (CAI 0.3, T_m 0.75 s)")  # fmt: skip
+    paths.update(write_run_plots(plot_runs, out_dir, network_vh(models.vh), config.authority.vh_activation,
+                                 steering_run=shared, title=f"{SCENARIO_TEXT}\n{models_text(models)}"))  # fmt: skip
+    paths["episodes"] = plot_episodes([(r.label, r.trajectory) for r in runs], out_dir / "episodes.png", title=SCENARIO_TEXT)
     table = summary_table(runs)
     md = [
         "# reachsteer demo: sudden obstacle, low-insight driver",
         "",
-        f"8 x 5 m obstacle appearing 15 m ahead at 12.5 m/s, friction {SCENARIO['mu']}; driver model CAI {DRIVER_CAI}, "
-        f"T_m {DRIVER['t_m_s']} s (seed {meta['seed']}); {meta['duration_s']:g} s simulated per run.",
+        f"{SCENARIO_TEXT}, friction {SCENARIO['mu']}, driver noise seed {meta['seed']}; up to {meta['duration_s']:g} s "
+        "simulated per run (a collision ends it).",
         "",
         table,
         "",
-        f"Models: {models.directory} (" + ", ".join(f"{k} {v[:12]}" for k, v in models.hashes().items()) + ")",
+        f"Networks: {models.directory} (" + ", ".join(f"{k} {v[:12]}" for k, v in models.hashes().items()) + ")"
+        + (". These are the FIXTURE networks of the tests, not trained ones." if is_fixture(models) else ""),
         "",
         "![overview](overview.png)",
         "",

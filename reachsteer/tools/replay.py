@@ -296,41 +296,42 @@ class LogReplay:
             return None
 
     def _commands(self, messages: Iterable[can.Message]) -> None:
-        window: tuple[float, list[can.Message]] | None = None  # the last command and the frames after it
+        # the last command, its alive counter and the controller frames after it
+        window: tuple[float, int | None, list[can.Message]] | None = None
         for t, msg, own in self._stamped(messages):
             if not own:
                 self._push(t, msg)
             elif msg.arbitration_id == self._command_id:
+                counter = self._counter(msg)
                 if window is None:
                     self._drop_before(t - self.period_s, "frames_before_start")
                 else:
-                    self._close_command_window(window, t, msg)
-                window = (t, [msg])
+                    self._close_command_window(window, t, counter)
+                window = (t, counter, [msg])
             elif window is None:
                 self.counts["controller_frames_before_first_tick"] += 1
             else:
-                window[1].append(msg)
+                window[2].append(msg)
         if window is not None:
             self._close_command_window(window, None, None)
         self.counts["frames_after_last_tick"] += len(self._pending)
         self._pending.clear()
 
-    def _close_command_window(self, window: tuple[float, list[can.Message]], t_next: float | None,
-                              next_command: can.Message | None) -> None:  # fmt: skip
-        t, logged = window
-        restart = next_command is not None and self._is_restart(logged[0], next_command)
+    def _close_command_window(self, window: tuple[float, int | None, list[can.Message]], t_next: float | None,
+                              next_counter: int | None) -> None:  # fmt: skip
+        """Tick at this window's command, unless it is a stopping controller's final frame. A
+        restart shows as the next command's alive counter starting again at 0 (a fresh codec)."""
+        t, counter, logged = window
+        restart = (t_next is not None and next_counter == 0 and counter is not None
+                   and counter != _COUNTER_MODULO - 1)  # fmt: skip
         has_status = any(m.arbitration_id == self._status_id for m in logged)
-        if not has_status and (restart or next_command is None):
+        if not has_status and (restart or t_next is None):
             self._stop_frame(logged[0])
         else:
             _, frames = self._tick(t)
             self._compare(len(self.table) - 1, t, frames, logged)
         if restart and t_next is not None:
             self._restart(t_next)
-
-    def _is_restart(self, previous: can.Message, command: can.Message) -> bool:
-        a, b = self._counter(previous), self._counter(command)
-        return a is not None and b == 0 and a != _COUNTER_MODULO - 1
 
     def _stop_frame(self, command: can.Message) -> None:
         self.counts["stop_frames"] += 1

@@ -234,8 +234,8 @@ def _save(plt: Any, fig: Any, path: Path) -> Path:
 
 
 def write_run_plots(runs: Sequence[Run], out_dir: str | Path, vh_fn: VhFn | None, vh_activation: float,
-                    steering_run: int = 0, prefix: str = "") -> dict[str, Path]:  # fmt: skip
-    """path.png, vh.png, steering.png and the three together in overview.png."""
+                    steering_run: int = 0, prefix: str = "", title: str = "") -> dict[str, Path]:  # fmt: skip
+    """path.png, vh.png, steering.png and the three together in overview.png (titled `title`)."""
     if not runs or not len(runs[0].c["t_s"]):
         raise ValueError("nothing to plot: no ticks")
     out = Path(out_dir)
@@ -251,6 +251,8 @@ def write_run_plots(runs: Sequence[Run], out_dir: str | Path, vh_fn: VhFn | None
         draw(fig.add_subplot(1, 1, 1))
         paths[name] = _save(plt, fig, out / f"{prefix}{name}.png")
     plt, fig = _figure(11.5)
+    if title:
+        fig.suptitle(title, fontsize=10)
     grid = fig.add_gridspec(3, 1, height_ratios=[1.3, 1, 1])
     draw_path(fig.add_subplot(grid[0]), runs, obstacle, contour, vh_activation)
     draw_steering(fig.add_subplot(grid[1]), steer, others)

@@ -84,7 +84,10 @@ class TickTable:
 
     def __init__(self) -> None:
         self._cols: dict[str, array] = {name: array("d") for name in NUMERIC_COLUMNS}
-        self._inputs = tuple((self._cols[c], msg, sig) for c, msg, sig in INPUT_COLUMNS)
+        by_message: dict[str, list[tuple[array, str]]] = {}
+        for c, msg, sig in INPUT_COLUMNS:
+            by_message.setdefault(msg, []).append((self._cols[c], sig))
+        self._inputs = tuple((msg, tuple(cols)) for msg, cols in by_message.items())
         self._logged = tuple((self._cols[c], sig) for c, sig in LOGGED_COLUMNS)
 
     def __len__(self) -> int:
@@ -95,9 +98,10 @@ class TickTable:
         c["t_s"].append(out.t_s)
         c["frames_in"].append(frames_in)
         values = ctl.monitor.values
-        for col, msg, sig in self._inputs:
+        for msg, cols in self._inputs:
             v = values(msg)
-            col.append(_NAN if v is None else v[sig])
+            for col, sig in cols:
+                col.append(_NAN if v is None else v[sig])
         c["v_h"].append(out.vh)
         c["q_h_driver"].append(out.qh_driver)
         c["caa"].append(out.caa)
