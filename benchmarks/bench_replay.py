@@ -48,7 +48,7 @@ from tests.tools import scenarios as sc  # noqa: E402
 def record_log(path: Path, models_dir: Path, duration_s: float) -> ControllerConfig:
     config = parse_config(sc.controller_raw(models_dir, {"interface": "virtual"}))
     models = load_models(models_dir, require_policy=True)
-    recorder = BusRecorder(path)
+    recorder = BusRecorder(path, channel=0)  # the rig's random channel name breaks BLF
     try:
         make = lambda bus, clock: Controller(config, models, bus, clock=clock)  # noqa: E731
         with InProcessRig(parse_sim_config({**sc.STEADY, "duration_s": duration_s}), make, recorder=recorder) as rig:

@@ -78,8 +78,9 @@ def generate(name: str, case: dict[str, Any], out: Path, work: Path) -> dict[str
     models = load_models(models_dir, require_policy=True)
     log = out / case["file"]
     log.unlink(missing_ok=True)
-    sim_rec = BusRecorder(log) if case["recorder"] == "sim" else None
-    ctl_rec = BusRecorder(log) if case["recorder"] == "controller" else None
+    # channel 0: the rig's virtual channel is a random name, which BLF would read as a channel number
+    sim_rec = BusRecorder(log, channel=0) if case["recorder"] == "sim" else None
+    ctl_rec = BusRecorder(log, channel=0) if case["recorder"] == "controller" else None
 
     def make(bus: Any, clock: Any) -> Controller:
         return Controller(config, models, bus, clock=clock, recorder=ctl_rec)

@@ -75,7 +75,8 @@ def run_one(key: str, label: str, armed: bool, config: ControllerConfig, models:
     def make(bus: Any, clock: Any) -> Controller:
         return Controller(config, models, bus, clock=clock)
 
-    recorder = BusRecorder(record_path) if record_path is not None else None
+    # channel 0: the rig's virtual channel is a random name, which BLF would read as a channel number
+    recorder = BusRecorder(record_path, channel=0) if record_path is not None else None
     table = TickTable()
     try:
         with InProcessRig(cfg, make, recorder=recorder) as rig, tqdm(

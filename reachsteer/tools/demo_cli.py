@@ -45,5 +45,10 @@ def main(args: argparse.Namespace) -> int:
                        progress=not args.quiet)  # fmt: skip
     if not args.quiet:
         print(summary_table(runs), file=sys.stderr)
+    for r in runs:
+        rec = r.summary.get("recording")
+        if rec is not None and (rec["error"] or rec["frames_dropped"]):
+            print(f"reachsteer demo: the {r.label} recording is incomplete: {rec['frames_dropped']} frames dropped, "
+                  f"{rec['error']}", file=sys.stderr)  # fmt: skip
     print(out)
     return 0

@@ -22,18 +22,22 @@ _PROGRESS_EVERY = 100  # ticks between progress-bar updates
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("log", type=Path, metavar="LOG", help="bus log: .blf, .asc, .log (candump), .mf4, .csv, .trc, .db, or .gz of these")
+    parser.add_argument("log", type=Path, metavar="LOG",
+                        help="bus log: .blf, .asc, .log (candump), .mf4, .csv, .trc, .db, or .gz of these")  # fmt: skip
     parser.add_argument("--out", type=Path, metavar="DIR", help="output folder (default: ./<log name>-replay)")
     parser.add_argument("--config", type=Path, metavar="FILE",
-                        help="the controller TOML the log was recorded with (its [bus] is not used); default: the defaults")  # fmt: skip
-    parser.add_argument("--models", type=Path, metavar="DIR", help="folder with manifest.json (default: the config's, else models/)")
+                        help="the controller TOML the log was recorded with (its [bus] is not used)")  # fmt: skip
+    parser.add_argument("--models", type=Path, metavar="DIR",
+                        help="folder with manifest.json (default: the config's, else models/)")  # fmt: skip
     parser.add_argument("--ticks", choices=("auto", "commands", "grid"), default="auto",
                         help="tick times: the logged command frames, a grid every period from the first frame, "
                         "or auto (commands when the log has them)")  # fmt: skip
-    parser.add_argument("--tick-offset", type=float, default=0.0, metavar="S", help="grid: first tick this long after the first frame")
+    parser.add_argument("--tick-offset", type=float, default=0.0, metavar="S",
+                        help="grid: first tick this long after the first frame")  # fmt: skip
     parser.add_argument("--tolerance-lsb", type=float, default=1.0, metavar="N",
                         help="diff: allowed difference in DBC resolution steps (integer signals: exact)")  # fmt: skip
-    parser.add_argument("--report-only", action="store_true", help="report a mismatch but exit 0 (e.g. replaying with new models)")
+    parser.add_argument("--report-only", action="store_true",
+                        help="report a mismatch but exit 0 (e.g. replaying with new models)")  # fmt: skip
     parser.add_argument("--no-plots", action="store_true", help="CSV and summary only")
     g = parser.add_argument_group("transmission (off unless asked for)")
     g.add_argument("--transmit-on", metavar="CHANNEL", help="send the replayed controller frames on this python-can channel")

@@ -29,6 +29,9 @@ VhFn = Callable[[F64], F64]  # features [N, len(VH_FEATURES)] -> V_h [N]
 FINAL, DRIVER, MACHINE, GAMMA = "tab:green", "tab:blue", "tab:red", "0.3"
 _RUN_COLOURS = ("0.25", "tab:green", "tab:purple", "tab:orange")  # the first run dark grey
 _ACTIVE = int(Mode.ACTIVE)
+_OBSTACLE_COLUMNS = ("obstacle_x_m", "obstacle_y_m", "obstacle_yaw_rad", "obstacle_a_m", "obstacle_b_m")
+Obstacle = tuple[float, float, float, float, float]  # centre x, y, heading, semi-axes a, b
+Limits = tuple[tuple[float, float], tuple[float, float]]
 
 
 def network_vh(network: Network) -> VhFn:
@@ -74,11 +77,11 @@ class Run:
         finite = np.flatnonzero(np.isfinite(vh))
         return int(finite[np.argmax(vh[finite])]) if finite.size else None
 
-    def obstacle(self, k: int) -> tuple[float, float, float, float, float] | None:
+    def obstacle(self, k: int) -> Obstacle | None:
         c = self.c
         if not c["obstacle_valid"][k] > 0.5:
             return None
-        return tuple(float(c[n][k]) for n in ("obstacle_x_m", "obstacle_y_m", "obstacle_yaw_rad", "obstacle_a_m", "obstacle_b_m"))  # type: ignore[return-value]
+        return tuple(float(c[n][k]) for n in _OBSTACLE_COLUMNS)  # type: ignore[return-value]
 
 
 @dataclass(frozen=True)
@@ -91,7 +94,7 @@ class CarsContour:
     yaw_rad: float
 
 
-def cars_contour(vh_fn: VhFn, obstacle: tuple[float, float, float, float, float], yaw_rad: float, vx_mps: float,
+def cars_contour(vh_fn: VhFn, obstacle: Obstacle, yaw_rad: float, vx_mps: float,
                  xlim: tuple[float, float], ylim: tuple[float, float], t_s: float, n: int = 161) -> CarsContour:  # fmt: skip
     """V_h over a grid of CG positions, for a car heading `yaw_rad` at `vx_mps` (vy = r = 0)."""
     ox, oy, oyaw, a, b = obstacle
@@ -104,14 +107,14 @@ def cars_contour(vh_fn: VhFn, obstacle: tuple[float, float, float, float, float]
     return CarsContour(xs, ys, vh_fn(feats).reshape(gx.shape), t_s, vx_mps, yaw_rad)
 
 
-def _ellipse(ax: Any, obstacle: tuple[float, float, float, float, float], **kw: Any) -> None:
+def _ellipse(ax: Any, obstacle: Obstacle, **kw: Any) -> None:
     from matplotlib.patches import Ellipse
 
     ox, oy, oyaw, a, b = obstacle
     ax.add_patch(Ellipse((ox, oy), 2 * a, 2 * b, angle=float(np.degrees(oyaw)), **kw))
 
 
-def _limits(runs: Sequence[Run], obstacle: tuple[float, float, float, float, float] | None) -> tuple[tuple[float, float], tuple[float, float]]:
+def _limits(runs: Sequence[Run], obstacle: Obstacle | None) -> Limits:
     xs = np.concatenate([r.c["x_m"] for r in runs])
     ys = np.concatenate([r.c["y_m"] for r in runs])
     xs, ys = xs[np.isfinite(xs)], ys[np.isfinite(ys)]
@@ -125,7 +128,7 @@ def _limits(runs: Sequence[Run], obstacle: tuple[float, float, float, float, flo
     return (lo_x - mx, hi_x + mx), (lo_y - my, hi_y + my)
 
 
-def draw_path(ax: Any, runs: Sequence[Run], obstacle: tuple[float, float, float, float, float] | None,
+def draw_path(ax: Any, runs: Sequence[Run], obstacle: Obstacle | None,
               contour: CarsContour | None, vh_activation: float) -> None:  # fmt: skip
     if obstacle is not None:
         _ellipse(ax, obstacle, facecolor="0.6", alpha=0.35, edgecolor="k", lw=0.8, label="obstacle (h >= 0)")
@@ -197,7 +200,7 @@ def _shade_active(ax: Any, run: Run, colour: str) -> None:
 
 
 def path_contour(runs: Sequence[Run], vh_fn: VhFn | None, vh_activation: float) -> tuple[
-        tuple[float, float, float, float, float] | None, CarsContour | None]:  # fmt: skip
+        Obstacle | None, CarsContour | None]:  # fmt: skip
     """The obstacle and CARS contour at the reference tick of the first run that has one."""
     for run in runs:
         k = run.reference_tick(vh_activation)

@@ -45,6 +45,8 @@ def test_the_report_is_complete(report: Path) -> None:
     assert summary["driver"] == {"cai": 0.3, "t_m_s": 0.75} and summary["duration_s"] == float(FAST_S)
     for run in summary["runs"].values():
         assert run["outcome"]["t_event_s"] == pytest.approx(2.0, abs=0.011)  # same scenario in both
+    rec = summary["runs"]["shared_control"]["recording"]
+    assert rec["error"] is None and rec["frames_dropped"] == 0 and rec["frames_written"] > 1000
 
 
 def test_only_shared_control_intervenes(report: Path) -> None:

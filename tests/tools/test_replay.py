@@ -6,6 +6,7 @@ logs still give their expected outputs."""
 from __future__ import annotations
 
 import gzip
+import importlib.util
 import json
 import math
 import textwrap
@@ -170,7 +171,9 @@ def test_grid_ticks_on_the_inputs_alone_give_the_same_decisions(live, config, mo
     np.testing.assert_allclose(result.table.column("t_s"), np.arange(N_TICKS) * 0.01, atol=1e-9)
 
 
-SUFFIXES = [".blf", ".asc", ".log", ".csv", ".trc", ".db", ".mf4", ".asc.gz", ".log.gz", ".csv.gz"]
+_HAS_ASAMMDF = importlib.util.find_spec("asammdf") is not None
+SUFFIXES = [".blf", ".asc", ".log", ".csv", ".trc", ".db", ".asc.gz", ".log.gz", ".csv.gz",
+            pytest.param(".mf4", marks=pytest.mark.skipif(not _HAS_ASAMMDF, reason="MF4 needs asammdf"))]
 
 
 @pytest.mark.parametrize("suffix", SUFFIXES)
