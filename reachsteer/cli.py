@@ -15,8 +15,8 @@ import sys
 COMMANDS: dict[str, tuple[str, str]] = {
     "run": ("reachsteer.controller.service", "run the shared-steering controller on the CAN bus (100 Hz)"),
     "episode": ("reachsteer.tools.episode_cli", "run one driver-only scenario episode, write a PNG and JSON summary"),
-    "dataset": ("reachsteer.training.reach.command", "build reachability transition datasets (simulation, CAN logs)"),
     "sim": ("reachsteer.tools.vsim.cli", "simulated car on a CAN bus: ECUs, driver model, steer-by-wire, faults, recording"),
+    "dataset": ("reachsteer.training.reach.command", "build reachability transition datasets (simulation, CAN logs)"),
     "replay": ("reachsteer.tools.replay_cli", "run the controller offline on a recorded bus log and diff its outputs"),
     "demo": ("reachsteer.tools.demo_cli", "simulated sudden obstacle: driver alone vs shared control, with a report"),
 }

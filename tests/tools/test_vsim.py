@@ -4,6 +4,7 @@ runner, and the HIL scenarios (a)-(e) in one process (virtual bus, virtual time)
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import math
 from pathlib import Path
@@ -373,7 +374,12 @@ def test_the_flood_keeps_its_rate_with_ids_outside_the_dbc() -> None:
 # -- recording ---------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("suffix", [".blf", ".asc", ".log", ".mf4"])
+HAS_ASAMMDF = importlib.util.find_spec("asammdf") is not None
+
+
+@pytest.mark.parametrize(
+    "suffix", [".blf", ".asc", ".log", pytest.param(".mf4", marks=pytest.mark.skipif(not HAS_ASAMMDF, reason="no asammdf"))]
+)
 def test_the_recorder_writes_every_format_readably(tmp_path: Path, suffix: str) -> None:
     path = tmp_path / f"bus{suffix}"
     sent = [CODEC.encode("REACHSTEER_Command", {"delta_f_cmd_rad": 0.001 * k, "cmd_active": 1, "gamma": 0.5})
@@ -409,6 +415,13 @@ def test_the_recorder_rotates_long_recordings(tmp_path: Path) -> None:
 def test_the_recorder_refuses_what_it_cannot_write(tmp_path: Path, name: str, max_bytes: int, match: str) -> None:
     with pytest.raises(RecorderError, match=match):
         BusRecorder(tmp_path / name, max_bytes=max_bytes)
+
+
+def test_mf4_without_asammdf_is_refused_by_name(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "asammdf" else real(name, *a))
+    with pytest.raises(RecorderError, match="asammdf"):
+        BusRecorder(tmp_path / "bus.mf4")
 
 
 def test_the_simulator_records_what_it_sent_and_received(tmp_path: Path, steady_models: Path) -> None:
@@ -526,26 +539,6 @@ def _run(raw: dict[str, Any], models_dir: Path | None, on_tick: Any = None) -> t
         return rig.run(on_tick), rig
 
 
-def _assert_healthy_intervention(summary: dict[str, Any], trace: Any) -> None:
-    """The controller became ACTIVE after the event, the axle followed its commands, nothing faulted after start-up."""
-    c = summary["controller"]
-    assert c["seen"] and c["intervention_share_after_event"] > 0.0
-    healthy = trace.t_s > 0.5
-    assert not np.any(trace.ctrl_mode[healthy] == Mode.FAULT)
-    # the status and the command of one controller tick arrive together
-    assert np.array_equal(trace.following[healthy], trace.ctrl_mode[healthy] == Mode.ACTIVE)
-    _assert_in_envelope(trace)
-
-
-def _assert_in_envelope(trace: Any) -> None:
-    limits = SteerLimitsConfig()
-    f = trace.following
-    assert np.all(np.abs(trace.delta_cmd_rad[f]) <= limits.max_angle_rad + 1e-9)
-    both = f[1:] & f[:-1]
-    steps = np.abs(np.diff(trace.delta_cmd_rad))[both]
-    assert np.all(steps <= limits.max_rate_radps * 0.01 + 2e-4)  # + one CAN LSB each side
-
-
 def test_a_low_insight_driver_alone_collides(scenario_models: Path) -> None:
     res, _ = _run({**sc.SCENARIO_A, "arming": {"enabled": False}}, scenario_models)
     assert res.summary["outcome"]["collided"] is True
@@ -559,7 +552,7 @@ def shared_a(scenario_models: Path) -> Any:
 
 
 def test_a_low_insight_driver_with_shared_control_mechanics(shared_a: Any) -> None:
-    _assert_healthy_intervention(shared_a.summary, shared_a.trace)
+    sc.assert_healthy_intervention(shared_a.summary, shared_a.trace)
 
 
 @sc.needs_real_models
@@ -578,7 +571,7 @@ def shared_b(scenario_models: Path) -> Any:
 
 
 def test_a_high_insight_driver_with_shared_control_mechanics(shared_b: Any) -> None:
-    _assert_healthy_intervention(shared_b.summary, shared_b.trace)
+    sc.assert_healthy_intervention(shared_b.summary, shared_b.trace)
 
 
 @sc.needs_real_models
@@ -630,7 +623,7 @@ def test_a_controller_restart_does_not_jump_the_command(steady_models: Path) -> 
     k = back[0]
     max_step = SteerLimitsConfig().max_rate_radps * 0.01
     assert abs(tr.delta_cmd_rad[k] - tr.delta_actual_rad[k - 1]) <= max_step + 2e-4
-    _assert_in_envelope(tr)
+    sc.assert_in_envelope(tr)
     assert abs(tr.delta_cmd_rad[back[-1]] - tr.delta_actual_rad[k - 1]) > 5 * max_step  # it did move on
 
 
@@ -645,3 +638,66 @@ def test_the_frame_flood_is_drained_without_starving_the_loop(steady_models: Pat
     assert stats["max_frames_per_tick"] < parse_config({"bus": {"interface": "virtual"}}).loop.max_frames_per_tick
     assert not np.any(tr.ctrl_mode[tr.t_s > 0.5] == Mode.FAULT) and np.all(tr.following[tr.t_s > 1.0])
     assert res.summary["controller"]["command_rejections"] == {}
+
+
+@pytest.mark.parametrize("own_echo", [True, False])
+def test_the_controller_takes_an_exact_copy_of_its_last_frame_as_the_interfaces_echo(steady_models: Path,
+                                                                                   own_echo: bool) -> None:  # fmt: skip
+    """udp_multicast delivers a sender's frames back to it: with loop.own_echo that copy is not
+    another sender on our IDs, while anything else on our IDs still is."""
+    from reachsteer.tools.vsim.rig import RigClock
+
+    cfg = parse_config({**sc.controller_raw(steady_models, {"interface": "virtual"}), "loop": {"own_echo": own_echo}})
+    bus, mirror = can.Bus(interface="virtual", channel="echo"), can.Bus(interface="virtual", channel="echo")
+    try:
+        ctl = Controller(cfg, load_models(steady_models, require_policy=True), bus, clock=RigClock())
+        ctl.step()
+        sent = _drain(mirror)
+        assert len(sent) == 3
+        for m in sent:  # the interface's echo
+            mirror.send(m)
+        ctl.drain(0.01)
+        assert (ctl.echoes, ctl.monitor.tx_conflict_count) == ((3, 0) if own_echo else (0, 3))
+        forged = sent[0]
+        forged.data[2] ^= 0x01
+        mirror.send(forged)
+        ctl.drain(0.02)
+        assert ctl.monitor.tx_conflict_count == (1 if own_echo else 4)
+    finally:
+        bus.shutdown()
+        mirror.shutdown()
+
+
+def test_the_trace_saves_loads_and_plots_as_an_episode(listened_run: dict[str, Any], tmp_path: Path) -> None:
+    from reachsteer.tools.plots import plot_episodes
+    from reachsteer.tools.vsim.trace import Trace
+
+    trace = listened_run["result"].trace
+    back = Trace.load(trace.save(tmp_path / "run.npz"))
+    assert back.steps == trace.steps and np.array_equal(back.x, trace.x, equal_nan=True)
+    assert np.array_equal(back.following, trace.following) and back.obstacle_a_m == trace.obstacle_a_m
+    traj = back.trajectory()
+    assert traj.x.shape == (1, trace.steps, 6) and np.array_equal(traj.u_f[0, :, 0], trace.delta_actual_rad)
+    assert np.all(np.isnan(traj.u_m)) and np.all(traj.gamma == 0.0)  # driver alone: no command followed
+    png = plot_episodes([("driver alone", traj)], tmp_path / "run.png")
+    assert png.stat().st_size > 10_000
+
+
+class _DeadBus(can.BusABC):
+    """Receives nothing but errors; sends fine."""
+
+    def __init__(self) -> None:
+        super().__init__(channel="dead")
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        pass
+
+    def _recv_internal(self, timeout: float | None):  # noqa: ANN202
+        raise can.CanOperationError("interface went down")
+
+
+def test_a_failing_interface_is_counted_not_raised() -> None:
+    cfg = _virtual({**sc.SCENARIO_B, "duration_s": 0.2}, "dead")
+    with VehicleSimulator(cfg, _DeadBus()) as sim:
+        res = sim.run()
+    assert res.summary["bus"]["receive_errors"] == res.trace.steps

@@ -53,6 +53,7 @@ log = structlog.get_logger("reachsteer.sim")
 STATUS = "REACHSTEER_Status"
 AUTHORITY = "REACHSTEER_Authority"
 _FLOOD_SLOT_S = 0.001  # paced runs spread the flood over 1 ms slots
+_TICK_GRACE_S = 0.002  # lockstep: after a command, how long to wait for the rest of its tick's frames
 _TIME_TOL_S = 1e-6
 
 
@@ -274,8 +275,17 @@ class VehicleSimulator:
         self._rx_last_s = max(self._rx_last_s, self._t_last_s + elapsed)
         return self._rx_last_s
 
+    def _recv(self, timeout_s: float) -> can.Message | None:
+        """One frame, or None; a failing interface is counted, never raised (the run goes on)."""
+        try:
+            return self.bus.recv(timeout=timeout_s)
+        except can.CanError:
+            self.counts["receive_errors"] += 1
+            time.sleep(min(timeout_s, self.period_s))  # as if nothing came: no busy loop on a dead interface
+            return None
+
     def _drain(self) -> None:
-        while (msg := self.bus.recv(timeout=0.0)) is not None:
+        while (msg := self._recv(0.0)) is not None:
             self.handle_rx(msg, self._rx_stamp())
 
     def handle_rx(self, msg: can.Message, t_s: float) -> bool:
@@ -328,7 +338,10 @@ class VehicleSimulator:
         return self.result()
 
     def _wait(self, deadline_s: float, *, until_command: bool) -> None:
-        """Receive (and flood) until the wall-clock deadline, or until a command arrives."""
+        """Receive (and flood) until the wall-clock deadline; with until_command, until the
+        controller's tick has arrived: its command, then its status and authority frames (which
+        follow the command within microseconds; at most _TICK_GRACE_S is granted for them)."""
+        tick_frames: set[int] = set()
         while True:
             now = self._wall()
             if now >= deadline_s:
@@ -338,15 +351,25 @@ class VehicleSimulator:
                 for msg in self.flood.frames(now - self._wall0_s, self._t_last_s):
                     self._send(msg, self._rx_stamp(), "flood_sent")
                 wake = min(wake, now + _FLOOD_SLOT_S)
-            msg = self.bus.recv(timeout=max(wake - self._wall(), 0.0))
-            if msg is not None and self.handle_rx(msg, self._rx_stamp()) and until_command:
+            msg = self._recv(max(wake - self._wall(), 0.0))
+            if msg is None:
+                continue
+            is_command = self.handle_rx(msg, self._rx_stamp())
+            if not until_command:
+                continue
+            if is_command:
+                tick_frames = {msg.arbitration_id}
+                deadline_s = min(deadline_s, self._wall() + _TICK_GRACE_S)
+            elif tick_frames:
+                tick_frames.add(msg.arbitration_id)
+            if tick_frames == self._controller_ids:
                 return
 
     def _wait_for_controller(self, timeout_s: float) -> bool:
         """Hold t = 0 until the controller's first frame (so the scenario's timeline starts with it)."""
         deadline = self._wall() + timeout_s
         while (left := deadline - self._wall()) > 0.0:
-            msg = self.bus.recv(timeout=left)
+            msg = self._recv(left)
             if msg is not None and msg.arbitration_id in self._controller_ids and not msg.is_extended_id:
                 log.info("controller_seen", frame_id=hex(msg.arbitration_id))
                 return True
