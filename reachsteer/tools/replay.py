@@ -43,7 +43,7 @@ from reachsteer.controller.config import ControllerConfig
 from reachsteer.controller.loop import COMMAND, STATUS, Controller, TickOutput
 from reachsteer.controller.models import Models
 from reachsteer.tools.replay_diff import FrameDiff
-from reachsteer.tools.ticks import TickTable
+from reachsteer.tools.ticks import TickTable, decisions
 
 TickSource = Literal["auto", "grid", "commands"]
 TICK_SOURCES: tuple[str, ...] = ("auto", "grid", "commands")
@@ -365,6 +365,7 @@ class LogReplay:
             "wall_time_s": wall_s,
             "speed_x_realtime": duration / wall_s if wall_s > 0 else None,
             "frames_per_s": self.counts["frames"] / wall_s if wall_s > 0 else None,
+            "decisions": decisions(self.table),
             "diff": self.diff.report() if has_logged else None,
         }
         return ReplayResult(self.table, summary, self.events.records)

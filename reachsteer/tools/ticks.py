@@ -158,3 +158,23 @@ def read_csv(path: str | Path) -> dict[str, NDArray[np.float64]]:
     with Path(path).open(encoding="utf-8", newline="") as f:
         rows = list(csv.DictReader(f))
     return {name: np.array([float(r[name]) if r[name] != "" else np.nan for r in rows]) for name in NUMERIC_COLUMNS}
+
+
+def decisions(table: TickTable) -> dict[str, Any]:
+    """What the controller did over the table: mode shares, intervention, V_h and gamma maxima, faults."""
+    n = len(table)
+    if not n:
+        return {"ticks": 0}
+    c = {k: table.column(k) for k in ("t_s", "mode", "cmd_active", "v_h", "gamma", "fault_bits")}
+    active = c["cmd_active"] > 0.5
+    vh = c["v_h"][np.isfinite(c["v_h"])]
+    bits = int(np.bitwise_or.reduce(c["fault_bits"].astype(np.int64)))
+    return {
+        "ticks": n,
+        "mode_share": {m.name: float(np.mean(c["mode"] == int(m))) for m in Mode},
+        "active_share": float(active.mean()),
+        "first_active_s": float(c["t_s"][np.argmax(active)]) if active.any() else None,
+        "v_h_max": float(vh.max()) if vh.size else None,
+        "gamma_max": float(c["gamma"].max()),
+        "fault_bits_seen": fault_names(bits).split("|") if bits else [],
+    }

@@ -140,6 +140,10 @@ def test_replay_reproduces_the_live_controller_tick_by_tick(live, config, models
     assert diff["matched"] and diff["compared_ticks"] == N_TICKS and diff["first_mismatch"] is None
     c = result.table.columns()
     np.testing.assert_allclose(c["t_s"], np.arange(N_TICKS) * 0.01 + LAG_S, atol=1e-9)
+    d = result.summary["decisions"]
+    assert d["active_share"] == pytest.approx(np.mean([o.active for o in outs]))
+    assert d["first_active_s"] == pytest.approx(next(o.t_s for o in outs if o.active))
+    assert d["mode_share"]["ACTIVE"] == pytest.approx(np.mean([o.mode is Mode.ACTIVE for o in outs]))
     np.testing.assert_array_equal(c["log_cmd_active"], c["cmd_active"])
 
 
