@@ -35,6 +35,20 @@ class BusConfig(BaseModel):
 
     interface: str = Field(min_length=1)
     channel: str | int | None = None
+    can_filters: list[dict[str, Any]] | None = None
+
+    @field_validator("can_filters")
+    @classmethod
+    def _filters_only_in_the_kernel(cls, v: list[dict[str, Any]] | None, info: Any) -> list[dict[str, Any]] | None:
+        # python-can filters in software on every interface but socketcan, and its recv(timeout=0)
+        # then returns None on the first filtered frame although more are queued: the drain would
+        # stop early every tick and inputs would pile up. The loop ignores foreign IDs itself.
+        if v and info.data.get("interface") != "socketcan":
+            raise ValueError(
+                f"kernel filters need interface 'socketcan' (got {info.data.get('interface')!r}); "
+                "software filtering stalls the per-tick drain, leave can_filters out"
+            )
+        return v
 
     def kwargs(self) -> dict[str, Any]:
         return self.model_dump(exclude_none=True)

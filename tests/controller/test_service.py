@@ -56,6 +56,8 @@ def test_the_example_config_is_valid_and_its_filters_pass_every_input() -> None:
         ('[bus]\ninterface = "virtual"\n[authority]\ngamma_min = "high"\n', "authority.gamma_min"),
         ('[bus]\ninterface = "virtual"\n[loop]\nperiod = 0.01\n', "loop.period"),
         ('[bus]\nchannel = "can0"\n', "bus.interface"),
+        # software filters stall the drain (python-can's recv(timeout=0) gives None on a filtered frame)
+        ('[bus]\ninterface = "virtual"\ncan_filters = [{can_id = 0x110, can_mask = 0x7FF}]\n', "bus.can_filters"),
         ('[loop]\nperiod_s = 0.01\n', "bus"),
         ('bus = "can0"\n', "bus"),
         ("[bus\n", "(file)"),
