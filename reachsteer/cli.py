@@ -12,7 +12,9 @@ import importlib
 import sys
 
 # name -> (module, one-line help). Order is the order shown in --help.
-COMMANDS: dict[str, tuple[str, str]] = {}
+COMMANDS: dict[str, tuple[str, str]] = {
+    "train-reach": ("reachsteer.training.reach.learn", "learn V_h and Q_h (eqs 3-7) from a transition dataset, export ONNX"),
+}
 
 
 def _build_parser(argv: list[str]) -> argparse.ArgumentParser:

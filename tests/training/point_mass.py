@@ -6,8 +6,8 @@ the origin. Collisions are checked at the discrete steps, as in Definition 1.
 
 Ground truth: y_k = y_0 + dt * sum(vy_i) is largest (smallest) at every k at once under full left
 (right) commands. A path that avoids the ellipse passes it on one side at every step inside its
-x-range (a step moves 0.3 m sideways and >= 0.8 m forward: too little to hop across the ellipse,
-which is > 0.3 m tall half a step in from either tip). Hence a state is avoidable iff full left or
+x-range (a step moves 0.2 m sideways and >= 0.8 m forward: too little to hop across the ellipse,
+which is > 0.2 m tall half a step in from either tip). Hence a state is avoidable iff full left or
 full right avoids the ellipse.
 """
 
@@ -22,7 +22,7 @@ from reachsteer.controller.geometry import h_ellipse
 from reachsteer.training.reach.dataset import ShardWriter
 
 DT_S = 0.1
-VY_MAX_MPS = 3.0
+VY_MAX_MPS = 2.0
 DELTA_MAX_RAD = 0.1
 VY_PER_RAD = VY_MAX_MPS / DELTA_MAX_RAD
 A_RANGE_M = (3.0, 6.0)
@@ -41,8 +41,8 @@ def sample_states(rng: np.random.Generator, n: int) -> NDArray[np.float64]:
     while len(out) < n:
         a = rng.uniform(*A_RANGE_M, size=2 * n)
         b = rng.uniform(*B_RANGE_M, size=2 * n)
-        x = rng.uniform(-a - 14.0, a + 1.0)
-        y = rng.uniform(-6.0, 6.0, size=2 * n)
+        x = rng.uniform(-a - 12.0, a + 1.0)
+        y = rng.uniform(-b - 1.0, b + 1.0)
         vx = rng.uniform(*VX_RANGE_MPS, size=2 * n)
         f = features(x, y, vx, a, b)
         out = np.concatenate([out, f[h_ellipse(x, y, a, b) < 0.0]])
@@ -73,12 +73,12 @@ def true_unsafe(f: NDArray[np.float64]) -> NDArray[np.bool_]:
 
 
 def write_dataset(root: Path, n: int, seed: int = 0) -> Path:
-    """n transitions from random states and random actions (a fifth of them at full lock)."""
+    """n transitions from random states; actions: a third full left, a third full right, a third uniform."""
     rng = np.random.default_rng(seed)
     x = sample_states(rng, n)
-    delta = rng.uniform(-DELTA_MAX_RAD, DELTA_MAX_RAD, size=n)
-    lock = rng.random(n) < 0.2
-    delta[lock] = np.sign(delta[lock]) * DELTA_MAX_RAD
+    delta = rng.choice([-DELTA_MAX_RAD, DELTA_MAX_RAD, np.nan], size=n)
+    free = np.isnan(delta)
+    delta[free] = rng.uniform(-DELTA_MAX_RAD, DELTA_MAX_RAD, size=int(free.sum()))
     x_next = step(x, delta)
     h = h_ellipse(x[:, 0], x[:, 1], x[:, 6], x[:, 7])
     h_next = h_ellipse(x_next[:, 0], x_next[:, 1], x_next[:, 6], x_next[:, 7])

@@ -438,7 +438,7 @@ def train(dataset: TransitionDataset | Path | str, cfg: LearnConfig, run_dir: Pa
             opt.step()
             _soft_update(q_targ, nets.qh, cfg.polyak_tau)
             step += 1
-            q_acc, v_acc, n_acc = q_acc + float(q_loss), v_acc + float(v_loss), n_acc + 1
+            q_acc, v_acc, n_acc = q_acc + q_loss.item(), v_acc + v_loss.item(), n_acc + 1
             bar.update(1)
             if step % cfg.eval_every == 0 or step == cfg.steps:
                 metrics = validate(nets, val, gamma)
