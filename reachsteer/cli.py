@@ -13,6 +13,7 @@ import sys
 
 # name -> (module, one-line help). Order is the order shown in --help.
 COMMANDS: dict[str, tuple[str, str]] = {
+    "dataset": ("reachsteer.training.reach.command", "build reachability transition datasets (simulation, CAN logs)"),
     "train-reach": ("reachsteer.training.reach.learn", "learn V_h and Q_h (eqs 3-7) from a transition dataset, export ONNX"),
 }
 
