@@ -106,17 +106,20 @@ def test_gamma_schedule_rises_to_gamma_end():
 
 def test_bellman_target_eq3_with_terminals_and_clip():
     cfg = LearnConfig(h_clip_min=-20.0, collision_value=1.0)
-    h = torch.tensor([-2.0, -2.0, -0.5, -50.0, -3.0])
-    v_next = torch.tensor([-5.0, -1.0, -9.0, -40.0, -30.0])
-    h_next = torch.tensor([-3.0, -1.5, 0.1, -45.0, -25.0])
+    h = torch.tensor([-2.0, -2.0, -0.5, -50.0, -3.0, -4.0, -0.5])
+    v_next = torch.tensor([-5.0, -1.0, -9.0, -40.0, -30.0, 3.0, -9.0])
+    h_next = torch.tensor([-3.0, -1.5, 0.1, -45.0, -25.0, -6.0, 0.2])
+    done = torch.tensor([False, False, True, False, False, True, False])
     g = 0.9
-    got = q_target(h, v_next, h_next, g, cfg).numpy()
+    got = q_target(h, v_next, h_next, done, g, cfg).numpy()
     want = [
         0.1 * -2.0 + 0.9 * -2.0,  # max{h, V'} = h
         0.1 * -2.0 + 0.9 * -1.0,  # bootstrapped V'
         0.1 * -0.5 + 0.9 * 1.0,  # collided successor: absorbing at collision_value
         0.1 * -20.0 + 0.9 * -20.0,  # both clipped
         0.1 * -3.0 + 0.9 * -3.0,  # V' below h' is lifted to h' = -25, then max with h
+        0.1 * -4.0 + 0.9 * -4.0,  # terminal without collision: V' = h' = -6 (the network's 3 is ignored)
+        0.1 * -0.5 + 0.9 * 1.0,  # h' >= 0 is a collision even if not flagged done
     ]
     np.testing.assert_allclose(got, want, rtol=1e-6)
 

@@ -13,9 +13,10 @@ argued in docs/reachability.md and recorded in the manifest through `LearnConfig
 - h = 1 - (x/a)^2 - (y/b)^2 is unbounded below. It is clipped at `h_clip_min`, a monotone map that
   keeps the sign of V_h exactly (undiscounted: V of max(h, c) = max(V, c)) and bounds the targets;
   below the clip every state reads as equally safe. The runtime's interesting range is [-15, 0].
-- A collided successor (h(x') >= 0) is absorbing at max(h(x'), `collision_value`); every other
-  successor is bootstrapped with max(V_h(x'), h(x')), since V_h >= h holds at the fixed point.
-  `done` without a collision is a truncated episode, not a terminal state, and is bootstrapped too.
+- Successors, following the dataset's rules (transitions.py): a collided x' (h(x') >= 0) is
+  absorbing at max(h(x'), `collision_value`); a terminal x' without collision (done: passed the
+  obstacle moving away, or stopped) has V_h(x') = h(x') exactly; a truncated x' (not done) is
+  bootstrapped with max(V_h(x'), h(x')), since V_h >= h holds at the fixed point.
 - gamma grows from `gamma_start` to `gamma_end` with the horizon 1/(1 - gamma) rising geometrically
   over the first `gamma_ramp_frac` of training, then stays at `gamma_end`.
 - Q_h is an ensemble of `n_q` heads; the target of V_h is the largest target head (pessimistic:
@@ -206,17 +207,19 @@ def build_networks(cfg: LearnConfig, stats_batch: dict[str, NDArray[Any]] | None
 # ----------------------------------------------------------------------------------------------
 # Losses
 # ----------------------------------------------------------------------------------------------
-def successor_value(v_next: torch.Tensor, h_next: torch.Tensor, cfg: LearnConfig) -> torch.Tensor:
-    """V_h(x') used in the target: absorbing at a collision, else bootstrapped and bounded below by h(x')."""
+def successor_value(v_next: torch.Tensor, h_next: torch.Tensor, done: torch.Tensor, cfg: LearnConfig) -> torch.Tensor:
+    """V_h(x') in the target: absorbing at a collision (whatever `done` says), h(x') at any other
+    terminal state, else the bootstrapped V_h(x') bounded below by h(x')."""
     h_next_c = h_next.clamp(min=cfg.h_clip_min)
-    collided = h_next >= 0.0
-    return torch.where(collided, h_next_c.clamp(min=cfg.collision_value), torch.maximum(v_next, h_next_c))
+    value = torch.where(done, h_next_c, torch.maximum(v_next, h_next_c))
+    return torch.where(h_next >= 0.0, h_next_c.clamp(min=cfg.collision_value), value)
 
 
-def q_target(h: torch.Tensor, v_next: torch.Tensor, h_next: torch.Tensor, gamma: float, cfg: LearnConfig) -> torch.Tensor:
+def q_target(h: torch.Tensor, v_next: torch.Tensor, h_next: torch.Tensor, done: torch.Tensor, gamma: float,
+             cfg: LearnConfig) -> torch.Tensor:
     """Eq 3: (1 - gamma) h(x) + gamma max{h(x), V_h(x')}, h clipped below."""
     h_c = h.clamp(min=cfg.h_clip_min)
-    return (1.0 - gamma) * h_c + gamma * torch.maximum(h_c, successor_value(v_next, h_next, cfg))
+    return (1.0 - gamma) * h_c + gamma * torch.maximum(h_c, successor_value(v_next, h_next, done, cfg))
 
 
 def expectile_loss(eps: torch.Tensor, v: float) -> torch.Tensor:
@@ -229,7 +232,7 @@ def losses(nets: Networks, q_targ: QEnsemble, batch: dict[str, torch.Tensor], ga
     cfg = nets.config
     x, xu = batch["x"], batch["xu"]
     with torch.no_grad():
-        y = q_target(batch["h"], nets.vh(batch["x_next"])[:, 0], batch["h_next"], gamma, cfg)
+        y = q_target(batch["h"], nets.vh(batch["x_next"])[:, 0], batch["h_next"], batch["done"], gamma, cfg)
         q_for_v = q_targ(xu)[:, 0]
     q_all = nets.qh.all_heads(xu)[..., 0]  # [n_q, N]
     q_loss = (q_all - y).square().mean(dim=1).sum()
@@ -257,6 +260,7 @@ def to_tensors(rows: dict[str, NDArray[Any]]) -> dict[str, torch.Tensor]:
         "x_next": torch.from_numpy(np.ascontiguousarray(rows["x_next"], dtype=np.float32)),
         "h": torch.from_numpy(np.ascontiguousarray(rows["h"], dtype=np.float32)),
         "h_next": torch.from_numpy(np.ascontiguousarray(rows["h_next"], dtype=np.float32)),
+        "done": torch.from_numpy(np.ascontiguousarray(rows["done"], dtype=np.bool_)),
     }
 
 
@@ -294,7 +298,7 @@ def validate(nets: Networks, rows: dict[str, NDArray[Any]], gamma: float) -> dic
         v.append(nets.vh(t["x"][i : i + chunk])[:, 0])
         vn.append(nets.vh(t["x_next"][i : i + chunk])[:, 0])
     qv, vv, vnv = torch.cat(q), torch.cat(v), torch.cat(vn)
-    y = q_target(t["h"], vnv, t["h_next"], gamma, cfg)
+    y = q_target(t["h"], vnv, t["h_next"], t["done"], gamma, cfg)
     collides = t["h_next"] >= 0.0
     m: dict[str, float] = {
         "val_q_bellman_mse": float((qv - y).square().mean()),
