@@ -121,7 +121,7 @@ def git_commit(repo: Path | None = None) -> tuple[str, bool]:
         return "unknown", False
 
 
-def training_record(result: TrainResult, ds: TransitionDataset, recipe: str | None) -> Training:
+def training_record(result: TrainResult, ds: TransitionDataset, recipe: str | None, train_command: str | None) -> Training:
     """Provenance stored with both networks: config as run, dataset identity, recipe, metrics."""
     cfg = result.networks.config
     commit, dirty = git_commit()
@@ -137,6 +137,10 @@ def training_record(result: TrainResult, ds: TransitionDataset, recipe: str | No
             "stats": ds.manifest.stats,
         },
         "recipe": recipe,
+        "train_command": train_command,
+        # The operator's parameters at the top level, where validation reads them.
+        "gamma_end": cfg.gamma_end,
+        "decision_dt_s": ds.manifest.decision_dt_s,
         "h_clip_min": cfg.h_clip_min,
         "collision_value": cfg.collision_value,
         "git_dirty": dirty,
@@ -157,12 +161,14 @@ def _warn_if_policy_dropped(out_dir: Path) -> None:
         log.warning("policy_dropped", file=old.policy.file, reason="V_h changed; retrain the policy against it")
 
 
-def export_models(result: TrainResult, ds: TransitionDataset, out_dir: Path | str, recipe: str | None = None) -> Path:
-    """vh.onnx, qh.onnx and manifest.json into out_dir (manifest written last); returns the manifest path."""
+def export_models(result: TrainResult, ds: TransitionDataset, out_dir: Path | str, recipe: str | None = None,
+                  train_command: str | None = None) -> Path:
+    """vh.onnx, qh.onnx and manifest.json into out_dir (manifest written last); returns the manifest path.
+    `recipe` is the one command that rebuilds dataset and models, `train_command` the training half."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     nets: Networks = result.networks
-    training = training_record(result, ds, recipe)
+    training = training_record(result, ds, recipe, train_command)
     entries: dict[Role, NetworkEntry] = {}
     for role, net, features in (("vh", nets.vh, VH_FEATURES), ("qh", nets.qh, QH_FEATURES)):
         path = out_dir / FILES[role]

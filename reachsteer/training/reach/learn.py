@@ -83,7 +83,7 @@ class LearnConfig(BaseModel):
     eval_every: int = Field(5_000, gt=0)
     checkpoint_every: int = Field(10_000, gt=0)
     block_steps: int = Field(50, gt=0, description="batches gathered from the memory map at once")
-    num_threads: int = Field(2, gt=0, description="torch intra-op threads (fixed: results depend on it)")
+    num_threads: int = Field(1, gt=0, description="torch intra-op threads (fixed: results depend on it; >1 thrashes on shared cores)")
 
     @model_validator(mode="after")
     def _consistent(self) -> "LearnConfig":
@@ -512,6 +512,9 @@ def main(args: argparse.Namespace) -> int:
     if not args.no_export:
         from reachsteer.training.reach.export import export_models
 
-        manifest_path = export_models(result, ds, args.out, recipe=args.recipe)
+        command = f"reachsteer train-reach --dataset {args.dataset} --out {args.out} --seed {cfg.seed}"
+        command += f" --config {args.config}" if args.config else ""
+        command += f" --steps {args.steps}" if args.steps is not None else ""
+        manifest_path = export_models(result, ds, args.out, recipe=args.recipe, train_command=command)
         log.info("exported", manifest=str(manifest_path))
     return 0
