@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import copy
+import hashlib
 import json
 import math
 import os
@@ -319,15 +320,14 @@ def validate(nets: Networks, rows: dict[str, NDArray[Any]], gamma: float) -> dic
 # Checkpoints: one file, written atomically, holding everything the loop's future depends on
 # ----------------------------------------------------------------------------------------------
 def dataset_fingerprint(ds: TransitionDataset) -> str:
-    import hashlib
-
     return hashlib.sha256((ds.root / MANIFEST_NAME).read_bytes()).hexdigest()
 
 
 def _save_checkpoint(path: Path, step: int, nets: Networks, q_targ: QEnsemble, opt: torch.optim.Optimizer,
-                     fingerprint: str, last_metrics: dict[str, float]) -> None:
+                     fingerprint: str, last_metrics: dict[str, float], wall_s: float) -> None:
     state = {
         "step": step,
+        "wall_s": wall_s,
         "config": nets.config.model_dump(),
         "dataset_sha256": fingerprint,
         "vh": nets.vh.state_dict(),
@@ -352,7 +352,7 @@ def load_networks(checkpoint: Path | str) -> tuple[Networks, dict[str, Any]]:
     nets.qh.load_state_dict(state["qh"])
     nets.vh.eval()
     nets.qh.eval()
-    meta = {k: state[k] for k in ("step", "dataset_sha256", "last_metrics")}
+    meta = {k: state[k] for k in ("step", "wall_s", "dataset_sha256", "last_metrics")}
     return nets, meta
 
 
@@ -395,7 +395,7 @@ def train(dataset: TransitionDataset | Path | str, cfg: LearnConfig, run_dir: Pa
     nets = build_networks(cfg, _stats_rows(ds, n_train, cfg))
     q_targ = copy.deepcopy(nets.qh)
     opt = torch.optim.Adam(list(nets.qh.parameters()) + list(nets.vh.parameters()), lr=cfg.lr)
-    step, metrics = 0, {}
+    step, metrics, wall_before = 0, {}, 0.0
     if ckpt_path.exists():
         state = torch.load(ckpt_path, map_location="cpu", weights_only=True)
         if state["config"] != cfg.model_dump():
@@ -408,7 +408,7 @@ def train(dataset: TransitionDataset | Path | str, cfg: LearnConfig, run_dir: Pa
         nets.qh.load_state_dict(state["qh"])
         q_targ.load_state_dict(state["qh_target"])
         opt.load_state_dict(state["optimizer"])
-        step, metrics = int(state["step"]), dict(state["last_metrics"])
+        step, metrics, wall_before = int(state["step"]), dict(state["last_metrics"]), float(state["wall_s"])
         log.info("resumed", checkpoint=str(ckpt_path), step=step)
     # Keep the log consistent with the checkpoint: drop lines written after it.
     lines = log_path.read_text().splitlines() if log_path.exists() else []
@@ -420,7 +420,7 @@ def train(dataset: TransitionDataset | Path | str, cfg: LearnConfig, run_dir: Pa
     if end % cfg.block_steps and end != cfg.steps:
         raise ValueError(f"stop_after ({stop_after}) must be a multiple of block_steps ({cfg.block_steps})")
     bar = tqdm(total=cfg.steps, initial=step, desc="train-reach", unit="step", disable=not progress, dynamic_ncols=True)
-    t0, step0 = time.perf_counter(), step
+    t0 = time.perf_counter()
     q_acc = v_acc = 0.0
     n_acc = 0
     block: dict[str, torch.Tensor] = {}
@@ -446,7 +446,7 @@ def train(dataset: TransitionDataset | Path | str, cfg: LearnConfig, run_dir: Pa
             bar.update(1)
             if step % cfg.eval_every == 0 or step == cfg.steps:
                 metrics = validate(nets, val, gamma)
-                rate = (step - step0) / max(1e-9, time.perf_counter() - t0)
+                rate = step / max(1e-9, wall_before + time.perf_counter() - t0)
                 row = {"step": step, "gamma": gamma, "lr": lr_at(step, cfg), "q_loss": q_acc / n_acc,
                        "v_loss": v_acc / n_acc, "steps_per_s": rate, **metrics}
                 log_file.write(json.dumps(row) + "\n")
@@ -456,12 +456,13 @@ def train(dataset: TransitionDataset | Path | str, cfg: LearnConfig, run_dir: Pa
                 q_acc = v_acc = 0.0
                 n_acc = 0
             if step % cfg.checkpoint_every == 0 or step == end:
-                _save_checkpoint(ckpt_path, step, nets, q_targ, opt, fingerprint, metrics)
+                _save_checkpoint(ckpt_path, step, nets, q_targ, opt, fingerprint, metrics,
+                                 wall_before + time.perf_counter() - t0)
     bar.close()
-    wall = time.perf_counter() - t0
+    wall = wall_before + time.perf_counter() - t0  # over all sessions of the run
     nets.vh.eval()
     nets.qh.eval()
-    rate = (step - step0) / max(1e-9, wall)
+    rate = step / max(1e-9, wall)
     log.info("trained", step=step, steps_per_s=round(rate, 1), wall_s=round(wall, 1), **metrics)
     return TrainResult(nets, step, metrics, rate, wall, run_dir)
 
