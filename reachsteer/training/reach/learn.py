@@ -62,8 +62,8 @@ class LearnConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
     seed: int = Field(0, ge=0, description="seeds network init, the data order and the validation split")
-    steps: int = Field(120_000, gt=0, description="gradient steps")
-    batch_size: int = Field(1024, gt=0)
+    steps: int = Field(60_000, gt=0, description="gradient steps")
+    batch_size: int = Field(512, gt=0)
     hidden: int = Field(128, gt=0, description="width of each hidden layer")
     layers: int = Field(3, gt=0, description="number of hidden layers")
     activation: Literal["silu", "tanh"] = "silu"
@@ -74,7 +74,7 @@ class LearnConfig(BaseModel):
     gamma_start: float = Field(0.9, gt=0.0, lt=1.0)
     gamma_end: float = Field(0.999, gt=0.0, lt=1.0)
     gamma_ramp_frac: float = Field(0.6, gt=0.0, le=1.0, description="share of the steps over which gamma rises")
-    expectile_v: float = Field(0.9, gt=0.5, lt=1.0, description="eq 6 v; -> 1 makes V_h the min of Q_h over actions")
+    expectile_v: float = Field(0.95, gt=0.5, lt=1.0, description="eq 6 v; -> 1 makes V_h the min of Q_h over actions")
     polyak_tau: float = Field(0.005, gt=0.0, le=1.0, description="target network update rate per step")
     h_clip_min: float = Field(-20.0, lt=0.0, description="h is clipped below at this value for learning")
     collision_value: float = Field(1.0, ge=0.0, description="value of an absorbing collided state (at least h)")
