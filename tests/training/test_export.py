@@ -100,3 +100,15 @@ def test_export_refuses_a_graph_that_does_not_reproduce_torch(tmp_path, monkeypa
     with pytest.raises(export.ExportError, match="differs from torch"):
         export.export_onnx(nets.vh, VH_FEATURES, "vh", tmp_path / "vh.onnx")
     assert not list(tmp_path.iterdir())  # nothing half-written
+
+
+def test_shipped_models_load_and_tell_obvious_states_apart():
+    # The committed artifacts (models/reproduce.sh): the controller's loader accepts them, and
+    # V_h separates a state 2 m in front of the 8 x 5 m ellipse at 15 m/s from one 60 m away.
+    from pathlib import Path
+
+    models = load_models(Path(__file__).parents[2] / "models", require_policy=False)
+    batch = models.vh.batch(2)
+    batch.x[:] = [[-10.0, 0.0, 0.0, 15.0, 0.0, 0.0, 8.0, 5.0], [-68.0, 0.0, 0.0, 15.0, 0.0, 0.0, 8.0, 5.0]]
+    near, far = batch.run()
+    assert near > 0.0 > far

@@ -95,7 +95,7 @@ def test_resume_refuses_another_config(tmp_path):
     ds = TransitionDataset(point_mass.write_dataset(tmp_path / "ds", 3000, seed=1))
     train(ds, LearnConfig(**TINY), tmp_path / "run", stop_after=50, progress=False)
     with pytest.raises(ResumeError, match="expectile_v"):
-        train(ds, LearnConfig(**{**TINY, "expectile_v": 0.95}), tmp_path / "run", progress=False)
+        train(ds, LearnConfig(**{**TINY, "expectile_v": 0.97}), tmp_path / "run", progress=False)
 
 
 def test_gamma_schedule_rises_to_gamma_end():
