@@ -4,6 +4,7 @@ import numpy as np
 import onnxruntime as ort
 import pytest
 import torch
+from numpy.typing import NDArray
 
 from reachsteer.controller.geometry import FEATURE_UNITS, QH_FEATURES, VH_FEATURES
 from reachsteer.controller.manifest import load_manifest, sha256_file
@@ -13,6 +14,19 @@ from reachsteer.training.reach.dataset import TransitionDataset
 from reachsteer.training.reach.learn import LearnConfig, build_networks, train
 
 from . import point_mass
+
+
+def sample_features(features: tuple[str, ...], n: int, seed: int = 0) -> NDArray[np.float32]:
+    """Raw features spread over (and beyond) the range the vehicle sees: far from the normalisation."""
+    span = {
+        "x_rel_m": (-80.0, 40.0), "y_rel_m": (-25.0, 25.0), "yaw_rel_rad": (-0.8, 0.8), "vx_mps": (0.0, 20.0),
+        "vy_mps": (-3.0, 3.0), "yaw_rate_radps": (-1.0, 1.0), "obstacle_a_m": (1.0, 12.0),
+        "obstacle_b_m": (0.5, 8.0), "delta_f_rad": (-0.6, 0.6), "torque_nm": (-6000.0, 3000.0),
+    }
+    rng = np.random.default_rng(seed)
+    lo, hi = np.array([span[f] for f in features]).T
+    return rng.uniform(lo, hi, size=(n, len(features))).astype(np.float32)
+
 
 SMALL = dict(steps=100, batch_size=64, hidden=16, layers=2, n_q=2, eval_every=50, checkpoint_every=50,
              block_steps=50, val_rows=500, norm_rows=2000)
@@ -49,7 +63,7 @@ def test_graph_applies_normalisation_to_raw_features(tmp_path):
         nets.vh.out_scale.fill_(4.0)
     path = tmp_path / "vh.onnx"
     export.export_onnx(nets.vh, VH_FEATURES, "vh", path)
-    x = export.sample_features(VH_FEATURES, 1000, seed=5)
+    x = sample_features(VH_FEATURES, 1000, seed=5)
     (got,) = ort.InferenceSession(str(path)).run(None, {export.INPUT_NAME: x})
     np.testing.assert_allclose(got[:, 0], _numpy_forward(nets.vh, x)[:, 0], atol=1e-4, rtol=1e-5)
 
@@ -60,13 +74,13 @@ def test_parity_on_10000_samples_and_dynamic_batch(trained):
         assert export.parity_error(net, out / f"{name}.onnx", n=10_000) <= 1e-5
         sess = ort.InferenceSession(str(out / f"{name}.onnx"))
         for n in (1, 7):
-            (y,) = sess.run(None, {export.INPUT_NAME: export.sample_features(features, n)})
+            (y,) = sess.run(None, {export.INPUT_NAME: sample_features(features, n)})
             assert y.shape == (n, 1) and y.dtype == np.float32
 
 
 def test_exported_q_is_the_largest_head(trained):
     result, _, out = trained
-    xu = export.sample_features(QH_FEATURES, 500, seed=9)
+    xu = sample_features(QH_FEATURES, 500, seed=9)
     heads = [_numpy_forward(h, xu)[:, 0] for h in result.networks.qh.heads]
     (got,) = ort.InferenceSession(str(out / "qh.onnx")).run(None, {export.INPUT_NAME: xu})
     np.testing.assert_allclose(got[:, 0], np.max(heads, axis=0), atol=1e-4, rtol=1e-5)
@@ -90,7 +104,7 @@ def test_manifest_follows_the_controller_schema_and_the_loader_accepts_it(traine
         assert json.loads(meta[FEATURES_METADATA_KEY]) == list(features)
     models = load_models(out, require_policy=False)
     batch = models.vh.batch(4)
-    batch.x[:] = export.sample_features(VH_FEATURES, 4, seed=2)
+    batch.x[:] = sample_features(VH_FEATURES, 4, seed=2)
     np.testing.assert_allclose(batch.run(), result.networks.vh_numpy(batch.x), atol=1e-5)
 
 

@@ -52,18 +52,6 @@ class ExportError(RuntimeError):
     """The exported graph does not reproduce the torch network."""
 
 
-def sample_features(features: tuple[str, ...], n: int, seed: int = 0) -> NDArray[np.float32]:
-    """Raw features spread over (and beyond) the range the vehicle sees."""
-    span = {
-        "x_rel_m": (-80.0, 40.0), "y_rel_m": (-25.0, 25.0), "yaw_rel_rad": (-0.8, 0.8), "vx_mps": (0.0, 20.0),
-        "vy_mps": (-3.0, 3.0), "yaw_rate_radps": (-1.0, 1.0), "obstacle_a_m": (1.0, 12.0),
-        "obstacle_b_m": (0.5, 8.0), "delta_f_rad": (-0.6, 0.6), "torque_nm": (-6000.0, 3000.0),
-    }
-    rng = np.random.default_rng(seed)
-    lo, hi = np.array([span[f] for f in features]).T
-    return rng.uniform(lo, hi, size=(n, len(features))).astype(np.float32)
-
-
 def export_onnx(net: nn.Module, features: tuple[str, ...], output_name: str, path: Path) -> float:
     """Write `net` as ONNX (dynamic batch, opset 17, feature names in the metadata); returns the
     largest |torch - onnxruntime| over PARITY_ROWS in-range samples, and raises ExportError above
