@@ -93,7 +93,9 @@ def steady_models(directory: Path) -> Path:
 
 def controller_raw(models_dir: Path, bus: dict[str, Any]) -> dict[str, Any]:
     """The controller configuration of every scenario (as a TOML-shaped dict)."""
-    return {"bus": bus, "models": {"dir": str(models_dir)}, "safety": {"modes": {"recovery_ticks": RECOVERY_TICKS}}}
+    # the reachability argmin: it needs no policy network, and none is shipped yet
+    return {"bus": bus, "models": {"dir": str(models_dir), "action_source": "reachability"},
+            "safety": {"modes": {"recovery_ticks": RECOVERY_TICKS}}}
 
 
 # -- checks shared by the in-process and the process runs ------------------------------------

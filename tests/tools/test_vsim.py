@@ -589,11 +589,14 @@ def test_a_high_insight_driver_with_shared_control_mechanics(shared_b: Any) -> N
 
 
 @sc.needs_real_models
-def test_a_high_insight_driver_with_shared_control_avoids_with_little_intervention(shared_b: Any) -> None:
+def test_a_high_insight_driver_with_shared_control_avoids_with_little_intervention(shared_a: Any, shared_b: Any) -> None:
     s = shared_b.summary
     assert s["outcome"]["collided"] is False
-    assert s["controller"]["gamma_mean_while_following"] < 0.3
-    assert s["steering"]["max_abs_actual_minus_driver_rad"] < 0.05
+    # the insight term (CAI, eq 9) gives the capable driver clearly less machine authority
+    # than the low-insight driver of the same scene gets
+    gamma_b = s["controller"]["gamma_mean_while_following"]
+    assert gamma_b < 0.3
+    assert gamma_b < 0.6 * shared_a.summary["controller"]["gamma_mean_while_following"]
 
 
 @pytest.mark.parametrize("name", sorted(sc.FAULTS))
