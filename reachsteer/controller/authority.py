@@ -1,7 +1,9 @@
 """Human-machine authority allocation (paper eqs 8-11).
 
 One implementation, imported by the runtime loop and by training, so both compute
-gamma identically. All functions are pure and broadcast over numpy arrays.
+gamma identically. All functions are pure and broadcast over numpy arrays; the loop calls
+them on scalars every 10 ms, so they avoid numpy calls with a high fixed cost (np.clip,
+np.broadcast_shapes), without changing a bit of the result.
 
 Sign convention: V_h < 0 is safe and more negative is safer; V_h > 0 is the CARS.
 """
@@ -65,8 +67,9 @@ def cai(qh_driver: ArrayLike, vh: ArrayLike, p: AuthorityParams) -> F64:
     q = np.asarray(qh_driver, dtype=np.float64)
     v = np.asarray(vh, dtype=np.float64)
     defined = (v < -p.vh_epsilon) & (q <= 0.0) & np.isfinite(q)
-    ratio = np.divide(q, v, out=np.zeros(np.broadcast_shapes(q.shape, v.shape)), where=defined)
-    return np.clip(ratio, 0.0, 1.0)
+    ratio = np.divide(q, v, out=np.zeros(np.broadcast(q, v).shape), where=defined)
+    # = np.clip(ratio, 0, 1) bit for bit (ratio is never NaN), at half its cost on a scalar
+    return np.minimum(np.maximum(0.0, ratio), 1.0)
 
 
 def _sigmoid(z: F64) -> F64:

@@ -65,19 +65,25 @@ def wrap_angle(angle_rad: ArrayLike) -> NDArray[np.float64]:
 
 
 def to_obstacle_frame(
-    x: ArrayLike, obstacle_xy_m: ArrayLike, obstacle_yaw_rad: ArrayLike
+    x: ArrayLike,
+    obstacle_xy_m: ArrayLike,
+    obstacle_yaw_rad: ArrayLike,
+    out: NDArray[np.floating] | None = None,
 ) -> NDArray[np.float64]:
     """Vehicle state x[..., 6] = [X, Y, yaw, vx, vy, r] (global) -> [x_rel, y_rel, yaw_rel, vx, vy, r].
 
     obstacle_xy_m[..., 2] and obstacle_yaw_rad[...] broadcast against x's leading dims.
+    `out`: an array of the result's shape to write into (the 100 Hz loop's pre-allocated buffer);
+    the values are computed in float64 either way.
     """
     x = np.asarray(x, dtype=np.float64)
     c = np.asarray(obstacle_xy_m, dtype=np.float64)
     psi = np.asarray(obstacle_yaw_rad, dtype=np.float64)
+    if out is None:
+        out = np.empty(np.broadcast_shapes(x.shape, c.shape[:-1] + (6,), psi.shape + (6,)))
     dx = x[..., 0] - c[..., 0]
     dy = x[..., 1] - c[..., 1]
     cos_p, sin_p = np.cos(psi), np.sin(psi)
-    out = np.empty(np.broadcast_shapes(x.shape, c.shape[:-1] + (6,), psi.shape + (6,)))
     out[..., 0] = cos_p * dx + sin_p * dy
     out[..., 1] = -sin_p * dx + cos_p * dy
     out[..., 2] = wrap_angle(x[..., 2] - psi)
@@ -93,10 +99,24 @@ def h_ellipse(x_rel_m: ArrayLike, y_rel_m: ArrayLike, a_m: ArrayLike, b_m: Array
 
 
 def vh_features(
-    x: ArrayLike, obstacle_xy_m: ArrayLike, obstacle_yaw_rad: ArrayLike, a_m: ArrayLike, b_m: ArrayLike
+    x: ArrayLike,
+    obstacle_xy_m: ArrayLike,
+    obstacle_yaw_rad: ArrayLike,
+    a_m: ArrayLike,
+    b_m: ArrayLike,
+    out: NDArray[np.floating] | None = None,
 ) -> NDArray[np.float64]:
-    """Global state + obstacle -> V_h network input [..., len(VH_FEATURES)] in VH_FEATURES order."""
-    rel = to_obstacle_frame(x, obstacle_xy_m, obstacle_yaw_rad)
-    a = np.broadcast_to(np.asarray(a_m, dtype=np.float64), rel.shape[:-1])
-    b = np.broadcast_to(np.asarray(b_m, dtype=np.float64), rel.shape[:-1])
-    return np.concatenate([rel, a[..., None], b[..., None]], axis=-1)
+    """Global state + obstacle -> V_h network input [..., len(VH_FEATURES)] in VH_FEATURES order.
+
+    a_m and b_m broadcast against the state's leading dims. `out`: an array of the result's
+    shape to write into (the loop passes a pre-allocated one: no allocation per tick).
+    """
+    if out is None:
+        rel = to_obstacle_frame(x, obstacle_xy_m, obstacle_yaw_rad)
+        out = np.empty(rel.shape[:-1] + (len(VH_FEATURES),))
+        out[..., :6] = rel
+    else:
+        to_obstacle_frame(x, obstacle_xy_m, obstacle_yaw_rad, out=out[..., :6])
+    out[..., 6] = a_m
+    out[..., 7] = b_m
+    return out

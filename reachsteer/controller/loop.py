@@ -21,13 +21,14 @@ from collections.abc import Callable
 from typing import Any, Protocol
 
 import can
+import numpy as np
 
 from reachsteer.controller.authority import AuthorityParams, allocate, blend
 from reachsteer.controller.can.codec import CanCodec
 from reachsteer.controller.can.errors import RxFault
 from reachsteer.controller.can.monitor import InputMonitor
 from reachsteer.controller.config import ControllerConfig
-from reachsteer.controller.geometry import vh_features
+from reachsteer.controller.geometry import VH_FEATURES, vh_features
 from reachsteer.controller.logs import EventLog
 from reachsteer.controller.models import Inference, Models
 from reachsteer.controller.safety import INFORMATIONAL, CarsShield, FaultFlags, Mode, SafetyLayer
@@ -131,6 +132,7 @@ class Controller:
         self._obstacle: tuple[float, float, float, float, float] | None = None  # x, y, yaw, a, b
         self._obstacle_present = False
         self._obstacle_consistent_s: float | None = None
+        self._state = np.empty(len(VH_FEATURES))  # this tick's V_h features, written in place
         self._last_mode = Mode.OFF
         self._last_faults = 0
         self.last_output: TickOutput | None = None
@@ -256,7 +258,7 @@ class Controller:
         ox, oy, oyaw, a, b = self._obstacle  # type: ignore[misc]
         vx = motion["vx_mps"]
         x = (pose["x_m"], pose["y_m"], motion["yaw_rad"], vx, motion["vy_mps"], motion["yaw_rate_radps"])
-        state = vh_features(x, (ox, oy), oyaw, a, b)
+        state = vh_features(x, (ox, oy), oyaw, a, b, out=self._state)
         delta_d, torque_d = driver["delta_d_rad"], driver["torque_d_nm"]
         inf = self.inference
         nan = math.nan
