@@ -1,8 +1,9 @@
 """DBC-driven codec: received `can.Message` -> SI values, SI values -> `can.Message`.
 
 Built once from the DBC. Everything a frame needs at run time (E2E start state, raw
-limits, enumeration sets, scaling) is precomputed, so a decode is one dict lookup,
-cantools' compiled bit unpacking and a pass of integer comparisons. Limits are compared
+limits, enumeration sets, scaling, each signal's shift and mask) is precomputed, so a decode
+is one dict lookup, a shift and mask per signal of the 64-bit frame word (every signal is
+Intel, none overlaps: checked on load) and a pass of integer comparisons. Limits are compared
 in the raw (integer) domain, which is exact: a value on the DBC limit is never rejected
 by a rounding error. Scaling is applied only here; callers see SI values.
 """
@@ -71,6 +72,8 @@ class MessageSpec:
     _checks: tuple[tuple[str, int, int, frozenset[int] | None, float, float, bool], ...] = field(
         repr=False, compare=False
     )
+    # (name, start bit, mask, sign bit or 0) per signal, crc and counter included, in DBC order
+    _layout: tuple[tuple[str, int, int, int], ...] = field(repr=False, compare=False)
 
 
 class RawFrame(NamedTuple):
@@ -176,6 +179,9 @@ def _message_spec(message: DbcMessage, nodes: set[str]) -> MessageSpec:
             (s.name, s.raw_min, s.raw_max, frozenset(s.choices) if s.choices else None, s.scale, s.offset, s.is_integer)
             for s in signals.values()
         ),
+        _layout=tuple(
+            (s.name, s.start, (1 << s.length) - 1, 1 << (s.length - 1) if s.is_signed else 0) for s in message.signals
+        ),
     )
 
 
@@ -242,7 +248,11 @@ class CanCodec:
         expected = e2e.frame_crc(spec._crc_start, data)
         if data[e2e.CRC_BYTE] != expected:
             raise CrcError(spec.name, f"CRC 0x{data[e2e.CRC_BYTE]:02X}, expected 0x{expected:02X}", "crc")
-        raw = spec._dbc.decode(bytes(data), decode_choices=False, scaling=False)
+        word = int.from_bytes(data, "little")
+        raw: dict[str, int] = {}
+        for sig_name, start, mask, sign in spec._layout:
+            r = (word >> start) & mask
+            raw[sig_name] = r - ((r & sign) << 1)  # two's complement of a signed signal
         return RawFrame(spec, raw["counter"], raw)
 
     @staticmethod
@@ -314,7 +324,10 @@ class CanCodec:
                     )
                 r = lo if r < lo else hi
             raw[sig_name] = r
-        data = bytearray(spec._dbc.encode(raw, scaling=False, padding=False, strict=False))
+        word = 0
+        for sig_name, start, mask, _ in spec._layout:
+            word |= (raw[sig_name] & mask) << start  # every raw value fits its bits (range-checked)
+        data = bytearray(word.to_bytes(FRAME_LENGTH, "little"))
         data[e2e.CRC_BYTE] = e2e.frame_crc(spec._crc_start, data)
         if sequenced:  # only a frame actually produced consumes a counter value
             self._tx_counter[name] = e2e.next_counter(counter)

@@ -85,6 +85,19 @@ def test_encode_matches_independent_bit_layout_and_decodes_back(case):
         assert v == pytest.approx(reference[k], abs=1e-9)
 
 
+@settings(max_examples=300, deadline=None)
+@given(st.sampled_from(NAMES), st.binary(min_size=7, max_size=7))
+def test_raw_unpack_matches_cantools_bit_for_bit(name, payload):
+    """The codec's own shift-and-mask unpacking against cantools' decoder, signed signals included."""
+    m = DB.get_message_by_name(name)
+    data = bytearray(8)
+    data[1:] = payload
+    data[0] = crc8_sae_j1850_bitwise(m.dbc.attributes["E2E_DataID"].value.to_bytes(2, "little") + payload)
+    frame = SHARED.unpack(can.Message(arbitration_id=m.frame_id, is_extended_id=False, data=data))
+    assert frame.raw == m.decode(bytes(data), decode_choices=False, scaling=False)
+    assert all(type(v) is int for v in frame.raw.values())
+
+
 def si_strategy(name: str):
     def one(s):
         if s.choices:
