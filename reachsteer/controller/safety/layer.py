@@ -21,6 +21,15 @@ from reachsteer.controller.safety.modes import Mode, ModeMachine, ModeParams
 from reachsteer.controller.safety.shaping import CommandShaper
 from reachsteer.controller.safety.shield import CarsShield, QhBatch, ShieldParams
 
+# The tick accumulates plain ints (IntFlag arithmetic costs half a microsecond an operation).
+_NONFINITE_OUTPUT = int(FaultFlags.NONFINITE_OUTPUT)
+_INPUT_INVALID = int(FaultFlags.INPUT_INVALID)
+_CONFIG = int(FaultFlags.CONFIG)
+_MODEL_ERROR = int(FaultFlags.MODEL_ERROR)
+_SHIELD_ACTIVE = int(FaultFlags.SHIELD_ACTIVE)
+_ENVELOPE_REJECT = int(FaultFlags.ENVELOPE_REJECT)
+_ENGAGE_BLOCKED = int(FaultFlags.ENGAGE_BLOCKED)
+
 
 @dataclasses.dataclass(frozen=True, slots=True)
 class SafetyOutput:
@@ -65,7 +74,7 @@ class SafetyLayer:
         *,
         armed: bool,
         intervene: bool,
-        faults: FaultFlags,
+        faults: FaultFlags | int,
         measured_angle_rad: float,
         vx_mps: float,
         target_angle_rad: float,
@@ -78,12 +87,12 @@ class SafetyLayer:
         target_angle_rad: the blended u_f front-wheel angle. q_h: Q_h at the current
         state for a batch of angles (required when the shield is enabled).
         """
-        flags = FaultFlags(faults)
+        flags = int(faults)
         # Checked here too, whatever the service found: a NaN must never reach the shaper as a start.
         if not math.isfinite(target_angle_rad):
-            flags |= FaultFlags.NONFINITE_OUTPUT
+            flags |= _NONFINITE_OUTPUT
         if not (math.isfinite(measured_angle_rad) and math.isfinite(vx_mps)):
-            flags |= FaultFlags.INPUT_INVALID
+            flags |= _INPUT_INVALID
         bound = self.envelope.angle_bound_rad(vx_mps)
         engage_ok = bound is not None and abs(measured_angle_rad) <= bound
         mode = self._modes.step(armed=armed, intervene=intervene, faults=flags, engage_ok=engage_ok)
@@ -95,25 +104,25 @@ class SafetyLayer:
                 self._shaper.reset(measured_angle_rad)
             if self._shield is not None and bound is not None:
                 if q_h is None:
-                    flags |= FaultFlags.CONFIG
+                    flags |= _CONFIG
                 else:
                     result = self._shield.apply(target, bound, q_h)
                     if result.error:
-                        flags |= FaultFlags.MODEL_ERROR
+                        flags |= _MODEL_ERROR
                     elif result.replaced:
                         target = result.target_rad
-                        flags |= FaultFlags.SHIELD_ACTIVE
-            if flags & (FaultFlags.CONFIG | FaultFlags.MODEL_ERROR):
+                        flags |= _SHIELD_ACTIVE
+            if flags & (_CONFIG | _MODEL_ERROR):
                 self._modes.force_fault(flags)
             else:
                 command = self._shaper.step(target, vx_mps)
                 if command is None or not self._gate.check(command, vx_mps, measured_angle_rad):
                     command = None
-                    flags |= FaultFlags.ENVELOPE_REJECT
+                    flags |= _ENVELOPE_REJECT
                     self._modes.force_fault(FaultFlags.ENVELOPE_REJECT)
                     self._shaper.reset(measured_angle_rad)
         elif mode is Mode.STANDBY and intervene:
-            flags |= FaultFlags.ENGAGE_BLOCKED  # armed and healthy: only the envelope kept it out of ACTIVE
+            flags |= _ENGAGE_BLOCKED  # armed and healthy: only the envelope kept it out of ACTIVE
 
         self._commanding = command is not None
         if command is None:
@@ -126,5 +135,5 @@ class SafetyLayer:
             active=command is not None,
             command_angle_rad=float(command_out),
             target_angle_rad=float(target),
-            faults=flags | self._modes.latched,
+            faults=FaultFlags(flags | int(self._modes.latched)),
         )

@@ -57,7 +57,7 @@ class ModeMachine:
         self.healthy_ticks = 0  # consecutive fault-free ticks, saturating at recovery_ticks
         self.latched = FaultFlags.NONE  # every fault since FAULT was entered; cleared on leaving it
 
-    def step(self, *, armed: bool, intervene: bool, faults: FaultFlags, engage_ok: bool) -> Mode:
+    def step(self, *, armed: bool, intervene: bool, faults: FaultFlags | int, engage_ok: bool) -> Mode:
         """Advance one tick. engage_ok: the measured angle lies inside the envelope (needed to enter ACTIVE)."""
         real = fault_bits(faults)
         if real:
@@ -77,7 +77,7 @@ class ModeMachine:
         self.mode = new
         return new
 
-    def force_fault(self, faults: FaultFlags) -> Mode:
+    def force_fault(self, faults: FaultFlags | int) -> Mode:
         """Enter FAULT now (also for a fault found later in the tick, such as a gate rejection)."""
         if self.mode is not Mode.FAULT:
             self.latched = FaultFlags.NONE

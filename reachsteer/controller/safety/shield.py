@@ -104,4 +104,4 @@ class CarsShield:
         best = self.least_unsafe(target_rad, bound_rad, q_h)
         if best.error or best.q_target <= self.params.q_margin or best.q_best >= best.q_target:
             return ShieldResult(target_rad, False, best.error, best.q_target, best.q_best)
-        return dataclasses.replace(best, replaced=True)
+        return ShieldResult(best.target_rad, True, False, best.q_target, best.q_best)
