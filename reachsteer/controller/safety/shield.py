@@ -69,6 +69,7 @@ class CarsShield:
         half = np.linspace(0.0, 1.0, n // 2 + 1)
         self._unit_grid = np.concatenate([-half[:0:-1], half])  # exactly symmetric, exactly 0 in the middle
         self._candidates = np.empty(n + 1)  # [blended target, grid...]
+        self._grid = self._candidates[1:]
         self._candidates_view = self._candidates.view()
         self._candidates_view.flags.writeable = False
 
@@ -84,7 +85,7 @@ class CarsShield:
         is always False."""
         cand = self._candidates
         cand[0] = min(max(target_rad, -bound_rad), bound_rad)  # where the shaper will take it; keeps Q_h in range
-        np.multiply(self._unit_grid, bound_rad, out=cand[1:])
+        np.multiply(self._unit_grid, bound_rad, out=self._grid)
         try:
             q = np.asarray(q_h(self._candidates_view), dtype=np.float64).reshape(-1)
         except Exception:  # any failure of the model call is a MODEL_ERROR, never a crash
@@ -92,12 +93,13 @@ class CarsShield:
         if q.shape != cand.shape or not np.isfinite(q).all():
             return ShieldResult(target_rad, False, True, float("nan"), float("nan"))
         grid_q = q[1:]
-        i = int(np.argmin(grid_q))
+        i = int(grid_q.argmin())
         q_best = float(grid_q[i])
-        ties = np.flatnonzero(grid_q == q_best)
-        if ties.size > 1:
-            i = int(ties[np.argmin(np.abs(cand[1:][ties] - target_rad))])
-        return ShieldResult(float(cand[1 + i]), False, False, float(q[0]), q_best)
+        is_best = grid_q == q_best
+        if np.count_nonzero(is_best) > 1:  # ties: rare, so looked for only when there are some
+            ties = is_best.nonzero()[0]
+            i = int(ties[np.argmin(np.abs(self._grid[ties] - target_rad))])
+        return ShieldResult(float(self._grid[i]), False, False, float(q[0]), q_best)
 
     def apply(self, target_rad: float, bound_rad: float, q_h: QhBatch) -> ShieldResult:
         """One batched Q_h call; bound_rad is the envelope's angle bound at the current speed."""
