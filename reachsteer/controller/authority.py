@@ -47,13 +47,19 @@ class AuthorityParams(BaseModel):
         return self
 
 
+def _f64(x: ArrayLike) -> F64:
+    """float64 array, or a numpy float64 scalar for a scalar: arithmetic on a 0-d array costs a
+    ufunc call per operation, on a scalar a few tens of ns, with the same IEEE result."""
+    return np.asarray(x, dtype=np.float64)[()]
+
+
 def caa(vh: ArrayLike, p: AuthorityParams) -> F64:
     """Collision-avoidance ability, eq 8, in (0, 1].
 
     The denominator 1 + alpha*(V_h + C) reaches 0 at V_h = -C - 1/alpha and goes negative
     beyond; V_h + C is clamped at 0 so CAA stays in (0, 1] and is monotone non-increasing in V_h.
     """
-    v = np.asarray(vh, dtype=np.float64)
+    v = _f64(vh)
     return 1.0 / (1.0 + p.alpha_caa * np.maximum(v + p.c_caa, 0.0))
 
 
@@ -64,8 +70,8 @@ def cai(qh_driver: ArrayLike, vh: ArrayLike, p: AuthorityParams) -> F64:
     CARS (V_h > -epsilon, where no driver action has insight left), or on non-finite input.
     Learned networks can give Q_h slightly below V_h (= min Q_h); the ratio then exceeds 1 and is clipped.
     """
-    q = np.asarray(qh_driver, dtype=np.float64)
-    v = np.asarray(vh, dtype=np.float64)
+    q = _f64(qh_driver)
+    v = _f64(vh)
     defined = (v < -p.vh_epsilon) & (q <= 0.0) & np.isfinite(q)
     ratio = np.divide(q, v, out=np.zeros(np.broadcast(q, v).shape), where=defined)
     # = np.clip(ratio, 0, 1) bit for bit (ratio is never NaN), at half its cost on a scalar
@@ -78,8 +84,8 @@ def _sigmoid(z: F64) -> F64:
 
 def gamma(cai_value: ArrayLike, caa_value: ArrayLike, p: AuthorityParams) -> F64:
     """Machine weight, eq 10: max(gamma_min, (1 - s_CAI)(1 - s_CAA)). Falls as insight or ability rise."""
-    s_cai = _sigmoid(p.k_cai1 * (np.asarray(cai_value, dtype=np.float64) - p.k_cai2))
-    s_caa = _sigmoid(p.k_caa1 * (np.asarray(caa_value, dtype=np.float64) - p.k_caa2))
+    s_cai = _sigmoid(p.k_cai1 * (_f64(cai_value) - p.k_cai2))
+    s_caa = _sigmoid(p.k_caa1 * (_f64(caa_value) - p.k_caa2))
     return np.maximum(p.gamma_min, (1.0 - s_cai) * (1.0 - s_caa))
 
 
@@ -88,15 +94,15 @@ def blend(gamma_value: ArrayLike, u_m: ArrayLike, u_d: ArrayLike) -> F64:
 
     gamma broadcasts against the leading dims of u; give gamma[..., None] for u[..., k].
     """
-    g = np.asarray(gamma_value, dtype=np.float64)
-    return g * np.asarray(u_m, dtype=np.float64) + (1.0 - g) * np.asarray(u_d, dtype=np.float64)
+    g = _f64(gamma_value)
+    return g * _f64(u_m) + (1.0 - g) * _f64(u_d)
 
 
 def allocate(vh: ArrayLike, qh_driver: ArrayLike, p: AuthorityParams) -> tuple[F64, F64, F64]:
     """(CAA, CAI, gamma) for the current state. gamma is 0 (the driver alone) while
     V_h <= vh_activation, and follows eq 10 above it; non-finite V_h gives gamma 0, the
     caller's fault handling decides what happens then."""
-    v = np.asarray(vh, dtype=np.float64)
+    v = _f64(vh)
     a = caa(v, p)
     i = cai(qh_driver, v, p)
     g = np.where(np.isfinite(v) & (v > p.vh_activation), gamma(i, a, p), 0.0)

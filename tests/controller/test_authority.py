@@ -88,3 +88,31 @@ def test_params_validation_names_the_field():
         AuthorityParams(vh_activation=-20.0, c_caa=15.0)
     with pytest.raises(ValidationError, match="extra"):
         AuthorityParams(gama_min=0.1)
+
+
+# The loop calls the authority functions on scalars, training on arrays: both must give the same bits.
+_EDGES = (0.0, -0.0, -P.vh_epsilon, -P.vh_epsilon / 2, P.vh_activation, -P.c_caa, -P.c_caa - 1 / P.alpha_caa,
+          math.nan, math.inf, -math.inf, 1e-300, -1e300)
+
+
+def _same_bits(a, b) -> bool:
+    """Identical values, sign of zero included; any NaN equals any NaN (payloads carry no meaning)."""
+    a, b = np.asarray(a), np.asarray(b)
+    if a.dtype != b.dtype or a.shape != b.shape:
+        return False
+    return bool(np.all(np.where(np.isnan(a) & np.isnan(b), True, (a == b) & (np.signbit(a) == np.signbit(b)))))
+
+
+@given(st.lists(st.tuples(st.one_of(finite, st.sampled_from(_EDGES)), st.one_of(finite, st.sampled_from(_EDGES))),
+                min_size=1, max_size=20))
+def test_scalar_calls_give_the_bits_of_the_array_call(pairs):
+    vh = np.array([p[0] for p in pairs])
+    qh = np.array([p[1] for p in pairs])
+    with np.errstate(invalid="ignore"):  # 0 * inf in the blend of the non-finite edges
+        arrays = allocate(vh, qh, P)
+        u_f = blend(arrays[2], qh, vh)
+        for k, (v, q) in enumerate(pairs):
+            scalars = allocate(v, q, P)
+            for s, a in zip(scalars, arrays):
+                assert np.ndim(s) == 0 and _same_bits(np.float64(s), a[k])
+            assert _same_bits(np.float64(blend(float(scalars[2]), q, v)), u_f[k])

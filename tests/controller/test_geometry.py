@@ -32,3 +32,23 @@ def test_feature_vector_order():
     assert f.shape == (len(VH_FEATURES),)
     np.testing.assert_allclose(f, [-10.0, 0.0, 0.1, 12.5, 0.2, 0.05, 8.0, 5.0])
     assert QH_FEATURES[: len(VH_FEATURES)] == VH_FEATURES
+
+
+@pytest.mark.parametrize("out_dtype", [np.float64, np.float32])
+def test_features_written_into_a_reused_buffer_equal_a_fresh_computation(out_dtype) -> None:
+    """The loop writes each tick's features into one pre-allocated buffer: same values, nothing stale."""
+    rng = np.random.default_rng(3)
+    out = np.full(len(VH_FEATURES), np.nan, dtype=out_dtype)
+    for _ in range(50):
+        x = rng.normal(size=6) * [100, 100, 4, 20, 2, 1]
+        c, psi, a, b = rng.normal(size=2) * 100, float(rng.uniform(-7, 7)), float(rng.uniform(1, 9)), 1.0
+        fresh = vh_features(x, c, psi, a, b)
+        assert vh_features(tuple(x), tuple(c), psi, a, b, out=out) is out
+        assert fresh.dtype == np.float64 and fresh.shape == out.shape
+        np.testing.assert_array_equal(out, fresh.astype(out_dtype))  # exactly: one rounding either way
+    batch = rng.normal(size=(7, 6))
+    out_batch = np.empty((7, len(VH_FEATURES)))
+    vh_features(batch, [1.0, 2.0], 0.3, 8.0, 5.0, out=out_batch)
+    np.testing.assert_array_equal(out_batch, vh_features(batch, [1.0, 2.0], 0.3, 8.0, 5.0))
+    np.testing.assert_array_equal(to_obstacle_frame(batch, [1.0, 2.0], 0.3, out=np.empty((7, 6))),
+                                  to_obstacle_frame(batch, [1.0, 2.0], 0.3))
