@@ -74,6 +74,8 @@ class MessageSpec:
     )
     # (name, start bit, mask, sign bit or 0) per signal, crc and counter included, in DBC order
     _layout: tuple[tuple[str, int, int, int], ...] = field(repr=False, compare=False)
+    # (start bit, mask) per payload signal, in the order of _checks
+    _packing: tuple[tuple[int, int], ...] = field(repr=False, compare=False)
 
 
 class RawFrame(NamedTuple):
@@ -182,6 +184,7 @@ def _message_spec(message: DbcMessage, nodes: set[str]) -> MessageSpec:
         _layout=tuple(
             (s.name, s.start, (1 << s.length) - 1, 1 << (s.length - 1) if s.is_signed else 0) for s in message.signals
         ),
+        _packing=tuple((s.start, (1 << s.length) - 1) for s in message.signals if s.name not in E2E_SIGNALS),
     )
 
 
@@ -304,8 +307,8 @@ class CanCodec:
             counter = self._tx_counter[name]
         elif not (isinstance(counter, int) and 0 <= counter < e2e.COUNTER_MODULO):
             raise ValueError(f"{name}: alive counter must be an int in 0..15, got {counter!r}")
-        raw: dict[str, int] = {"crc": 0, "counter": counter}
-        for sig_name, lo, hi, allowed, scale, offset, _ in spec._checks:
+        word = counter << e2e.COUNTER_SHIFT  # the CRC byte stays 0 until computed below
+        for (sig_name, lo, hi, allowed, scale, offset, _), (start, mask) in zip(spec._checks, spec._packing):
             value = values[sig_name]
             try:
                 value = float(value)
@@ -323,10 +326,7 @@ class CanCodec:
                         name, f"{value:g} outside [{lo * scale + offset:g}, {hi * scale + offset:g}]", sig_name
                     )
                 r = lo if r < lo else hi
-            raw[sig_name] = r
-        word = 0
-        for sig_name, start, mask, _ in spec._layout:
-            word |= (raw[sig_name] & mask) << start  # every raw value fits its bits (range-checked)
+            word |= (r & mask) << start  # every raw value fits its bits (range-checked)
         data = bytearray(word.to_bytes(FRAME_LENGTH, "little"))
         data[e2e.CRC_BYTE] = e2e.frame_crc(spec._crc_start, data)
         if sequenced:  # only a frame actually produced consumes a counter value
