@@ -90,7 +90,7 @@ class CarsShield:
             q = np.asarray(q_h(self._candidates_view), dtype=np.float64).reshape(-1)
         except Exception:  # any failure of the model call is a MODEL_ERROR, never a crash
             return ShieldResult(target_rad, False, True, float("nan"), float("nan"))
-        if q.shape != cand.shape or not np.isfinite(q).all():
+        if q.shape != cand.shape or np.count_nonzero(np.isfinite(q)) != q.size:  # = not isfinite.all(), cheaper
             return ShieldResult(target_rad, False, True, float("nan"), float("nan"))
         grid_q = q[1:]
         i = int(grid_q.argmin())
