@@ -190,8 +190,8 @@ def free_running(models, ticks: int, bus_kind: str) -> dict:
     return res
 
 
-def soak(models, seconds: float, spin_s: float = 0.0) -> dict:
-    clock = MonotonicClock(spin_s)
+def soak(models, seconds: float) -> dict:
+    clock = MonotonicClock()
     s = _Setup(models, "bench-soak", clock)
     ctl, period = s.ctl, s.cfg.loop.period_s
     for m in s.vehicle.warm_up():
@@ -225,7 +225,6 @@ def soak(models, seconds: float, spin_s: float = 0.0) -> dict:
     lateness = st - deadlines[:n]  # start of each tick against its absolute deadline
     periods = np.diff(st)
     return {
-        "spin_us": spin_s * 1e6,
         "seconds": float(st[-1] - st[0]),
         "ticks": int(n),
         "start_lateness": _pct(lateness),
@@ -243,8 +242,6 @@ def main() -> int:
     p.add_argument("--ticks", type=int, default=100_000, help="free-running ticks per bus (0: soak only)")
     p.add_argument("--soak-s", type=float, default=60.0)
     p.add_argument("--hidden", type=int, nargs="+", default=[256, 256])
-    p.add_argument("--spin-us", type=float, default=0.0,
-                   help="soak: busy-wait this long before each deadline (loop.spin_s) instead of sleeping")
     p.add_argument("--rt", action="store_true", help="SCHED_FIFO 80 + mlockall + the last CPU, as deployed")
     p.add_argument("--bus", choices=["virtual", "direct", "both"], default="both",
                    help="free-running on python-can's virtual bus, on a zero-copy in-process bus, or both")
@@ -266,7 +263,7 @@ def main() -> int:
         for kind in (["virtual", "direct"] if args.bus == "both" else [args.bus]) if args.ticks > 0 else []:
             result[f"free_running_{kind}"] = free_running(models, args.ticks, kind)
         if args.soak_s > 0:
-            result["soak"] = soak(models, args.soak_s, args.spin_us * 1e-6)
+            result["soak"] = soak(models, args.soak_s)
         result["machine"]["load_avg_1m_at_end"] = os.getloadavg()[0]
     text = json.dumps(result, indent=2)
     print(text)

@@ -45,10 +45,6 @@ class LoopConfig(_Section):
     max_frames_per_tick: int = Field(
         512, ge=16, description="drain at most this many frames per tick, so a flooded bus cannot starve the loop"
     )
-    spin_s: float = Field(
-        0.0, ge=0.0, le=0.002,
-        description="busy-wait this long before each deadline instead of sleeping (CPU: spin_s / period_s of a core)",
-    )
 
 
 class ModelsConfig(_Section):

@@ -60,27 +60,15 @@ class Clock(Protocol):
 
 
 class MonotonicClock:
-    """CLOCK_MONOTONIC; Python's sleep uses clock_nanosleep, so a deadline is met to tens of us.
-
-    spin_s > 0: sleep until spin_s before the deadline, then busy-wait for it. That removes the
-    wake-up latency and timer slack from the tick start, at the cost of spin_s of CPU per tick.
-    """
-
-    def __init__(self, spin_s: float = 0.0) -> None:
-        if not 0.0 <= spin_s < 1.0:
-            raise ValueError(f"spin_s must be in [0, 1) s, got {spin_s!r}")
-        self.spin_s = spin_s
+    """CLOCK_MONOTONIC; Python's sleep uses clock_nanosleep, so a deadline is met to tens of us."""
 
     def now(self) -> float:
         return time.monotonic()
 
     def sleep_until(self, deadline_s: float) -> None:
-        delay = deadline_s - time.monotonic() - self.spin_s
+        delay = deadline_s - time.monotonic()
         if delay > 0.0:
             time.sleep(delay)
-        if self.spin_s:
-            while time.monotonic() < deadline_s:
-                pass
 
 
 @dataclasses.dataclass(slots=True)  # not frozen: a frozen dataclass costs 3 us to build
@@ -114,7 +102,7 @@ class Controller:
     ) -> None:
         self.config = config
         self.bus = bus
-        self.clock: Clock = clock or MonotonicClock(config.loop.spin_s)
+        self.clock: Clock = clock or MonotonicClock()
         self.period_s = config.loop.period_s
         self.codec = codec or CanCodec(config.dbc)
         self.monitor = InputMonitor(self.codec, config.monitor, REQUIRED_INPUTS)

@@ -505,25 +505,3 @@ def test_update_is_deterministic_without_a_bus(models) -> None:
     a, b = replay(), replay()
     assert a == b
     assert a[-1].mode is Mode.ACTIVE
-
-
-# -- the real clock's final busy-wait ---------------------------------------------------------
-
-
-def test_spinning_clock_never_wakes_before_the_deadline(models) -> None:
-    import time
-
-    from reachsteer.controller.config import ConfigError
-    from reachsteer.controller.loop import MonotonicClock
-
-    clock = MonotonicClock(spin_s=0.001)
-    for delay_s in (0.0025, 0.0005, -0.001):  # longer than the spin, shorter, already past
-        deadline = time.monotonic() + delay_s
-        clock.sleep_until(deadline)
-        assert time.monotonic() >= deadline
-    with pytest.raises(ValueError, match="spin_s"):
-        MonotonicClock(spin_s=-1e-4)
-    ctl = Controller(config(loop={"spin_s": 2e-4}), models)
-    assert isinstance(ctl.clock, MonotonicClock) and ctl.clock.spin_s == 2e-4
-    with pytest.raises(ConfigError, match="loop.spin_s"):
-        config(loop={"spin_s": 0.01})
