@@ -12,7 +12,12 @@ import importlib
 import sys
 
 # name -> (module, one-line help). Order is the order shown in --help.
-COMMANDS: dict[str, tuple[str, str]] = {}
+COMMANDS: dict[str, tuple[str, str]] = {
+    "validate-reach": (
+        "reachsteer.training.reach.validate",
+        "validate the learned V_h against a rollout oracle and grid value iteration; write the report",
+    ),
+}
 
 
 def _build_parser(argv: list[str]) -> argparse.ArgumentParser:

@@ -10,9 +10,10 @@ The comparisons separate the errors: learned vs oracle is the goal; vi_1 vs orac
 reduced model's error; vi_learner vs vi_1 is the discount bias; learned vs vi_learner is the
 learning error (on the reduced model's states, vy = r = 0).
 
-Slices: (x_rel, y_rel) at fixed vx and yaw_rel, vy = r = 0. Rates and IoU are counted over
-states not already in collision (h < 0): the obstacle interior is unsafe for every method and
-would only flatter the numbers. The boundary distance uses the whole unsafe sets.
+Slices: (x_rel, y_rel) at fixed vx and yaw_rel, vy = r = 0. The rates are counted over states
+not already in collision (h < 0): the obstacle interior is unsafe for every sound method and
+would only flatter them. IoU is given both ways: of the unsafe sets as they are, and over h < 0.
+The boundary distance uses the whole unsafe sets.
 
 V_h enters as a plain callable vh_fn(features[N, 8]) -> [N] in geometry.VH_FEATURES order, so the
 same code evaluates the ONNX network, a grid value or a test double. Unsafe means V_h > 0 (CARS).
@@ -39,8 +40,6 @@ from reachsteer.training.reach.oracle import LibraryConfig, OracleConfig, Rollou
 from reachsteer.training.reach.shapes import Ellipse, Obstacle, TShape, circle
 
 VhFn = Callable[[NDArray[np.float64]], NDArray[np.float64]]
-REPORT_NAME = "reachability_validation.md"
-METRICS_NAME = "reachability_validation.json"
 GOAL_FALSE_SAFE = 0.02
 GOAL_IOU = 0.90
 
@@ -54,13 +53,16 @@ class SetComparison:
 
     false_safe_rate   = |ref unsafe and pred safe| / |ref unsafe|   (over h < 0; NaN if no ref-unsafe state)
     false_unsafe_rate = |ref safe and pred unsafe| / |ref safe|     (over h < 0)
-    iou               = |both unsafe| / |either unsafe|             (over h < 0; 1 if both are empty)
+    iou               = |both unsafe| / |either unsafe|             (the unsafe sets as they are, obstacle
+                                                                      interior included; 1 if both are empty)
+    iou_free          = the same over h < 0 only: the crescent where the verdict matters, much stricter
     boundary_p95_m    = 95th percentile of the distances from each boundary point of one set to the
                         nearest boundary point of the other, both directions pooled (inf if exactly
                         one set has a boundary, 0 if neither has)
     """
 
     iou: float
+    iou_free: float
     false_safe_rate: float
     false_unsafe_rate: float
     boundary_p95_m: float
@@ -113,9 +115,10 @@ def compare_sets(
     r, p = ref & ok, pred & ok
     n_ref_unsafe, n_ref_safe = int(r.sum()), int((ok & ~ref).sum())
     fs, fu = int((r & ~p).sum()), int((ok & ~ref & pred).sum())
-    union = int((r | p).sum())
+    union, union_free = int((ref | pred).sum()), int((r | p).sum())
     return SetComparison(
-        iou=1.0 if union == 0 else float((r & p).sum()) / union,
+        iou=1.0 if union == 0 else float((ref & pred).sum()) / union,
+        iou_free=1.0 if union_free == 0 else float((r & p).sum()) / union_free,
         false_safe_rate=fs / n_ref_unsafe if n_ref_unsafe else math.nan,
         false_unsafe_rate=fu / n_ref_safe if n_ref_safe else math.nan,
         boundary_p95_m=boundary_p95_m(ref, pred, xs_a, ys_a),
@@ -129,6 +132,20 @@ def compare_sets(
 # ----------------------------------------------------------------------------------------------
 # Configuration
 # ----------------------------------------------------------------------------------------------
+# ~620 manoeuvres: finer amplitudes, rates to 4 rad/s, more brake levels and switch times
+RICH_LIBRARY = LibraryConfig(
+    amplitude_multiples=(0.4, 0.5, 0.6, 0.75, 0.9, 1.0, 1.2, 1.5, 2.0, 2.5, 3.0, 4.0),
+    amplitude_end_stop_fractions=(0.25, 0.5, 0.75, 1.0),
+    steer_rates_radps=(0.3, 0.6, 1.0, 1.5, 2.5, 4.0),
+    counter_hold_s=(0.2, 0.3, 0.45, 0.6, 0.8, 1.0, 1.4),
+    brake_levels=(0.3, 0.5, 0.7, 0.8, 0.9, 1.0, 1.1, 1.3, 2.0),
+    brake_rise_s=(0.05, 0.1, 0.2, 0.3),
+    brake_steer_levels=(0.1, 0.2, 0.3, 0.45, 0.6, 0.8, 1.0),
+    brake_then_s=(0.15, 0.3, 0.45, 0.6, 0.8, 1.0, 1.3),
+    steer_then_s=(0.2, 0.4, 0.6, 0.8, 1.2),
+)
+
+
 class TShapeConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
@@ -161,6 +178,9 @@ class ValidationConfig(BaseModel):
     figure_speeds_mps: tuple[float, ...] = (8.0, 12.5, 15.0)
     circle_radius_m: float = Field(5.0, gt=0.0)
     t_shape: TShapeConfig = TShapeConfig()
+    library_check: LibraryConfig | None = Field(
+        RICH_LIBRARY, description="a denser library run on the yaw = 0 slices of the first ellipse: how converged the oracle is"
+    )
 
 
 PRESETS: dict[str, ValidationConfig] = {
@@ -171,6 +191,7 @@ PRESETS: dict[str, ValidationConfig] = {
         name="small",
         step_m=1.0,
         mu_sensitivity=(),
+        library_check=None,
         grid=ValueGrid(xy_step_m=1.0, yaw_step_rad=0.1, v_levels_mps=tuple(float(v) for v in np.arange(0.0, 16.01, 0.5))),
         oracle=OracleConfig(
             horizon_s=7.0,
@@ -301,6 +322,17 @@ def load_learned_vh(models_dir: str | Path) -> LearnedVh:
 # ----------------------------------------------------------------------------------------------
 # Run
 # ----------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class FigurePanel:
+    """One heatmap of paper Fig. 2: V on the window at yaw = vy = r = 0 and the oracle's unsafe set."""
+
+    obstacle: Obstacle
+    vx_mps: float
+    source: str
+    values: NDArray[np.float64]  # [len(xs), len(ys)]
+    oracle_unsafe: NDArray[np.bool_]
+
+
 @dataclass
 class Validation:
     config: ValidationConfig
@@ -309,11 +341,14 @@ class Validation:
     h_clip_min: float | None
     decision_dt_s: float
     learned: str | None
+    xs_m: NDArray[np.float64]
+    ys_m: NDArray[np.float64]
     slices: list[SliceResult]
-    sensitivity: list[dict[str, Any]]
+    sensitivity: list[dict[str, Any]]  # learned vs oracle at other frictions, per slice
+    library_check: list[dict[str, Any]]  # oracle vs the richer check library, per slice
     vi_runs: list[dict[str, Any]]
-    oracle_library: dict[str, int]
-    grids: dict[str, GridValue]  # "label|gamma" -> value, for the figures
+    oracle_library: dict[str, int]  # family -> count
+    figure: list[FigurePanel]
     timings_s: dict[str, float]
 
 
@@ -323,7 +358,7 @@ def run_validation(
     params: Any | None = None,
     progress: bool = False,
 ) -> Validation:
-    """Evaluate every slice with every reference (and the learned V_h if given)."""
+    """Evaluate every slice with every reference (and the learned V_h if given), and the Fig. 2 panels."""
     import structlog
     from tqdm import tqdm
 
@@ -336,8 +371,7 @@ def run_validation(
     clip = learned.h_clip_min if learned and learned.h_clip_min is not None else config.h_clip_min
     dt = learned.decision_dt_s if learned and learned.decision_dt_s is not None else config.decision_dt_s
     model = ReducedModel.from_vehicle(params, mu=mu)
-    timings: dict[str, float] = {"oracle": 0.0, "grid_vi": 0.0, "learned": 0.0}
-    grids: dict[str, GridValue] = {}
+    timings = {"oracle": 0.0, "grid_vi": 0.0, "learned": 0.0}
     vi_runs: list[dict[str, Any]] = []
 
     def solve(ob: Obstacle, gamma: float, h_clip: float | None) -> GridValue:
@@ -347,54 +381,86 @@ def run_validation(
         vi_runs.append({"obstacle": ob.label, "gamma": gamma, "h_clip_min": h_clip, "sweeps": gv.sweeps,
                         "residual": gv.residual, "converged": gv.converged})
         log.info("grid_vi", obstacle=ob.label, gamma=gamma, sweeps=gv.sweeps, residual=gv.residual)
-        grids[f"{ob.label}|{gamma:g}"] = gv
         return gv
 
-    slices: list[SliceResult] = []
-    sensitivity: list[dict[str, Any]] = []
+    def oracle_unsafe(o: RolloutOracle, states: NDArray[np.float64], shape: tuple[int, int]) -> NDArray[np.bool_]:
+        t0 = time.perf_counter()
+        out = ~o.evaluate(states).avoidable.reshape(shape)
+        timings["oracle"] += time.perf_counter() - t0
+        return out
+
+    def learned_unsafe(sl: Slice) -> NDArray[np.bool_]:
+        t0 = time.perf_counter()
+        out = unsafe_from_vh(learned.vh_fn, sl)  # type: ignore[union-attr]
+        timings["learned"] += time.perf_counter() - t0
+        return out
+
     xs = _axis(*config.window_x_m, config.step_m)
     ys = _axis(*config.window_y_m, config.step_m)
-    library_counts: dict[str, int] = {}
-    for a, b in config.ellipses_m:
+    slices: list[SliceResult] = []
+    sensitivity: list[dict[str, Any]] = []
+    library_check: list[dict[str, Any]] = []
+    vi_one: dict[str, GridValue] = {}
+    for i, (a, b) in enumerate(config.ellipses_m):
         ob = Ellipse(a, b)
         vi1, vil = solve(ob, 1.0, None), solve(ob, gamma_l, clip)
+        vi_one[ob.label] = vi1
         oracles = {m: RolloutOracle(ob, params, mu=m, config=config.oracle) for m in (mu, *config.mu_sensitivity)}
-        library_counts = _count(oracles[mu].library(10.0))
         todo = [(v, y) for v in config.speeds_mps for y in config.yaws_rad]
         for vx, yaw in tqdm(todo, desc=f"slices {ob.label}", disable=not progress, leave=False):
             sl = Slice(ob, vx, yaw, xs, ys)
-            st = sl.states()
-            t0 = time.perf_counter()
-            res = {m: o.evaluate(st) for m, o in oracles.items()}
-            timings["oracle"] += time.perf_counter() - t0
+            st, free = sl.states(), sl.free()
             unsafe = {
-                "oracle": ~res[mu].avoidable.reshape(sl.shape),
+                "oracle": oracle_unsafe(oracles[mu], st, sl.shape),
                 "vi_1": unsafe_from_vh(vi1.vh_fn, sl),
                 "vi_learner": unsafe_from_vh(vil.vh_fn, sl),
             }
             if learned is not None:
-                t0 = time.perf_counter()
-                unsafe["learned"] = unsafe_from_vh(learned.vh_fn, sl)
-                timings["learned"] += time.perf_counter() - t0
+                unsafe["learned"] = learned_unsafe(sl)
+                for m in config.mu_sensitivity:
+                    c = compare_sets(oracle_unsafe(oracles[m], st, sl.shape), unsafe["learned"], free, xs, ys)
+                    sensitivity.append({"obstacle": ob.label, "vx_mps": vx, "yaw_rad": yaw, "mu": m, **asdict(c)})
+            if i == 0 and yaw == 0.0 and config.library_check is not None:
+                rich = RolloutOracle(ob, params, mu=mu, config=config.oracle.model_copy(update={"library": config.library_check}))
+                rich_unsafe = oracle_unsafe(rich, st, sl.shape)
+                library_check.append({
+                    "obstacle": ob.label, "vx_mps": vx, "yaw_rad": yaw, "n_library": len(oracles[mu].library(vx)),
+                    "n_check_library": len(rich.library(vx)), "unsafe": int((unsafe["oracle"] & free).sum()),
+                    "unsafe_check": int((rich_unsafe & free).sum()),
+                    "rescued_by_check": int((unsafe["oracle"] & ~rich_unsafe & free).sum()),
+                    "lost_by_check": int((~unsafe["oracle"] & rich_unsafe & free).sum()),
+                })
             r = SliceResult(ob.label, vx, yaw, unsafe)
-            free = sl.free()
             for pred, ref, _ in COMPARISONS:
                 if pred in unsafe and ref in unsafe:
                     r.comparisons[f"{pred}|{ref}"] = compare_sets(unsafe[ref], unsafe[pred], free, xs, ys)
-            if learned is not None:
-                for m in config.mu_sensitivity:
-                    c = compare_sets(~res[m].avoidable.reshape(sl.shape), unsafe["learned"], free, xs, ys)
-                    sensitivity.append({"obstacle": ob.label, "vx_mps": vx, "yaw_rad": yaw, "mu": m, **asdict(c)})
             slices.append(r)
             log.info("slice", obstacle=ob.label, vx_mps=vx, yaw_rad=yaw,
                      **{k: round(c.iou, 4) for k, c in r.comparisons.items()})
-    # shapes the learned network cannot take: only the grid value of the same operator
-    for ob in (circle(config.circle_radius_m), _t_shape(config)):
-        solve(ob, 1.0, None)
+
+    figure: list[FigurePanel] = []
+    X, Y = np.meshgrid(xs, ys, indexing="ij")
+    for ob in (_t_shape(config), circle(config.circle_radius_m), Ellipse(*config.ellipses_m[0])):
+        axes = ob.semi_axes_m
+        use_learned = learned is not None and axes is not None
+        gv = None if use_learned else vi_one.get(ob.label) or solve(ob, 1.0, None)
+        o = RolloutOracle(ob, params, mu=mu, config=config.oracle)
+        for v in config.figure_speeds_mps:
+            st = np.column_stack([X.ravel(), Y.ravel(), np.zeros(X.size), np.full(X.size, v), np.zeros((X.size, 2))])
+            if use_learned:
+                feats = np.column_stack([st, np.full(X.size, axes[0]), np.full(X.size, axes[1])])  # type: ignore[index]
+                values = np.asarray(learned.vh_fn(feats), dtype=np.float64)  # type: ignore[union-attr]
+                source = "learned V_h (ONNX)"
+            else:
+                values = gv(X.ravel(), Y.ravel(), 0.0, v)  # type: ignore[misc]
+                source = "grid VI of the same operator at γ = 1"
+            figure.append(FigurePanel(ob, v, source, values.reshape(X.shape), oracle_unsafe(o, st, X.shape)))
     return Validation(
         config=config, mu=mu, gamma_learner=gamma_l, h_clip_min=clip, decision_dt_s=dt,
-        learned=learned.description if learned else None, slices=slices, sensitivity=sensitivity,
-        vi_runs=vi_runs, oracle_library=library_counts, grids=grids, timings_s=timings,
+        learned=learned.description if learned else None, xs_m=xs, ys_m=ys, slices=slices,
+        sensitivity=sensitivity, library_check=library_check, vi_runs=vi_runs,
+        oracle_library=_count(RolloutOracle(Ellipse(*config.ellipses_m[0]), params, mu=mu, config=config.oracle).library(10.0)),
+        figure=figure, timings_s=timings,
     )
 
 
@@ -407,270 +473,6 @@ def _count(lib: list[Any]) -> dict[str, int]:
     for m in lib:
         out[m.family] = out.get(m.family, 0) + 1
     return out
-
-
-# ----------------------------------------------------------------------------------------------
-# Aggregates, report, plots
-# ----------------------------------------------------------------------------------------------
-def summary(val: Validation) -> dict[str, dict[str, float]]:
-    """Per comparison: worst false-safe, mean and worst IoU, worst boundary P95, pooled false-safe."""
-    out: dict[str, dict[str, float]] = {}
-    for pred, ref, _ in COMPARISONS:
-        key = f"{pred}|{ref}"
-        cs = [s.comparisons[key] for s in val.slices if key in s.comparisons]
-        if not cs:
-            continue
-        n_ru = sum(c.n_ref_unsafe for c in cs)
-        out[key] = {
-            "false_safe_pooled": sum(c.n_false_safe for c in cs) / n_ru if n_ru else math.nan,
-            "false_safe_worst": float(np.nanmax([c.false_safe_rate for c in cs])),
-            "false_unsafe_worst": float(np.nanmax([c.false_unsafe_rate for c in cs])),
-            "iou_mean": float(np.mean([c.iou for c in cs])),
-            "iou_worst": float(np.min([c.iou for c in cs])),
-            "boundary_p95_worst_m": float(np.max([c.boundary_p95_m for c in cs])),
-        }
-    return out
-
-
-def _fmt(x: float, pct: bool = False) -> str:
-    if isinstance(x, float) and math.isnan(x):
-        return "–"
-    if isinstance(x, float) and math.isinf(x):
-        return "∞"
-    return f"{100 * x:.1f}%" if pct else f"{x:.2f}"
-
-
-def metrics_json(val: Validation) -> dict[str, Any]:
-    return {
-        "config": val.config.model_dump(mode="json"),
-        "mu": val.mu,
-        "gamma_learner": val.gamma_learner,
-        "h_clip_min": val.h_clip_min,
-        "decision_dt_s": val.decision_dt_s,
-        "learned": val.learned,
-        "summary": summary(val),
-        "slices": [
-            {"obstacle": s.obstacle, "vx_mps": s.vx_mps, "yaw_rad": s.yaw_rad,
-             "comparisons": {k: asdict(c) for k, c in s.comparisons.items()}}
-            for s in val.slices
-        ],
-        "friction_sensitivity": val.sensitivity,
-        "grid_vi": val.vi_runs,
-        "oracle_library": val.oracle_library,
-        "timings_s": val.timings_s,
-    }
-
-
-def plot_slices(val: Validation, out_dir: Path) -> list[Path]:
-    """One PNG per ellipse: every slice with the boundaries of every method drawn over each other."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    style = {
-        "oracle": ("black", "-", "rollout oracle (full vehicle)"),
-        "learned": ("tab:red", "--", "learned V_h = 0"),
-        "vi_1": ("tab:blue", ":", "grid VI, γ = 1"),
-        "vi_learner": ("tab:green", "-.", f"grid VI, γ = {val.gamma_learner:g}"),
-    }
-    xs = _axis(*val.config.window_x_m, val.config.step_m)
-    ys = _axis(*val.config.window_y_m, val.config.step_m)
-    paths = []
-    for a, b in val.config.ellipses_m:
-        ob = Ellipse(a, b)
-        rows = [s for s in val.slices if s.obstacle == ob.label]
-        speeds, yaws = val.config.speeds_mps, val.config.yaws_rad
-        fig, axes = plt.subplots(len(speeds), len(yaws), figsize=(4.2 * len(yaws), 2.6 * len(speeds)),
-                                 sharex=True, sharey=True, squeeze=False)
-        for s in rows:
-            ax = axes[speeds.index(s.vx_mps)][yaws.index(s.yaw_rad)]
-            outline = ob.outline()
-            ax.fill(outline[:, 0], outline[:, 1], color="0.85", zorder=0)
-            for method, (color, ls, _) in style.items():
-                if method in s.unsafe and s.unsafe[method].any() and not s.unsafe[method].all():
-                    ax.contour(xs, ys, s.unsafe[method].T.astype(float), levels=[0.5], colors=color, linestyles=ls,
-                               linewidths=1.3)
-            c = s.comparisons.get("learned|oracle") or s.comparisons["vi_1|oracle"]
-            tag = "learned" if "learned|oracle" in s.comparisons else "VI γ=1"
-            ax.set_title(f"vx {s.vx_mps:g} m/s, yaw {s.yaw_rad:+g} rad\n{tag} vs oracle: IoU {c.iou:.2f}, "
-                         f"false-safe {100 * c.false_safe_rate:.1f}%", fontsize=8)
-            ax.set_aspect("equal")
-            ax.tick_params(labelsize=7)
-        for ax in axes[-1]:
-            ax.set_xlabel("x_rel [m]", fontsize=8)
-        for ax in axes[:, 0]:
-            ax.set_ylabel("y_rel [m]", fontsize=8)
-        handles = [plt.Line2D([], [], color=c, ls=ls, label=lab) for m, (c, ls, lab) in style.items()
-                   if any(m in s.unsafe for s in rows)]
-        fig.legend(handles=handles, loc="lower center", ncol=len(handles), fontsize=8, frameon=False)
-        fig.suptitle(f"CARS boundaries, {ob.label} (vehicle travels +x; grey: obstacle)", fontsize=10)
-        fig.tight_layout(rect=(0, 0.04, 1, 0.96))
-        path = out_dir / f"reach_validation_{_slug(ob.label)}.png"
-        fig.savefig(path, dpi=110)
-        plt.close(fig)
-        paths.append(path)
-    return paths
-
-
-def _slug(text: str) -> str:
-    return "".join(ch if ch.isalnum() else "_" for ch in text).strip("_").replace("__", "_")
-
-
-def plot_figure2(
-    val: Validation, learned: LearnedVh | None, params: Any, out_dir: Path
-) -> tuple[Path, list[str]]:
-    """Paper Fig. 2: V_h heatmaps with the CARS boundary (V_h = 0) for T, circle and ellipse at several speeds.
-
-    Learned V_h where the network can take the shape (ellipse; circle as a = b), grid VI at γ = 1
-    for the T-shape (and for everything without a learned model). The oracle boundary is overlaid.
-    Returns the path and one caption line per row.
-    """
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    cfg = val.config
-    shapes: list[Obstacle] = [_t_shape(cfg), circle(cfg.circle_radius_m), Ellipse(*cfg.ellipses_m[0])]
-    xs = _axis(*cfg.window_x_m, cfg.step_m)
-    ys = _axis(*cfg.window_y_m, cfg.step_m)
-    X, Y = np.meshgrid(xs, ys, indexing="ij")
-    speeds = cfg.figure_speeds_mps
-    fig, axes = plt.subplots(len(shapes), len(speeds), figsize=(4.3 * len(speeds), 2.9 * len(shapes)),
-                             sharex=True, sharey=True, squeeze=False)
-    captions = []
-    vmin, vmax = -10.0, 1.0
-    im = None
-    for row, ob in enumerate(shapes):
-        use_learned = learned is not None and ob.semi_axes_m is not None
-        source = "learned V_h (ONNX)" if use_learned else "grid VI of the same operator, γ = 1"
-        captions.append(f"({'abc'[row]}) {ob.label}: {source}; black: rollout-oracle boundary")
-        oracle = RolloutOracle(ob, params, mu=val.mu, config=cfg.oracle)
-        for col, v in enumerate(speeds):
-            ax = axes[row][col]
-            states = np.column_stack([X.ravel(), Y.ravel(), np.zeros(X.size), np.full(X.size, v), np.zeros((X.size, 2))])
-            if use_learned:
-                a, b = ob.semi_axes_m
-                values = learned.vh_fn(np.column_stack([states, np.full(X.size, a), np.full(X.size, b)]))  # type: ignore[union-attr]
-            else:
-                values = val.grids[f"{ob.label}|1"](X.ravel(), Y.ravel(), 0.0, v)
-            values = np.asarray(values, dtype=np.float64).reshape(X.shape)
-            im = ax.pcolormesh(xs, ys, np.clip(values, vmin, vmax).T, cmap="viridis", vmin=vmin, vmax=vmax,
-                               shading="nearest")
-            if values.max() > 0 > values.min():
-                ax.contour(xs, ys, values.T, levels=[0.0], colors="tab:blue", linestyles="--", linewidths=1.4)
-            unsafe = ~oracle.evaluate(states).avoidable.reshape(X.shape)
-            if unsafe.any():
-                ax.contour(xs, ys, unsafe.T.astype(float), levels=[0.5], colors="black", linewidths=0.9)
-            outline = ob.outline()
-            ax.plot(outline[:, 0], outline[:, 1], color="white", lw=0.8)
-            ax.set_title(f"{'abc'[row]}) {ob.name}, vx = {v:g} m/s", fontsize=9)
-            ax.set_aspect("equal")
-            ax.tick_params(labelsize=7)
-    for ax in axes[-1]:
-        ax.set_xlabel("x_rel [m]", fontsize=8)
-    for ax in axes[:, 0]:
-        ax.set_ylabel("y_rel [m]", fontsize=8)
-    fig.colorbar(im, ax=axes, shrink=0.6, label=f"V_h (clipped to [{vmin:g}, {vmax:g}])")
-    fig.suptitle("V_h and the CARS boundary (blue dashed, V_h = 0); yaw = vy = r = 0", fontsize=10)
-    path = out_dir / "reach_fig2.png"
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path, captions
-
-
-def write_report(val: Validation, out_dir: Path, slice_plots: list[Path], fig2: Path, fig2_captions: list[str]) -> Path:
-    cfg = val.config
-    s = summary(val)
-    lines = [
-        "# Reachability validation: V_h against independent ground truths",
-        "",
-        f"Generated by `reachsteer validate-reach --config {cfg.name}` (do not edit by hand; rerun it).",
-        "",
-        "## What is compared",
-        "",
-        "- **oracle**: rollout oracle in the full vehicle model (10 ms steps, friction "
-        f"μ = {val.mu:g}). A state is avoidable if any of {sum(val.oracle_library.values())} manoeuvres "
-        "keeps h < 0 until the CG has passed the obstacle or the car has stopped "
-        f"(horizon {cfg.oracle.horizon_s:g} s). Library by family: "
-        + ", ".join(f"{k} {v}" for k, v in val.oracle_library.items())
-        + ". The oracle is a **lower bound on avoidability**: all manoeuvres start now and the library is "
-        "finite, so a cleverer escape may exist; its unsafe set is an upper bound of the true CARS. "
-        "An avoidable verdict is proven by a simulated witness manoeuvre.",
-        "- **vi_1** / **vi_learner**: grid value iteration of the same operator "
-        "V ← (1−γ)h + γ max(h, min_u V(x')) on a reduced state (x_rel, y_rel, yaw, v) with a friction-limited "
-        f"point model (no steering rate or yaw lag), decision step {val.decision_dt_s:g} s, "
-        f"grid {cfg.grid.xy_step_m:g} m × {cfg.grid.yaw_step_rad:g} rad × {len(cfg.grid.v_levels_mps)} speeds; "
-        f"at γ = 1 and at the learner's γ = {val.gamma_learner:g} (h clipped at {val.h_clip_min}).",
-        f"- **learned**: {val.learned or 'no learned model was given: only the references are compared'}.",
-        "",
-        "Slices: (x_rel, y_rel) with vy = r = 0, window "
-        f"x {cfg.window_x_m}, y {cfg.window_y_m} m at {cfg.step_m:g} m. Rates and IoU are over states not "
-        "already in collision (h < 0). **False-safe rate** = truly unavoidable states (reference unsafe) "
-        "that the method calls safe, divided by all truly unavoidable states; **false-unsafe rate** = "
-        "reference-safe states called unsafe over all reference-safe states; **boundary P95** = 95th "
-        "percentile of the nearest-point distances between the two boundaries, both directions pooled.",
-        "",
-        f"Goal (learned vs oracle): false-safe ≤ {100 * GOAL_FALSE_SAFE:g}% and IoU ≥ {GOAL_IOU:g} on every slice.",
-        "",
-        "## Summary",
-        "",
-        "| comparison | what it measures | false-safe (pooled / worst) | false-unsafe (worst) | IoU (mean / worst) | boundary P95 worst |",
-        "|---|---|---|---|---|---|",
-    ]
-    for pred, ref, what in COMPARISONS:
-        k = f"{pred}|{ref}"
-        if k in s:
-            m = s[k]
-            lines.append(
-                f"| {pred} vs {ref} | {what} | {_fmt(m['false_safe_pooled'], True)} / {_fmt(m['false_safe_worst'], True)} "
-                f"| {_fmt(m['false_unsafe_worst'], True)} | {_fmt(m['iou_mean'])} / {_fmt(m['iou_worst'])} "
-                f"| {_fmt(m['boundary_p95_worst_m'])} m |"
-            )
-    if "learned|oracle" in s:
-        m = s["learned|oracle"]
-        met = m["false_safe_worst"] <= GOAL_FALSE_SAFE and m["iou_worst"] >= GOAL_IOU
-        lines += ["", f"Goal {'met' if met else '**not met**'}: worst false-safe "
-                  f"{_fmt(m['false_safe_worst'], True)}, worst IoU {_fmt(m['iou_worst'])}."]
-    lines += ["", "## Per slice", ""]
-    keys = [f"{p}|{r}" for p, r, _ in COMPARISONS if any(f"{p}|{r}" in x.comparisons for x in val.slices)]
-    lines += ["| obstacle | vx m/s | yaw rad | oracle-unsafe states | " + " | ".join(
-        f"{k.replace('|', ' vs ')}: FS / FU / IoU / P95 m" for k in keys) + " |",
-        "|---|---|---|---|" + "---|" * len(keys)]
-    for x in val.slices:
-        ref_n = x.comparisons["vi_1|oracle"].n_ref_unsafe
-        cells = []
-        for k in keys:
-            c = x.comparisons[k]
-            cells.append(f"{_fmt(c.false_safe_rate, True)} / {_fmt(c.false_unsafe_rate, True)} / {_fmt(c.iou)} / "
-                         f"{_fmt(c.boundary_p95_m)}")
-        lines.append(f"| {x.obstacle} | {x.vx_mps:g} | {x.yaw_rad:+g} | {ref_n} | " + " | ".join(cells) + " |")
-    if val.sensitivity:
-        lines += ["", "## Friction sensitivity (learned vs oracle at other μ)", "",
-                  "The networks take no friction input; the data spans μ 0.75-0.9. Against the oracle at:", "",
-                  "| μ | false-safe pooled | false-safe worst | IoU mean |", "|---|---|---|---|"]
-        for mu in cfg.mu_sensitivity:
-            rows = [r for r in val.sensitivity if r["mu"] == mu]
-            n_ru = sum(r["n_ref_unsafe"] for r in rows)
-            fs = sum(r["n_false_safe"] for r in rows) / n_ru if n_ru else math.nan
-            lines.append(f"| {mu:g} | {_fmt(fs, True)} | {_fmt(float(np.nanmax([r['false_safe_rate'] for r in rows])), True)} "
-                         f"| {_fmt(float(np.mean([r['iou'] for r in rows])))} |")
-    lines += ["", "## Boundaries", ""]
-    for p in slice_plots:
-        lines.append(f"![{p.stem}]({p.name})")
-        lines.append("")
-    lines += ["## Figure 2: V_h heatmaps and the CARS boundary", "", f"![fig2]({fig2.name})", ""]
-    lines += [f"- {c}" for c in fig2_captions]
-    lines += ["", "## Grid value iteration runs", "", "| obstacle | γ | sweeps | residual | converged |", "|---|---|---|---|---|"]
-    for r in val.vi_runs:
-        lines.append(f"| {r['obstacle']} | {r['gamma']:g} | {r['sweeps']} | {r['residual']:.1e} | {r['converged']} |")
-    t = val.timings_s
-    lines += ["", f"Timings on this machine: oracle {t['oracle']:.0f} s, grid VI {t['grid_vi']:.0f} s, "
-              f"learned V_h {t['learned']:.1f} s. Metrics as JSON: [{METRICS_NAME}]({METRICS_NAME}).", ""]
-    path = out_dir / REPORT_NAME
-    path.write_text("\n".join(lines), encoding="utf-8")
-    return path
 
 
 # ----------------------------------------------------------------------------------------------
@@ -703,10 +505,9 @@ def main(args: argparse.Namespace) -> int:
     out_dir = Path(args.out)
     out_dir.mkdir(parents=True, exist_ok=True)
     val = run_validation(config, learned, params=params, progress=not args.quiet)
-    plots = plot_slices(val, out_dir)
-    fig2, captions = plot_figure2(val, learned, params, out_dir)
-    (out_dir / METRICS_NAME).write_text(json.dumps(metrics_json(val), indent=1, allow_nan=True), encoding="utf-8")
-    report = write_report(val, out_dir, plots, fig2, captions)
-    log.info("report", path=str(report), summary=summary(val))
+    from reachsteer.training.reach.validate_report import write_all
+
+    report = write_all(val, out_dir)
+    log.info("report", path=str(report))
     print(report)
     return 0

@@ -1,0 +1,136 @@
+import numpy as np
+import pytest
+
+from reachsteer.training.reach.oracle import FAMILIES, LibraryConfig, OracleConfig, RolloutOracle, inputs
+from reachsteer.training.reach.shapes import Ellipse, TShape
+from reachsteer.training.sim import vehicle
+from reachsteer.training.sim.vehicle import VehicleParams
+
+PARAMS = VehicleParams()
+SMALL = OracleConfig(
+    horizon_s=6.0,
+    library=LibraryConfig(
+        amplitude_multiples=(0.75, 1.0, 1.5, 2.0), amplitude_end_stop_fractions=(1.0,), steer_rates_radps=(0.8, 1.5),
+        counter_hold_s=(0.4, 0.8), brake_levels=(0.8, 1.3), brake_rise_s=(0.1,), brake_steer_levels=(0.5, 1.0),
+        brake_then_s=(0.4,), steer_then_s=(0.5,),
+    ),
+)
+ELLIPSE = Ellipse(8.0, 5.0)
+
+
+def _direct_verdicts(oracle: RolloutOracle, states: np.ndarray) -> np.ndarray:
+    """Reference: every manoeuvre simulated from each state's own pose, the definition applied literally."""
+    n = len(states)
+    ok = np.zeros(n, dtype=bool)
+    for i, s in enumerate(states):
+        lib = oracle.library(s[3])
+        u = inputs(lib, oracle.config.dt_s, oracle.n_steps)
+        x = np.tile(s, (len(lib), 1))
+        worst = oracle.obstacle.h(x[:, 0], x[:, 1])
+        passed = x[:, 0] > oracle.obstacle.x_max_m
+        for k in range(oracle.n_steps):
+            x = vehicle.step(x, u[:, k], PARAMS, oracle.config.dt_s, mu=oracle.mu)
+            passed |= x[:, 0] > oracle.obstacle.x_max_m
+            worst = np.where(passed, worst, np.maximum(worst, oracle.obstacle.h(x[:, 0], x[:, 1])))
+        stopped = np.hypot(x[:, 3], x[:, 4]) < oracle.config.stop_speed_mps
+        ok[i] = np.any((worst < 0) & (passed | stopped))
+    return ok
+
+
+def test_library_covers_every_family_and_the_physical_limits():
+    o = RolloutOracle(ELLIPSE, PARAMS)
+    for v in (8.0, 15.0):
+        lib = o.library(v)
+        assert {m.family for m in lib} == set(FAMILIES)
+        u = inputs(lib, 0.01, 300)
+        assert np.isclose(np.abs(u[..., 0]).max(), PARAMS.max_steer_rad)  # up to the end stop
+        assert (u[..., 0] > 0).any() and (u[..., 0] < 0).any()  # both sides
+        assert u[..., 1].min() < -0.9 * PARAMS.abs_force_fraction * 0.85 * PARAMS.mass_kg * 9.81 * PARAMS.wheel_radius_m
+    assert len(o.library(8.0)) == len(o.library(15.0))
+    # rate limits hold: the steer never moves faster than the fastest configured rate
+    u = inputs(o.library(12.5), 0.01, 300)
+    assert np.abs(np.diff(u[..., 0], axis=1)).max() <= max(o.config.library.steer_rates_radps) * 0.01 + 1e-12
+
+
+def test_pose_invariance_shortcut_matches_direct_simulation():
+    rng = np.random.default_rng(4)
+    oracle = RolloutOracle(ELLIPSE, PARAMS, config=SMALL)
+    # states near the CARS boundary, with non-zero side slip and yaw rate, two share a body state
+    n = 14
+    states = np.column_stack([
+        rng.uniform(-22, -9, n), rng.uniform(-6, 6, n), rng.uniform(-0.15, 0.15, n),
+        rng.choice([10.0, 13.0], n), rng.choice([0.0, 0.3], n), rng.choice([0.0, -0.1], n),
+    ])
+    res = oracle.evaluate(states)
+    ref = _direct_verdicts(oracle, states)
+    np.testing.assert_array_equal(res.avoidable, ref)
+    assert 0 < res.avoidable.sum() < n  # the sample straddles the boundary, so the check has teeth
+    assert np.all((res.witness >= 0) == res.avoidable)
+
+
+def test_witness_manoeuvre_really_avoids_the_obstacle():
+    oracle = RolloutOracle(ELLIPSE, PARAMS, config=SMALL)
+    s = np.array([[-19.0, 0.5, 0.0, 12.5, 0.0, 0.0]])
+    res = oracle.evaluate(s)
+    assert res.avoidable[0]
+    man = oracle.library(12.5)[res.witness[0]]
+    u = inputs([man], oracle.config.dt_s, oracle.n_steps)[0]
+    x = s[0].copy()
+    for k in range(oracle.n_steps):
+        x = vehicle.step(x, u[k], PARAMS, oracle.config.dt_s)
+        if x[0] > ELLIPSE.x_max_m:
+            break
+        assert ELLIPSE.h(x[0], x[1]) < 0, (man.name, k)
+    assert x[0] > ELLIPSE.x_max_m or np.hypot(x[3], x[4]) < oracle.config.stop_speed_mps
+
+
+@pytest.mark.parametrize(
+    ("state", "avoidable"),
+    [
+        ([-28.0, 0.0, 0.0, 8.0, 0.0, 0.0], True),  # far away: braking stops in ~4.7 m
+        ([-5.0, 8.0, 0.0, 15.0, 0.0, 0.0], True),  # beside the obstacle: drive past
+        ([9.0, 0.0, 0.0, 15.0, 0.0, 0.0], True),  # already past it
+        ([-2.0, 1.0, 0.0, 12.5, 0.0, 0.0], False),  # inside
+        ([-10.0, 0.0, 0.0, 15.0, 0.0, 0.0], False),  # 2 m before a 10 m wide obstacle at 15 m/s
+        ([-8.5, 3.0, -0.3, 12.5, 0.0, 0.0], False),  # close and heading into it
+    ],
+)
+def test_analytic_cases(state, avoidable):
+    oracle = RolloutOracle(ELLIPSE, PARAMS, config=SMALL)
+    assert oracle.evaluate(np.array([state])).avoidable[0] == avoidable
+
+
+def test_in_front_of_a_wall_the_cars_starts_at_the_stopping_distance():
+    # The T's 12 m cross-bar cannot be steered around from its centre line at 8 m/s, so the front
+    # of the unsafe set must sit at the braking distance at the ABS limit (plus the brake's rise).
+    wall = TShape()
+    oracle = RolloutOracle(wall, PARAMS, config=SMALL)
+    xs = np.arange(-16.0, -5.0, 0.1)
+    v = 8.0
+    st = np.column_stack([xs, np.zeros_like(xs), np.zeros_like(xs), np.full_like(xs, v), np.zeros((len(xs), 2))])
+    unsafe = ~oracle.evaluate(st).avoidable
+    front = xs[np.argmax(unsafe)]
+    assert unsafe[np.argmax(unsafe):].all()  # one contiguous unsafe run up to the wall
+    decel = PARAMS.abs_force_fraction * 0.85 * 9.81
+    rise = min(SMALL.library.brake_rise_s) * min(1.0, 1.0 / max(SMALL.library.brake_levels))
+    d_stop = v * v / (2 * decel) + 0.5 * v * rise
+    assert front == pytest.approx(-5.0 - d_stop, abs=0.5)
+
+
+def test_lower_friction_only_grows_the_unsafe_set():
+    xs, ys = np.meshgrid(np.arange(-24.0, -6.0, 1.0), np.arange(-6.0, 6.1, 1.0), indexing="ij")
+    st = np.column_stack([xs.ravel(), ys.ravel(), np.zeros(xs.size), np.full(xs.size, 12.5), np.zeros((xs.size, 2))])
+    hi = RolloutOracle(ELLIPSE, PARAMS, mu=0.9, config=SMALL).evaluate(st).avoidable
+    lo = RolloutOracle(ELLIPSE, PARAMS, mu=0.75, config=SMALL).evaluate(st).avoidable
+    assert np.all(hi | ~lo)  # avoidable at 0.75 implies avoidable at 0.9
+    assert (hi & ~lo).sum() > 0
+
+
+def test_bad_input_is_rejected():
+    oracle = RolloutOracle(ELLIPSE, PARAMS, config=SMALL)
+    with pytest.raises(ValueError, match=r"\[N, 6\]"):
+        oracle.evaluate(np.zeros((3, 5)))
+    with pytest.raises(ValueError, match="non-finite"):
+        oracle.evaluate(np.array([[np.nan, 0, 0, 10, 0, 0]]))
+    with pytest.raises(ValueError, match="mu"):
+        RolloutOracle(ELLIPSE, PARAMS, mu=0.0)
