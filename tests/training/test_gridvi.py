@@ -135,3 +135,15 @@ def test_config_errors_name_the_field():
         value_iteration(Ellipse(8, 5), MODEL, ValueGrid(), 1.5, 0.1)
     with pytest.raises(ValueError, match="a_m"):
         Ellipse(0.0, 5.0)
+
+
+def test_a_thin_wall_cannot_be_jumped_between_decision_steps():
+    # 0.6 m thick wall, 1.6 m per 0.1 s step: only the in-step path samples see every crossing
+    wall = Ellipse(0.3, 20.0)
+    grid = ValueGrid(x_range_m=(-10.0, 4.0), y_range_m=(-2.0, 2.0), xy_step_m=0.25, yaw_max_rad=0.1, yaw_step_rad=0.1,
+                     v_levels_mps=(0.0, 16.0))
+    xs = np.arange(-9.0, -0.5, 0.25)
+    with_samples = value_iteration(wall, _straight_only(), grid, 1.0, 0.1, path_samples=7)
+    assert np.all(with_samples(xs, np.zeros_like(xs), 0.0, 16.0) > 0.0)
+    decision_states_only = value_iteration(wall, _straight_only(), grid, 1.0, 0.1, path_samples=0)
+    assert np.any(decision_states_only(xs, np.zeros_like(xs), 0.0, 16.0) < 0.0)

@@ -13,7 +13,11 @@ steering rate limit and no yaw or side-slip lag, so it can escape a little more 
 full vehicle: its unsafe set is expected slightly inside the rollout oracle's.
 
 Operator, per grid node (Gauss-Seidel sweeps, multilinear interpolation of V at s'):
-    V(s) <- (1 - γ) h(s) + γ max(h(s), min_a V(s'(s, a)))
+    V(s) <- (1 - γ) h(s) + γ max(h(s), min_a max(V(s'(s, a)), h_path(s, a)))
+h_path is the largest h at `path_samples` points inside the step (bilinear in the h grid): like
+the dataset, which cuts a transition at the first 10 ms step inside the obstacle, a path that
+clips the obstacle between two decision states counts as a collision. Without it a thin
+obstacle (the T's cross-bar) could be jumped over in one 0.1 s step.
 Nodes in a border band around the domain hold V = h and are never updated: beyond the domain
 nothing more is hit. That is exact where h falls along the remaining path (for γ < 1 too:
 V = h whenever h is non-increasing from s on), which is why the domain must enclose the
@@ -221,11 +225,20 @@ def _locate(nodes: NDArray[np.float64], q: NDArray[np.float64]) -> tuple[NDArray
 
 
 @numba.njit(cache=True)
-def _sweep(values, h, gamma, pad_x, pad_y, iv_lo, wv, iyaw_lo, wyaw, ox, wx, oy, wy):  # noqa: ANN001, ANN202
+def _bilinear(plane, x0, y0, px, py):  # noqa: ANN001, ANN202
+    return (1.0 - px) * ((1.0 - py) * plane[x0, y0] + py * plane[x0, y0 + 1]) + px * (
+        (1.0 - py) * plane[x0 + 1, y0] + py * plane[x0 + 1, y0 + 1]
+    )
+
+
+@numba.njit(cache=True)
+def _sweep(values, h, gamma, pad_x, pad_y, iv_lo, wv, iyaw_lo, wyaw, ox, wx, oy, wy, sox, swx, soy, swy):  # noqa: ANN001, ANN202
     """One Gauss-Seidel sweep in place; returns the largest change. Order: speed up, x down
-    (successors mostly lie ahead at equal or lower speed, so values propagate within a sweep)."""
+    (successors mostly lie ahead at equal or lower speed, so values propagate within a sweep).
+    s* are the offsets/weights of the in-step path samples [n_v, n_yaw, n_a, n_samples]."""
     n_v, n_yaw, n_x, n_y = values.shape
     n_a = iv_lo.shape[2]
+    n_s = sox.shape[3]
     change = 0.0
     for iv in range(n_v):
         for ix in range(n_x - pad_x - 1, pad_x - 1, -1):
@@ -250,11 +263,14 @@ def _sweep(values, h, gamma, pad_x, pad_y, iv_lo, wv, iyaw_lo, wyaw, ox, wx, oy,
                                 fw = pw if dw else 1.0 - pw
                                 if fw == 0.0:
                                     continue
-                                plane = values[v0 + dv, w0 + dw]
-                                bil = (1.0 - px) * ((1.0 - py) * plane[x0, y0] + py * plane[x0, y0 + 1]) + px * (
-                                    (1.0 - py) * plane[x0 + 1, y0] + py * plane[x0 + 1, y0 + 1]
-                                )
-                                acc += fv * fw * bil
+                                acc += fv * fw * _bilinear(values[v0 + dv, w0 + dw], x0, y0, px, py)
+                        if acc >= best:
+                            continue  # the path check can only raise it
+                        for k in range(n_s):
+                            hp = _bilinear(h, ix + sox[iv, iw, a, k], iy + soy[iv, iw, a, k], swx[iv, iw, a, k],
+                                           swy[iv, iw, a, k])
+                            if hp > acc:
+                                acc = hp
                         if acc < best:
                             best = acc
                     hh = h[ix, iy]
@@ -273,6 +289,7 @@ def value_iteration(
     gamma: float,
     dt_s: float,
     h_clip_min: float | None = None,
+    path_samples: int = 3,
     tol: float = 1e-6,
     max_sweeps: int = 400,
     progress: bool = False,
@@ -282,18 +299,27 @@ def value_iteration(
     dt_s is the decision interval the operator's one step spans: it must match the learner's
     for its gamma to mean the same thing. h_clip_min replaces h by max(h, h_clip_min) as a learner
     that clips h does (for gamma < 1 the magnitude of h moves the zero level; at gamma = 1 it
-    does not). Starts from V = h (a lower bound for gamma = 1).
+    does not). path_samples points strictly inside each step are checked for a collision
+    (0: only the decision states, as eq 3 reads literally). Starts from V = h (a lower bound
+    for gamma = 1).
     """
     if not 0.0 < gamma <= 1.0:
         raise ValueError(f"gamma must be in (0, 1], got {gamma!r}")
     if not (math.isfinite(dt_s) and dt_s > 0.0):
         raise ValueError(f"dt_s must be finite and > 0, got {dt_s!r}")
+    if path_samples < 0:
+        raise ValueError(f"path_samples must be >= 0, got {path_samples!r}")
     xs, ys, yaws, vs = grid.axes()
     actions = model.actions()
     dx, dy, yaw_next, v_next = model.transition(yaws[None, :], vs[:, None], actions, dt_s)  # [n_v, n_yaw, n_a]
+    # in-step path samples at t = k dt / (n + 1): same action, shorter step
+    samples = [model.transition(yaws[None, :], vs[:, None], actions, dt_s * k / (path_samples + 1))[:2]
+               for k in range(1, path_samples + 1)]
+    sdx = np.stack([d[0] for d in samples], axis=-1) if samples else np.zeros(dx.shape + (0,))
+    sdy = np.stack([d[1] for d in samples], axis=-1) if samples else np.zeros(dx.shape + (0,))
     hx = hy = grid.xy_step_m
-    pad_x = int(math.ceil(np.abs(dx).max() / hx)) + 1
-    pad_y = int(math.ceil(np.abs(dy).max() / hy)) + 1
+    pad_x = int(math.ceil(max(np.abs(dx).max(), np.abs(sdx).max(initial=0.0)) / hx)) + 1
+    pad_y = int(math.ceil(max(np.abs(dy).max(), np.abs(sdy).max(initial=0.0)) / hy)) + 1
     xs_p = xs[0] + hx * np.arange(-pad_x, len(xs) + pad_x)
     ys_p = ys[0] + hy * np.arange(-pad_y, len(ys) + pad_y)
     h = np.asarray(obstacle.h(xs_p[:, None], ys_p[None, :]), dtype=np.float64)
@@ -308,6 +334,8 @@ def value_iteration(
     ox = np.floor(fx).astype(np.int64)
     oy = np.floor(fy).astype(np.int64)
     wx, wy = fx - ox, fy - oy
+    sox, soy = np.floor(sdx / hx).astype(np.int64), np.floor(sdy / hy).astype(np.int64)
+    swx, swy = sdx / hx - sox, sdy / hy - soy
 
     from tqdm import tqdm
 
@@ -315,7 +343,9 @@ def value_iteration(
     with tqdm(total=max_sweeps, desc=f"grid VI {obstacle.name} γ={gamma:g}", disable=not progress, leave=False) as bar:
         while sweeps < max_sweeps and residual > tol:
             residual = float(
-                _sweep(values, h, float(gamma), pad_x, pad_y, iv_lo, wv, iyaw_lo, wyaw, ox, wx, oy, wy)
+                _sweep(values, h, float(gamma), pad_x, pad_y, iv_lo, wv, iyaw_lo, wyaw, ox, wx, oy, wy,
+                       np.ascontiguousarray(sox), np.ascontiguousarray(swx), np.ascontiguousarray(soy),
+                       np.ascontiguousarray(swy))
             )
             sweeps += 1
             bar.update(1)
