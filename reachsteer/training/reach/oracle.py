@@ -13,7 +13,9 @@ this vehicle model, and `OracleResult.witness` names the manoeuvre that proves i
 
 Library (per initial speed vx0; amplitudes relative to the friction-limited kinematic angle
 delta_mu = atan(L mu g / vx0^2), so that every speed gets useful ones, plus fractions of the
-rack end stop up to the physical maximum):
+rack end stop up to the physical maximum; front-wheel rates up to 1.5 rad/s, the fastest the
+driver model's arms manage, since the vehicle model itself has no rate limit; braking up to
+1.3 x the torque at the ABS limit, and the ABS caps each wheel there):
   coast        no input
   brake        torque ramps to k * T_abs (T_abs: torque at the ABS limit), several k and rise times
   steer        left/right ramp to A at rate r and hold, several A and r
@@ -113,7 +115,7 @@ def library(params: Any, vx0_mps: float, mu: float, config: LibraryConfig) -> li
                 out.append(
                     Manoeuvre("steer", f"steer {tag} {a:.3f}rad @{rate:g}", ((0.0, side * a),), rate, ((0.0, 0.0),), 1.0)
                 )
-        for a in amps[:4] + amps[-1:]:
+        for a in amps:
             for hold in config.counter_hold_s:
                 steer = ((0.0, side * a), (hold, -side * a), (2.0 * hold, 0.0))
                 out.append(
@@ -127,7 +129,7 @@ def library(params: Any, vx0_mps: float, mu: float, config: LibraryConfig) -> li
                         ((0.0, -k * t_abs),), fast_rise,
                     )
                 )
-        for a in amps[1:5]:
+        for a in amps:
             for tb in config.brake_then_s:
                 out.append(
                     Manoeuvre(

@@ -132,11 +132,11 @@ def compare_sets(
 # ----------------------------------------------------------------------------------------------
 # Configuration
 # ----------------------------------------------------------------------------------------------
-# ~620 manoeuvres: finer amplitudes, rates to 4 rad/s, more brake levels and switch times
+# ~1000 manoeuvres: finer amplitudes, rates and brake levels, more switch times (same physical limits)
 RICH_LIBRARY = LibraryConfig(
     amplitude_multiples=(0.4, 0.5, 0.6, 0.75, 0.9, 1.0, 1.2, 1.5, 2.0, 2.5, 3.0, 4.0),
     amplitude_end_stop_fractions=(0.25, 0.5, 0.75, 1.0),
-    steer_rates_radps=(0.3, 0.6, 1.0, 1.5, 2.5, 4.0),
+    steer_rates_radps=(0.3, 0.6, 0.9, 1.2, 1.5),
     counter_hold_s=(0.2, 0.3, 0.45, 0.6, 0.8, 1.0, 1.4),
     brake_levels=(0.3, 0.5, 0.7, 0.8, 0.9, 1.0, 1.1, 1.3, 2.0),
     brake_rise_s=(0.05, 0.1, 0.2, 0.3),

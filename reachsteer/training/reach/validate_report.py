@@ -277,8 +277,9 @@ def write_report(val: Validation, out_dir: Path, slice_plots: list[Path], fig2: 
         lines.append("")
     if val.library_check:
         lines += ["## How converged the oracle's library is", "",
-                  "The same slices with a denser library (finer amplitudes, steering rates up to 4 rad/s, more brake "
-                  "levels and switch times). States it rescues are ones the main oracle wrongly calls unavoidable.", "",
+                  "The same slices with a denser library under the same physical limits (finer amplitudes, rates "
+                  "and brake levels, more hold and switch times). States it rescues are ones the main oracle wrongly "
+                  "calls unavoidable: an estimate of how far its lower bound is from converged.", "",
                   "| obstacle | vx m/s | library | unsafe (h<0) | check library | unsafe (h<0) | rescued | lost |",
                   "|---|---|---|---|---|---|---|---|"]
         for r in val.library_check:
@@ -303,6 +304,20 @@ def write_report(val: Validation, out_dir: Path, slice_plots: list[Path], fig2: 
     lines += ["## Figure 2: V_h heatmaps and the CARS boundary", "", f"![Fig. 2]({fig2.name})", ""]
     lines += [f"- {c}" for c in fig2_captions]
     lines += ["- black: the rollout oracle's boundary for the same shape (the oracle takes any h)", ""]
+    lines += [
+        "## Limits of this validation",
+        "",
+        "- Only slices with vy = r = 0 (steady straight running at the start); states with side slip or yaw rate "
+        "are not covered by the grid VI and not sampled here. The oracle itself takes any state.",
+        "- The oracle's unsafe set over-approximates the true CARS (finite library, onset now). Where the learned "
+        "V_h calls a state safe that the oracle calls unsafe, a cleverer escape may exist; the library-convergence "
+        "table bounds how much that matters. Its friction is one value; the networks know no friction.",
+        "- The reduced model behind the grid VI escapes a little more easily than the full vehicle (no actuator or "
+        "yaw lag, full μg laterally), so vi_1 vs oracle shows a systematic false-safe share: that is the model "
+        "reduction, not an error of either code. The discount-bias row compares two runs on the same model and grid.",
+        "- Counts are on a grid of the slice step; the boundary distance is quantised to about half that step.",
+        "",
+    ]
     lines += ["## Grid value iteration runs", "", "| obstacle | γ | h clip | sweeps | residual | converged |",
               "|---|---|---|---|---|---|"]
     for r in val.vi_runs:
