@@ -169,7 +169,7 @@ def test_small_step_steer_follows_linear_bicycle_without_oscillation() -> None:
     x0 = np.array([0.0, 0.0, 0.0, v, 0.0, 0.0])
     _, xs = simulate(x0, lambda _t, _x: np.array([delta, resistance_torque_nm(v)]), dt, 3.0)
     r, r_ref = xs[:, 5], ref[1]
-    assert np.abs(r - r_ref).max() < 0.05 * abs(r_ref[-1])
+    assert np.abs(r - r_ref).max() < 0.02 * abs(r_ref[-1])
     # no numerical oscillation: total variation no larger than the exact response's
     assert np.abs(np.diff(r)).sum() <= 1.02 * np.abs(np.diff(r_ref)).sum()
 
@@ -235,6 +235,20 @@ def test_low_speed_braking_is_dissipative(vx: float, vy: float, r: float, delta:
     assert x_next[3] * vx >= 0.0 or vx == 0.0  # brakes never reverse the travel direction
 
 
+def test_drive_from_rest_is_traction_limited() -> None:
+    """Full drive torque on the rear axle: moves forward, straight, at most what the rear tires
+    carry (eta*mu times the rear load, which grows by m*a*h/L under acceleration)."""
+    mu = 0.8
+    _, xs = simulate(np.zeros(6), lambda _t, _x: np.array([0.0, P.max_drive_torque_nm]), 0.01, 2.0, mu)
+    ax = np.diff(xs[:, 3]) / 0.01
+    assert np.all(ax > 0.0)
+    a = P.abs_force_fraction * mu * G
+    # rear load with the transfer a*h/L: a_max solves a = eta*mu*g*(L_a + a*h/g)/L
+    a_rear = a * P.cg_to_front_axle_m / (P.wheelbase_m - a * P.cg_height_m / G)
+    assert ax.max() <= a_rear * 1.01
+    np.testing.assert_allclose(xs[:, [1, 2, 4, 5]], 0.0, atol=1e-12)
+
+
 # ---------------------------------------------------------------- API contract
 
 
@@ -294,7 +308,8 @@ def test_cornering_stiffness_properties_follow_static_load() -> None:
     # the model's small-slip axle force agrees with the advertised stiffness
     alpha = 1e-4
     vy = -math.tan(alpha) * 12.5  # pure side slip, no yaw: both axles see alpha
-    ws = wheel_states(np.array([0.0, 0.0, 0.0, 12.5, vy, 0.0]), np.array([0.0, 0.0]), P)
+    cruise = np.array([0.0, resistance_torque_nm(12.5)])  # no acceleration, no load transfer
+    ws = wheel_states(np.array([0.0, 0.0, 0.0, 12.5, vy, 0.0]), cruise, P)
     assert ws.lateral_force_n[:2].sum() / alpha == pytest.approx(P.cornering_stiffness_front_npr, rel=1e-3)
     assert ws.lateral_force_n[2:].sum() / alpha == pytest.approx(P.cornering_stiffness_rear_npr, rel=1e-3)
 
@@ -307,6 +322,7 @@ def test_cornering_stiffness_properties_follow_static_load() -> None:
         (np.zeros(6), np.zeros(2), float("nan"), None, "dt_s"),
         (np.zeros(6), np.zeros(2), float("inf"), None, "dt_s"),
         (np.zeros(6), np.zeros(2), 0.0, None, "dt_s"),
+        (np.zeros(6), np.zeros(2), "10ms", None, "dt_s"),
         (np.zeros(6), np.zeros(2), 0.01, -0.5, "mu"),
         (np.zeros((3, 6)), np.zeros((4, 2)), 0.01, None, "broadcast"),
         (np.full(6, np.nan), np.zeros(2), 0.01, None, "x contains non-finite"),
@@ -325,3 +341,46 @@ def test_bad_params_name_the_field() -> None:
         dataclasses.replace(P, brake_front_share=1.5)
     with pytest.raises(ValueError, match="lateral_shape_c"):
         VehicleParams(lateral_shape_c=float("nan"))
+
+
+def test_advance_nb_serves_other_numba_kernels() -> None:
+    import numba
+
+    from reachsteer.training.sim.vehicle import WHEEL_ROWS, advance_nb, substeps
+
+    @numba.njit
+    def rollout(x0, u, mu, p, dt_s, n_sub, n_steps):  # noqa: ANN001, ANN202
+        x = x0.copy()
+        wheel = np.empty((WHEEL_ROWS, 4))
+        for _ in range(n_steps):
+            advance_nb(x, u[0], u[1], mu, p, dt_s, n_sub, wheel, x)
+        return x
+
+    x0 = np.array([0.0, 0.0, 0.0, 12.5, 0.0, 0.0])
+    u = np.array([0.05, -1000.0])
+    expected = x0
+    for _ in range(50):
+        expected = step(expected, u, P, 0.02, 0.8)
+    got = rollout(x0, u, 0.8, P.packed, 0.02, substeps(P, 0.02), 50)
+    np.testing.assert_array_equal(got, expected)
+
+
+def test_tire_curve_slope_inverse_and_peak() -> None:
+    from reachsteer.training.sim.tire import mf_fraction_and_rising_slope, mf_inverse_rising, peak_z
+
+    def paper_curve(z: float, c: float, e: float) -> float:  # eqs 26-29 with B = 1, written out here
+        phi = (1 - e) * z + e * math.atan(z)
+        return math.sin(c * math.atan(phi))
+
+    for c, e in ((P.lateral_shape_c, P.lateral_curvature_e), (P.longitudinal_shape_c, P.longitudinal_curvature_e)):
+        z_peak = peak_z(c, e)
+        assert paper_curve(z_peak, c, e) == pytest.approx(1.0, abs=1e-12)
+        for z in np.linspace(-3 * z_peak, 3 * z_peak, 61):
+            f, slope = mf_fraction_and_rising_slope(z, c, e)
+            assert f == pytest.approx(paper_curve(z, c, e), abs=1e-14)
+            numeric = (paper_curve(z + 1e-6, c, e) - paper_curve(z - 1e-6, c, e)) / 2e-6
+            assert slope == pytest.approx(max(numeric, 0.0), abs=1e-6)
+        for f in np.linspace(0.0, 1.0, 21):
+            z = mf_inverse_rising(f, c, e)
+            assert 0.0 <= z <= z_peak + 1e-12
+            assert paper_curve(z, c, e) == pytest.approx(f, abs=1e-9)

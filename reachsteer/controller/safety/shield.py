@@ -1,0 +1,107 @@
+"""Runtime CARS shield: never send a target that Q_h says leads into the CARS when a better one exists.
+
+The paper enforces "never enter the CARS" only through training rewards. Here, each
+ACTIVE tick, Q_h is evaluated in one batch at the blended target (clipped into the
+envelope, as the shaper will clip it) and at a steering grid spanning the admissible
+angles at the current speed. If Q_h(x, u_f) exceeds the
+margin, the target becomes the least-unsafe grid angle (argmin Q_h; ties go to the
+angle nearest the blended target), unless the blended target is itself no worse.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+# Q_h at the current state and driver torque for a batch of front-wheel angles [rad]:
+# angles[n] -> Q_h[n] (or [n, 1]). The argument is a read-only view of the shield's
+# buffer, valid only during the call.
+QhBatch = Callable[[NDArray[np.float64]], ArrayLike]
+
+
+class ShieldConfig(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True, strict=True)
+
+    enabled: bool = True
+    q_margin: float = Field(
+        0.0, le=0.0, allow_inf_nan=False, description="act when Q_h(x, u_f) > q_margin; below 0 adds a buffer"
+    )
+    grid_points: int = Field(41, ge=3, le=1001, description="steering candidates over [-bound, bound]; odd")
+
+    @field_validator("grid_points")
+    @classmethod
+    def _odd(cls, n: int) -> int:
+        if n % 2 == 0:
+            raise ValueError("must be odd, so that straight ahead (0 rad) is a candidate")
+        return n
+
+    def build(self) -> ShieldParams:
+        return ShieldParams(**self.model_dump())
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class ShieldParams:
+    enabled: bool
+    q_margin: float
+    grid_points: int
+
+    def __post_init__(self) -> None:
+        ShieldConfig.model_validate(dataclasses.asdict(self))
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class ShieldResult:
+    target_rad: float  # the target to shape toward (the blended one unless replaced)
+    replaced: bool  # the shield replaced the blended target
+    error: bool  # Q_h raised, had the wrong size or was non-finite: nothing was decided
+    q_target: float  # Q_h(x, u_f) of the blended target, clipped into the envelope (NaN on error)
+    q_best: float  # the smallest Q_h on the grid (NaN on error)
+
+
+class CarsShield:
+    def __init__(self, params: ShieldParams) -> None:
+        self.params = params
+        n = params.grid_points
+        half = np.linspace(0.0, 1.0, n // 2 + 1)
+        self._unit_grid = np.concatenate([-half[:0:-1], half])  # exactly symmetric, exactly 0 in the middle
+        self._candidates = np.empty(n + 1)  # [blended target, grid...]
+        self._candidates_view = self._candidates.view()
+        self._candidates_view.flags.writeable = False
+
+    @property
+    def batch_size(self) -> int:
+        """Rows of the one Q_h call per tick (for pre-allocating the network input)."""
+        return self._candidates.shape[0]
+
+    def least_unsafe(self, target_rad: float, bound_rad: float, q_h: QhBatch) -> ShieldResult:
+        """The grid angle with the smallest Q_h (ties: the one nearest target_rad), whatever
+        Q_h(x, target) is: the reachability-optimal action. The same one batched call as
+        `apply` (row 0 is target_rad clipped into the bound, its Q_h is q_target); `replaced`
+        is always False."""
+        cand = self._candidates
+        cand[0] = min(max(target_rad, -bound_rad), bound_rad)  # where the shaper will take it; keeps Q_h in range
+        np.multiply(self._unit_grid, bound_rad, out=cand[1:])
+        try:
+            q = np.asarray(q_h(self._candidates_view), dtype=np.float64).reshape(-1)
+        except Exception:  # any failure of the model call is a MODEL_ERROR, never a crash
+            return ShieldResult(target_rad, False, True, float("nan"), float("nan"))
+        if q.shape != cand.shape or not np.isfinite(q).all():
+            return ShieldResult(target_rad, False, True, float("nan"), float("nan"))
+        grid_q = q[1:]
+        i = int(np.argmin(grid_q))
+        q_best = float(grid_q[i])
+        ties = np.flatnonzero(grid_q == q_best)
+        if ties.size > 1:
+            i = int(ties[np.argmin(np.abs(cand[1:][ties] - target_rad))])
+        return ShieldResult(float(cand[1 + i]), False, False, float(q[0]), q_best)
+
+    def apply(self, target_rad: float, bound_rad: float, q_h: QhBatch) -> ShieldResult:
+        """One batched Q_h call; bound_rad is the envelope's angle bound at the current speed."""
+        best = self.least_unsafe(target_rad, bound_rad, q_h)
+        if best.error or best.q_target <= self.params.q_margin or best.q_best >= best.q_target:
+            return ShieldResult(target_rad, False, best.error, best.q_target, best.q_best)
+        return dataclasses.replace(best, replaced=True)
