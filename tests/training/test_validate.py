@@ -136,3 +136,26 @@ def test_cli_is_registered_and_rejects_unknown_configs(capsys):
     with pytest.raises(SystemExit):
         main(["validate-reach", "--config", "huge"])
     assert "invalid choice" in capsys.readouterr().err
+
+
+def test_learned_vh_loads_from_a_models_folder_with_its_gamma(tmp_path: Path):
+    import onnx
+
+    from reachsteer.controller.manifest import Manifest, Training, network_entry, write_manifest
+    from reachsteer.training.reach.validate import load_learned_vh
+    from tests.controller.onnx_models import C_VH, W_VH, qh_quadratic, vh_linear
+
+    training = Training(config={"gamma_end": 0.995, "h_clip_min": -15.0}, seed=3, git_commit="abc1234", validation={})
+    entries = {}
+    for role, model in (("vh", vh_linear(W_VH, C_VH)), ("qh", qh_quadratic(W_VH, C_VH, W_VH, 1.0))):
+        path = tmp_path / f"{role}.onnx"
+        onnx.save(model, path)
+        entries[role] = network_entry(role, path, model.graph.input[0].name, model.graph.output[0].name, training)
+    write_manifest(Manifest(created_utc="2026-01-01T00:00:00Z", reachsteer_version="test", **entries), tmp_path)
+    learned = load_learned_vh(tmp_path)
+    assert learned.gamma == 0.995 and learned.h_clip_min == -15.0 and learned.decision_dt_s is None
+    f = np.random.default_rng(0).normal(size=(70_000, 8)) * 10  # more rows than one inference chunk
+    np.testing.assert_allclose(learned.vh_fn(f), f @ W_VH + C_VH, rtol=1e-5, atol=1e-4)
+    (tmp_path / "vh.onnx").write_bytes(b"tampered")
+    with pytest.raises(ValueError, match="sha256"):
+        load_learned_vh(tmp_path)
