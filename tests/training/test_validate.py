@@ -145,7 +145,8 @@ def test_learned_vh_loads_from_a_models_folder_with_its_gamma(tmp_path: Path):
     from reachsteer.training.reach.validate import load_learned_vh
     from tests.controller.onnx_models import C_VH, W_VH, qh_quadratic, vh_linear
 
-    training = Training(config={"gamma_end": 0.995, "h_clip_min": -15.0}, seed=3, git_commit="abc1234", validation={})
+    config = {"learn": {"gamma_end": 0.995, "h_clip_min": -15.0}, "dataset": {"decision_dt_s": 0.1}}
+    training = Training(config=config, seed=3, git_commit="abc1234", validation={})
     entries = {}
     for role, model in (("vh", vh_linear(W_VH, C_VH)), ("qh", qh_quadratic(W_VH, C_VH, W_VH, 1.0))):
         path = tmp_path / f"{role}.onnx"
@@ -153,9 +154,29 @@ def test_learned_vh_loads_from_a_models_folder_with_its_gamma(tmp_path: Path):
         entries[role] = network_entry(role, path, model.graph.input[0].name, model.graph.output[0].name, training)
     write_manifest(Manifest(created_utc="2026-01-01T00:00:00Z", reachsteer_version="test", **entries), tmp_path)
     learned = load_learned_vh(tmp_path)
-    assert learned.gamma == 0.995 and learned.h_clip_min == -15.0 and learned.decision_dt_s is None
+    assert learned.gamma == 0.995 and learned.h_clip_min == -15.0 and learned.decision_dt_s == 0.1
     f = np.random.default_rng(0).normal(size=(70_000, 8)) * 10  # more rows than one inference chunk
     np.testing.assert_allclose(learned.vh_fn(f), f @ W_VH + C_VH, rtol=1e-5, atol=1e-4)
     (tmp_path / "vh.onnx").write_bytes(b"tampered")
     with pytest.raises(ValueError, match="sha256"):
         load_learned_vh(tmp_path)
+
+
+MODELS = Path(__file__).resolve().parents[2] / "models"
+# Loose regression bounds for the shipped V_h on a coarse grid (the goal itself, false-safe <= 2 % and
+# IoU >= 0.9 at full resolution, is reported in docs/reachability_validation.md).
+CI_FALSE_SAFE_POOLED = 0.05
+CI_IOU_MIN = 0.6
+
+
+@pytest.mark.skipif(not (MODELS / "manifest.json").is_file(), reason="no trained V_h shipped in models/ yet")
+def test_shipped_vh_against_the_oracle_on_a_small_config():
+    from reachsteer.training.reach.validate import load_learned_vh
+
+    learned = load_learned_vh(MODELS)
+    cfg = TINY.model_copy(update={"speeds_mps": (8.0, 12.5), "ellipses_m": ((8.0, 5.0), (6.5, 4.5)),
+                                  "mu_sensitivity": (), "figure_speeds_mps": ()})
+    val = run_validation(cfg, learned)
+    s = summary(val)["learned|oracle"]
+    assert s["false_safe_pooled"] <= CI_FALSE_SAFE_POOLED, s
+    assert s["iou_worst"] >= CI_IOU_MIN, s

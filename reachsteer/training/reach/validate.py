@@ -305,9 +305,14 @@ def load_learned_vh(models_dir: str | Path) -> LearnedVh:
         return np.concatenate(out).astype(np.float64) if out else np.zeros(0)
 
     def _num(*keys: str) -> float | None:
-        for k in keys:
-            if isinstance(cfg.get(k), (int, float)):
-                return float(cfg[k])
+        # breadth first through nested sections (the export nests them: {"learn": ..., "dataset": ...})
+        level: list[dict[str, Any]] = [cfg]
+        while level:
+            for d in level:
+                for k in keys:
+                    if isinstance(d.get(k), (int, float)) and not isinstance(d.get(k), bool):
+                        return float(d[k])
+            level = [v for d in level for v in d.values() if isinstance(v, dict)]
         return None
 
     return LearnedVh(
@@ -440,7 +445,8 @@ def run_validation(
 
     figure: list[FigurePanel] = []
     X, Y = np.meshgrid(xs, ys, indexing="ij")
-    for ob in (_t_shape(config), circle(config.circle_radius_m), Ellipse(*config.ellipses_m[0])):
+    figure_shapes = (_t_shape(config), circle(config.circle_radius_m), Ellipse(*config.ellipses_m[0]))
+    for ob in figure_shapes if config.figure_speeds_mps else ():
         axes = ob.semi_axes_m
         use_learned = learned is not None and axes is not None
         gv = None if use_learned else vi_one.get(ob.label) or solve(ob, 1.0, None)

@@ -203,7 +203,9 @@ def _fmt(x: float, pct: bool = False) -> str:
     return f"{100 * x:.1f}%" if pct else f"{x:.2f}"
 
 
-def write_report(val: Validation, out_dir: Path, slice_plots: list[Path], fig2: Path, fig2_captions: list[str]) -> Path:
+def write_report(
+    val: Validation, out_dir: Path, slice_plots: list[Path], fig2: Path | None, fig2_captions: list[str]
+) -> Path:
     cfg, oc = val.config, val.config.oracle
     s = summary(val)
     lib_total = sum(val.oracle_library.values())
@@ -301,9 +303,10 @@ def write_report(val: Validation, out_dir: Path, slice_plots: list[Path], fig2: 
     lines += ["## Boundaries", ""]
     for p in slice_plots:
         lines += [f"![{p.stem}]({p.name})", ""]
-    lines += ["## Figure 2: V_h heatmaps and the CARS boundary", "", f"![Fig. 2]({fig2.name})", ""]
-    lines += [f"- {c}" for c in fig2_captions]
-    lines += ["- black: the rollout oracle's boundary for the same shape (the oracle takes any h)", ""]
+    if fig2 is not None:
+        lines += ["## Figure 2: V_h heatmaps and the CARS boundary", "", f"![Fig. 2]({fig2.name})", ""]
+        lines += [f"- {c}" for c in fig2_captions]
+        lines += ["- black: the rollout oracle's boundary for the same shape (the oracle takes any h)", ""]
     lines += [
         "## Limits of this validation",
         "",
@@ -335,7 +338,7 @@ def write_all(val: Validation, out_dir: Path) -> Path:
     """Report, metrics JSON and every PNG into out_dir; returns the report's path."""
     out_dir.mkdir(parents=True, exist_ok=True)
     plots = plot_slices(val, out_dir)
-    fig2, captions = plot_figure2(val, out_dir)
+    fig2, captions = plot_figure2(val, out_dir) if val.figure else (None, [])
     text = json.dumps(_finite_or_none(metrics_json(val)), indent=1, allow_nan=False)
     (out_dir / METRICS_NAME).write_text(text, encoding="utf-8")
     return write_report(val, out_dir, plots, fig2, captions)
