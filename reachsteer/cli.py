@@ -16,6 +16,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "run": ("reachsteer.controller.service", "run the shared-steering controller on the CAN bus (100 Hz)"),
     "episode": ("reachsteer.tools.episode_cli", "run one driver-only scenario episode, write a PNG and JSON summary"),
     "dataset": ("reachsteer.training.reach.command", "build reachability transition datasets (simulation, CAN logs)"),
+    "train-reach": ("reachsteer.training.reach.learn", "learn V_h and Q_h (eqs 3-7) from a transition dataset, export ONNX"),
     "validate-reach": (
         "reachsteer.training.reach.validate",
         "validate the learned V_h against a rollout oracle and grid value iteration; write the report",
