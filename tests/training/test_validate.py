@@ -165,8 +165,8 @@ def test_learned_vh_loads_from_a_models_folder_with_its_gamma(tmp_path: Path):
 MODELS = Path(__file__).resolve().parents[2] / "models"
 # Loose regression bounds for the shipped V_h on a coarse grid (the goal itself, false-safe <= 2 % and
 # IoU >= 0.9 at full resolution, is reported in docs/reachability_validation.md).
-CI_FALSE_SAFE_POOLED = 0.05
-CI_IOU_MIN = 0.6
+CI_FALSE_SAFE_POOLED = 0.03
+CI_IOU_MIN = 0.65
 
 
 @pytest.mark.skipif(not (MODELS / "manifest.json").is_file(), reason="no trained V_h shipped in models/ yet")
