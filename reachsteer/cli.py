@@ -18,6 +18,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "sim": ("reachsteer.tools.vsim.cli", "simulated car on a CAN bus: ECUs, driver model, steer-by-wire, faults, recording"),
     "dataset": ("reachsteer.training.reach.command", "build reachability transition datasets (simulation, CAN logs)"),
     "train-reach": ("reachsteer.training.reach.learn", "learn V_h and Q_h (eqs 3-7) from a transition dataset, export ONNX"),
+    "validate-reach": (
+        "reachsteer.training.reach.validate",
+        "validate the learned V_h against a rollout oracle and grid value iteration; write the report",
+    ),
     "replay": ("reachsteer.tools.replay_cli", "run the controller offline on a recorded bus log and diff its outputs"),
     "demo": ("reachsteer.tools.demo_cli", "simulated sudden obstacle: driver alone vs shared control, with a report"),
 }
