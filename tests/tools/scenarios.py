@@ -15,6 +15,7 @@ the service tests: they exercise every mechanism, but "shared control avoids the
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 from typing import Any
 
@@ -22,10 +23,15 @@ import numpy as np
 import pytest
 
 from reachsteer.controller.geometry import POLICY_FEATURES, VH_FEATURES
-from reachsteer.controller.safety import Mode
+from reachsteer.controller.safety import INFORMATIONAL, FaultFlags, Mode
 from reachsteer.controller.safety.limits import SteerLimitsConfig
 from reachsteer.resources import share_dir
 from tests.controller import onnx_models as om
+
+# On a bench rig with its cores to itself, set REACHSTEER_HIL_STRICT_TIMING=1: a late tick then
+# fails the process tests. On shared CI machines a late tick is reported, and only its own
+# consequence (DEADLINE_OVERRUN -> FAULT -> recovery) is tolerated.
+STRICT_TIMING = os.environ.get("REACHSTEER_HIL_STRICT_TIMING", "") not in ("", "0")
 
 # Fewer healthy ticks before STANDBY/ACTIVE than on the car (100): shorter runs, same rule.
 RECOVERY_TICKS = 20
@@ -99,16 +105,58 @@ def controller_raw(models_dir: Path, bus: dict[str, Any]) -> dict[str, Any]:
 # -- checks shared by the in-process and the process runs ------------------------------------
 
 
-def assert_healthy_intervention(summary: dict[str, Any], trace: Any, slack_ticks: int = 0) -> None:
+_OVERRUN = int(FaultFlags.DEADLINE_OVERRUN)
+_REAL = 0xFFFF & ~int(INFORMATIONAL)
+
+
+def late_tick_ticks(trace: Any, slack_ticks: int) -> np.ndarray:
+    """The ticks a late controller tick alone explains: FAULT whose status names DEADLINE_OVERRUN
+    as its only real fault bit (the status carries the bits latched since FAULT was entered, so
+    the recovery ticks count, and any other fault during them does not), the silence just
+    before (status not valid: the late tick itself, seen from the simulator), and `slack_ticks`
+    either side (status and command a tick apart, the axle's hand-back)."""
+    real = trace.ctrl_fault_bits & _REAL
+    late = (trace.ctrl_mode == Mode.FAULT) & (real == _OVERRUN)
+    for k in np.flatnonzero(late[1:] & ~late[:-1]) + 1:  # each episode's first tick
+        j = k - 1
+        while j >= 0 and trace.ctrl_mode[j] < 0:
+            late[j] = True
+            j -= 1
+    out = late.copy()
+    for s in range(1, slack_ticks + 1):
+        out[s:] |= late[:-s]
+        out[:-s] |= late[s:]
+    return out
+
+
+def assert_no_fault_but_late_ticks(trace: Any, after_s: float, allow_late_ticks: bool) -> np.ndarray:
+    """No FAULT after `after_s`, except (with allow_late_ticks) one a late tick alone explains.
+    Returns the ticks to leave out of the functional checks (empty without allow_late_ticks)."""
+    late = late_tick_ticks(trace, 0) if allow_late_ticks else np.zeros(trace.steps, dtype=bool)
+    fault = (trace.ctrl_mode == Mode.FAULT) & (trace.t_s > after_s)
+    bad = np.flatnonzero(fault & ~late)
+    assert bad.size == 0, (f"FAULT at t = {trace.t_s[bad[0]]:.2f} s with fault bits "
+                           f"{FaultFlags(int(trace.ctrl_fault_bits[bad[0]]) & 0xFFFF)!r}")  # fmt: skip
+    excused = late_tick_ticks(trace, 2) if allow_late_ticks else late
+    if excused.any():
+        print(f"  {int(np.sum(late))} ticks in FAULT after a late tick (DEADLINE_OVERRUN only); "
+              f"{int(np.sum(excused))} ticks left out of the functional checks")  # fmt: skip
+    return excused
+
+
+def assert_healthy_intervention(summary: dict[str, Any], trace: Any, slack_ticks: int = 0,
+                                allow_late_ticks: bool = False) -> None:  # fmt: skip
     """The controller became ACTIVE after the event, the axle followed its commands (and only
     them), nothing faulted after start-up, every command stayed in the envelope. The status and
     the command of one controller tick arrive together; `slack_ticks` allows for a status frame
     that came a tick apart from its command (separate processes; there the envelope is checked
-    on every recorded command frame instead: a tick may have seen two)."""
+    on every recorded command frame instead: a tick may have seen two). `allow_late_ticks`
+    (separate processes on a shared machine): a FAULT that a late tick alone explains, and its
+    recovery, is no failure; any other fault is."""
     c = summary["controller"]
     assert c["seen"] and c["intervention_share_after_event"] > 0.0
     healthy = trace.t_s > 0.5
-    assert not np.any(trace.ctrl_mode[healthy] == Mode.FAULT)
+    assert_no_fault_but_late_ticks(trace, 0.5, allow_late_ticks)
     active = trace.ctrl_mode == Mode.ACTIVE
     near = active.copy()
     for s in range(1, slack_ticks + 1):

@@ -20,7 +20,7 @@ from reachsteer.controller.config import ConfigError, parse_config
 from reachsteer.controller.loop import REQUIRED_INPUTS, Controller
 from reachsteer.controller.models import load_models
 from reachsteer.controller.recorder import BusRecorder, RecorderError
-from reachsteer.controller.safety import Mode
+from reachsteer.controller.safety import FaultFlags, Mode
 from reachsteer.controller.safety.limits import SteerLimitsConfig
 from reachsteer.tools.vsim.actuator import ActuatorParams, SbwStatus, SteerByWire
 from reachsteer.tools.vsim.config import FloodConfig, SimConfig, load_sim_config, parse_sim_config
@@ -652,6 +652,34 @@ def test_the_frame_flood_is_drained_without_starving_the_loop(steady_models: Pat
     assert stats["max_frames_per_tick"] < parse_config({"bus": {"interface": "virtual"}}).loop.max_frames_per_tick
     assert not np.any(tr.ctrl_mode[tr.t_s > 0.5] == Mode.FAULT) and np.all(tr.following[tr.t_s > 1.0])
     assert res.summary["controller"]["command_rejections"] == {}
+
+
+def _late_tick_at(t_s: float, rig: InProcessRig) -> None:
+    """What Controller.run does after a tick that finished past the next deadline (the rig ticks
+    without deadlines): DEADLINE_OVERRUN on the next tick."""
+    if abs(rig.sim.now_s - t_s) < 1e-6 and rig.controller is not None:
+        rig.controller._pending |= int(FaultFlags.DEADLINE_OVERRUN)
+
+
+def test_a_late_ticks_fault_and_recovery_are_told_apart_from_any_other_fault(steady_models: Path) -> None:
+    """The tolerance the process tests apply on shared machines (scenarios.late_tick_ticks):
+    exactly a late tick's FAULT and its recovery ticks, never another fault."""
+    res, _ = _run(sc.STEADY, steady_models, lambda rig: _late_tick_at(2.0, rig))
+    tr = res.trace
+    fault = (tr.ctrl_mode == Mode.FAULT) & (tr.t_s > 0.5)  # before: start-up (the axle's INIT)
+    assert int(np.sum(fault)) == sc.RECOVERY_TICKS  # the overrun's tick, then recovery_ticks - 1 healthy ones
+    assert np.array_equal(sc.late_tick_ticks(tr, 0) & (tr.t_s > 0.5), fault)
+    with pytest.raises(AssertionError, match="DEADLINE_OVERRUN"):
+        sc.assert_no_fault_but_late_ticks(tr, 0.5, allow_late_ticks=False)
+    late = sc.assert_no_fault_but_late_ticks(tr, 0.5, allow_late_ticks=True)
+    assert not np.any(tr.following[fault]) and np.all(tr.following[(tr.t_s > 1.0) & ~late])
+    assert int(np.sum(late & ~fault)) == 4  # two ticks either side
+
+    # an input fault during the recovery is latched with the overrun: no late tick explains it
+    drop = {**sc.fault("drop", start_s=2.05), "duration_s": 0.1}
+    res, _ = _run({**sc.STEADY, "faults": [drop]}, steady_models, lambda rig: _late_tick_at(2.0, rig))
+    with pytest.raises(AssertionError, match="INPUT"):
+        sc.assert_no_fault_but_late_ticks(res.trace, 0.5, allow_late_ticks=True)
 
 
 @pytest.mark.parametrize("own_echo", [True, False])
