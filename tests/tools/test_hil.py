@@ -258,6 +258,8 @@ def test_each_injected_fault_releases_the_command_within_its_timeout(tmp_path: P
     trace = run["trace"]
     _timing(f"(c) on {transport}", run)
     late = sc.late_tick_ticks(trace, 2) if not sc.STRICT_TIMING else np.zeros(trace.steps, dtype=bool)
+    if late.any():
+        print(f"  {int(np.sum(late))} ticks around a late tick's FAULT left out of 'intervening before the fault'")
     for f in run["summary"]["faults"]:
         before = (trace.t_s > f["start_s"] - 0.2) & (trace.t_s < f["start_s"])
         assert np.all(trace.following[before & ~late]), f"not intervening before {f}"
