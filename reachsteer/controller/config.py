@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import tomllib
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, TypeVar
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
@@ -114,9 +114,13 @@ class ControllerConfig(_Section):
         return v
 
 
-def parse_config(raw: dict[str, Any], source: str | Path = "<config>") -> ControllerConfig:
+_Model = TypeVar("_Model", bound=BaseModel)
+
+
+def validate_config(model: type[_Model], raw: dict[str, Any], source: str | Path = "<config>") -> _Model:
+    """`model` validated from `raw`; the first error becomes a ConfigError naming its dotted field."""
     try:
-        return ControllerConfig.model_validate(raw)
+        return model.model_validate(raw)
     except ValidationError as e:
         err = e.errors()[0]
         field = ".".join(str(p) for p in err["loc"]) or "(root)"
@@ -124,12 +128,19 @@ def parse_config(raw: dict[str, Any], source: str | Path = "<config>") -> Contro
         raise ConfigError(source, field, f"{err['msg']}{more}") from None
 
 
-def load_config(path: str | Path) -> ControllerConfig:
+def read_toml(path: str | Path) -> dict[str, Any]:
     path = Path(path)
     try:
-        raw = tomllib.loads(path.read_text(encoding="utf-8"))
+        return tomllib.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise ConfigError(path, "(file)", "missing") from None
     except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as e:
         raise ConfigError(path, "(file)", f"not valid TOML: {e}") from None
-    return parse_config(raw, path)
+
+
+def parse_config(raw: dict[str, Any], source: str | Path = "<config>") -> ControllerConfig:
+    return validate_config(ControllerConfig, raw, source)
+
+
+def load_config(path: str | Path) -> ControllerConfig:
+    return parse_config(read_toml(path), path)

@@ -23,6 +23,7 @@ import numpy as np
 import pytest
 
 from reachsteer.controller.geometry import POLICY_FEATURES, VH_FEATURES
+from reachsteer.controller.manifest import load_manifest
 from reachsteer.controller.safety import INFORMATIONAL, FaultFlags, Mode
 from reachsteer.controller.safety.limits import SteerLimitsConfig
 from reachsteer.resources import share_dir
@@ -99,8 +100,10 @@ def steady_models(directory: Path) -> Path:
 
 def controller_raw(models_dir: Path, bus: dict[str, Any]) -> dict[str, Any]:
     """The controller configuration of every scenario (as a TOML-shaped dict)."""
-    # the reachability argmin: it needs no policy network, and none is shipped yet
-    return {"bus": bus, "models": {"dir": str(models_dir), "action_source": "reachability"},
+    # the policy where the models have one (the fixtures); else the reachability argmin, which
+    # needs none (no trained policy is shipped yet)
+    source = "policy" if load_manifest(models_dir / "manifest.json").policy is not None else "reachability"
+    return {"bus": bus, "models": {"dir": str(models_dir), "action_source": source},
             "safety": {"modes": {"recovery_ticks": RECOVERY_TICKS}}}
 
 

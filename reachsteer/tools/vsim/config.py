@@ -7,14 +7,13 @@ is validated once, so an error always names the field (`scenario.mu`, `faults.0.
 from __future__ import annotations
 
 import dataclasses
-import tomllib
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from reachsteer.controller.can.monitor import MonitorConfig
-from reachsteer.controller.config import BusConfig, ConfigError
+from reachsteer.controller.config import BusConfig, ConfigError, read_toml, validate_config
 from reachsteer.training.sim.driver import DriverParams
 from reachsteer.training.sim.scenario import ScenarioParams
 from reachsteer.training.sim.vehicle import VehicleParams
@@ -225,23 +224,7 @@ def _deep_copy(v: Any) -> Any:
 
 
 def parse_sim_config(raw: dict[str, Any], source: str | Path = "<config>") -> SimConfig:
-    try:
-        return SimConfig.model_validate(raw)
-    except ValidationError as e:
-        err = e.errors()[0]
-        field = ".".join(str(p) for p in err["loc"]) or "(root)"
-        more = f" (and {len(e.errors()) - 1} more)" if len(e.errors()) > 1 else ""
-        raise ConfigError(source, field, f"{err['msg']}{more}") from None
-
-
-def read_toml(path: str | Path) -> dict[str, Any]:
-    path = Path(path)
-    try:
-        return tomllib.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise ConfigError(path, "(file)", "missing") from None
-    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as e:
-        raise ConfigError(path, "(file)", f"not valid TOML: {e}") from None
+    return validate_config(SimConfig, raw, source)
 
 
 def load_sim_config(path: str | Path | None = None, overrides: dict[str, Any] | None = None) -> SimConfig:
