@@ -235,6 +235,44 @@ def test_low_speed_braking_is_dissipative(vx: float, vy: float, r: float, delta:
     assert x_next[3] * vx >= 0.0 or vx == 0.0  # brakes never reverse the travel direction
 
 
+def kinetic_energy_j(s: np.ndarray) -> np.ndarray:
+    return 0.5 * P.mass_kg * (s[..., 3] ** 2 + s[..., 4] ** 2) + 0.5 * P.yaw_inertia_kgm2 * s[..., 5] ** 2
+
+
+@pytest.mark.parametrize(
+    "r_radps,brake_nm,mu",
+    [(0.0234, 2417.0, 0.5), (0.0132, 3930.0, 0.49)],  # hypothesis counterexamples: energy grew 6.7 %
+)
+def test_braked_spin_at_standstill_stops_without_reversing(r_radps: float, brake_nm: float, mu: float) -> None:
+    """A car spinning on the spot with the brakes on: saturated friction near standstill must
+    bring the yaw to rest, never reverse it or add energy."""
+    x = np.array([0.0, 0.0, 0.0, 0.0, 0.0, r_radps])
+    _, xs = simulate(x, lambda _t, _x: np.array([0.0, -brake_nm]), 0.01, 0.5, mu)
+    energy = kinetic_energy_j(xs)
+    assert np.all(np.diff(energy) <= 0.0)
+    assert np.all(xs[:, 5] >= 0.0)
+    np.testing.assert_array_equal(xs[-1, 3:], 0.0)
+
+
+def test_near_standstill_braking_sweep_is_dissipative() -> None:
+    """Pure spins and near-standstill states over mu, brake torque and steer, one step each:
+    kinetic energy never grows (the property test's tolerance), and a pure spin's yaw rate
+    and the travel direction never flip."""
+    rates = np.concatenate([-np.logspace(-4, 0.2, 15), np.logspace(-4, 0.2, 15)])
+    speeds = np.array([0.0, 1e-3, -0.01, 0.04, 0.2])
+    r, vx, vy, mu, brake, delta = np.meshgrid(
+        rates, speeds, speeds, np.linspace(0.3, 1.0, 6), np.linspace(0.0, 8000.0, 6), np.array([0.0, 0.3, -0.6]),
+        indexing="ij",
+    )
+    x = np.stack([np.zeros_like(r), np.zeros_like(r), np.zeros_like(r), vx, vy, r], axis=-1)
+    x_next = step(x, np.stack([delta, -brake], axis=-1), P, 0.01, mu)
+    e0, e1 = kinetic_energy_j(x), kinetic_energy_j(x_next)
+    assert np.all(e1 <= e0 * (1.0 + 1e-3) + 1e-9), np.argwhere(e1 > e0 * (1.0 + 1e-3) + 1e-9)[:5]
+    assert np.all(x_next[..., 3] * vx >= 0.0)
+    spin = (vx == 0.0) & (vy == 0.0)
+    assert np.all(x_next[..., 5][spin] * r[spin] >= 0.0)
+
+
 def test_drive_from_rest_is_traction_limited() -> None:
     """Full drive torque on the rear axle: moves forward, straight, at most what the rear tires
     carry (eta*mu times the rear load, which grows by m*a*h/L under acceleration)."""

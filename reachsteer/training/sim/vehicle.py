@@ -19,8 +19,10 @@ Design (docs/vehicle.md has the reasoning and the parameter sources):
 - Integration: one linearly implicit theta-step per sub-step in (vx, vy, r), the Jacobian
   from the tires' tangent cornering stiffness (clipped at 0 past the peak) and the brakes'
   secant coefficient; theta = 1/2 (second order) except for modes stiffer than 2/h (low
-  speed), where theta rises just enough to keep them from flipping sign. Trapezoidal pose
-  update. eq 30 is the explicit Euler limit of this.
+  speed), where theta rises just enough to keep them from flipping sign. Without drive, a step
+  whose friction impulse would overshoot (reverse the motion it opposes: saturated forces near
+  standstill) is redone with the secant coefficients, which cannot add kinetic energy.
+  Trapezoidal pose update. eq 30 is the explicit Euler limit of this.
 """
 
 from __future__ import annotations
@@ -334,6 +336,76 @@ def _forces(vx, vy, r, delta, torque, mu, p, wheel):  # noqa: ANN001, ANN202 - n
 
 
 @numba.njit(cache=True, inline="always")
+def _theta_update(h, f0, f1, f2, d00, d01, d02, d11, d12, d22, r, vy_r, vx_r, inv_m, inv_iz):  # noqa: ANN001, ANN202
+    """(dvx, dvy, dr) of one linearly implicit theta step (I - theta*h*J) dv = h*f.
+
+    J = -diag(1/m, 1/m, 1/Iz) D + the body-frame terms' Jacobian, whose r column is
+    (vy_r, -vx_r) (the state's vy, vx; 0 freezes r in r x v). theta = 1/2 (second order)
+    unless the stiffest mode (bounded by the trace) has h*lambda > 2, then the smallest theta
+    that keeps every mode's amplification in [0, 1): no sign flips, no numerical oscillation.
+    """
+    h_lam = h * ((d00 + d11) * inv_m + d22 * inv_iz)
+    th = 1.0 - 1.0 / h_lam if h_lam > 2.0 else 0.5
+    th *= h
+    a00 = 1.0 + th * d00 * inv_m
+    a01 = th * (d01 * inv_m - r)
+    a02 = th * (d02 * inv_m - vy_r)
+    a10 = th * (d01 * inv_m + r)
+    a11 = 1.0 + th * d11 * inv_m
+    a12 = th * (d12 * inv_m + vx_r)
+    a20 = th * d02 * inv_iz
+    a21 = th * d12 * inv_iz
+    a22 = 1.0 + th * d22 * inv_iz
+    c00 = a11 * a22 - a12 * a21
+    c01 = a02 * a21 - a01 * a22
+    c02 = a01 * a12 - a02 * a11
+    inv_det = 1.0 / (a00 * c00 + a10 * c01 + a20 * c02)
+    dvx = (c00 * f0 + c01 * f1 + c02 * f2) * inv_det
+    dvy = ((a12 * a20 - a10 * a22) * f0 + (a00 * a22 - a02 * a20) * f1 + (a02 * a10 - a00 * a12) * f2) * inv_det
+    dr = ((a10 * a21 - a11 * a20) * f0 + (a01 * a20 - a00 * a21) * f1 + (a00 * a11 - a01 * a10) * f2) * inv_det
+    return dvx, dvy, dr
+
+
+@numba.njit(cache=True, inline="always")
+def _impulse_overshoot(vx, vy, r, dvx, dvy, dr, p):  # noqa: ANN001, ANN202 - numba kernel
+    """dv^T M (v + dv), J: > 0 when the new motion has a component along the step's impulse
+    M dv, i.e. the impulse went past bringing the motion along it to rest. The kinetic energy
+    change is this minus dv^T M dv / 2, so where it is <= 0 the step adds no energy."""
+    return p[_P_M] * ((vx + dvx) * dvx + (vy + dvy) * dvy) + p[_P_IZ] * (r + dr) * dr
+
+
+@numba.njit(cache=True)
+def _secant_damping(vx, vy, r, delta, p, wheel):  # noqa: ANN001, ANN202 - numba kernel
+    """D with the secant coefficients of the forces _forces left in wheel, without drive:
+    each tire force is exactly -c * its contact-patch speed, so (Fx, Fy, Mz) = -D (vx, vy, r)."""
+    delta = min(max(delta, -p[_P_DMAX]), p[_P_DMAX])
+    cd = math.cos(delta)
+    sd = math.sin(delta)
+    d00 = p[_P_DRAG] * abs(vx)
+    d01 = 0.0
+    d02 = 0.0
+    d11 = 0.0
+    d12 = 0.0
+    d22 = 0.0
+    for i in range(4):
+        xi, yi, ci, si, _ = _wheel_geometry(i, cd, sd, p)
+        lever_long = xi * si - yi * ci
+        lever_lat = xi * ci + yi * si
+        v_long = wheel[_W_VL, i]
+        v_lat = -si * vx + ci * vy + lever_lat * r
+        # a force on a contact patch at rest is ~0 and adds nothing to D
+        c_long = -wheel[_W_FX, i] / v_long if abs(v_long) > 1e-12 else 0.0
+        c_lat = -wheel[_W_FY, i] / v_lat if abs(v_lat) > 1e-12 else 0.0
+        d00 += c_long * ci * ci + c_lat * si * si
+        d01 += c_long * ci * si - c_lat * si * ci
+        d02 += c_long * ci * lever_long - c_lat * si * lever_lat
+        d11 += c_long * si * si + c_lat * ci * ci
+        d12 += c_long * si * lever_long + c_lat * ci * lever_lat
+        d22 += c_long * lever_long * lever_long + c_lat * lever_lat * lever_lat
+    return d00, d01, d02, d11, d12, d22
+
+
+@numba.njit(cache=True, inline="always")
 def advance_nb(x_in, delta, torque, mu, p, dt_s, n_sub, wheel, x_out):  # noqa: ANN001, ANN201 - numba kernel
     """One vehicle, one step, for use inside other numba kernels (e.g. a fused driver loop).
 
@@ -355,29 +427,21 @@ def advance_nb(x_in, delta, torque, mu, p, dt_s, n_sub, wheel, x_out):  # noqa: 
         f0 = h * (fx * inv_m + r * vy)
         f1 = h * (fy * inv_m - r * vx)
         f2 = h * mz * inv_iz
-        # Linearly implicit theta step: (I - theta*h*J) dv = h*f, J = -diag(1/m, 1/m, 1/Iz) D
-        # + body-frame terms. theta = 1/2 (second order) unless the stiffest mode (bounded
-        # by the trace) has h*lambda > 2, then the smallest theta that keeps every mode's
-        # amplification in [0, 1): no sign flips, no numerical oscillation.
-        h_lam = h * ((d00 + d11) * inv_m + d22 * inv_iz)
-        th = 1.0 - 1.0 / h_lam if h_lam > 2.0 else 0.5
-        th *= h
-        a00 = 1.0 + th * d00 * inv_m
-        a01 = th * (d01 * inv_m - r)
-        a02 = th * (d02 * inv_m - vy)
-        a10 = th * (d01 * inv_m + r)
-        a11 = 1.0 + th * d11 * inv_m
-        a12 = th * (d12 * inv_m + vx)
-        a20 = th * d02 * inv_iz
-        a21 = th * d12 * inv_iz
-        a22 = 1.0 + th * d22 * inv_iz
-        c00 = a11 * a22 - a12 * a21
-        c01 = a02 * a21 - a01 * a22
-        c02 = a01 * a12 - a02 * a11
-        inv_det = 1.0 / (a00 * c00 + a10 * c01 + a20 * c02)
-        vx_new = vx + (c00 * f0 + c01 * f1 + c02 * f2) * inv_det
-        vy_new = vy + ((a12 * a20 - a10 * a22) * f0 + (a00 * a22 - a02 * a20) * f1 + (a02 * a10 - a00 * a12) * f2) * inv_det
-        r_new = r + ((a10 * a21 - a11 * a20) * f0 + (a01 * a20 - a00 * a21) * f1 + (a00 * a11 - a01 * a10) * f2) * inv_det
+        dvx, dvy, dr = _theta_update(h, f0, f1, f2, d00, d01, d02, d11, d12, d22, r, vy, vx, inv_m, inv_iz)
+        if not torque > 0.0 and _impulse_overshoot(vx, vy, r, dvx, dvy, dr, p) > 0.0:
+            # Without drive only friction and the energy-neutral r x v terms act, and friction
+            # can at most stop the motion it opposes within a step. Near standstill the side
+            # force is a stiff regularised Coulomb friction (slip angle over the v_low floor:
+            # it peaks within a few cm/s of contact-patch speed), whose tangent stiffness is
+            # far below its secant one (0 past the peak); the step above can then overshoot,
+            # reverse the contact-patch motion and even add energy. Redo it with the secant
+            # coefficients (the forces are exactly -D_sec v) and r frozen in r x v: an A-stable
+            # theta step of a dissipative linear system, which adds no kinetic energy.
+            d00, d01, d02, d11, d12, d22 = _secant_damping(vx, vy, r, delta, p, wheel)
+            dvx, dvy, dr = _theta_update(h, f0, f1, f2, d00, d01, d02, d11, d12, d22, r, 0.0, 0.0, inv_m, inv_iz)
+        vx_new = vx + dvx
+        vy_new = vy + dvy
+        r_new = r + dr
         if not torque > 0.0 and vx * vx_new < 0.0:
             vx_new = 0.0  # without drive nothing reverses the travel direction
         # flush speeds far below any physical meaning: exact standstill, no denormals
