@@ -13,9 +13,10 @@ scenario of the HIL tests, the controller ACTIVE from ~1.1 s on, so nearly every
 Q_h, the policy and the shield's Q_h grid (the most expensive tick), recorded by the simulator
 as .blf. Networks: the fixture ones the log was recorded with (the diff matches), and random
 2 x 256 tanh MLPs of a realistic size (--nets), whose outputs differ from the log's (the diff
-then reports mismatches; its cost is the same).
+then reports mismatches; its cost is the same), and with --models DIR a trained set such as
+the shipped models/ (3 x 128 MLPs; results under "models:DIR", diff mismatching likewise).
 
-    PYTHONPATH=$PWD python benchmarks/bench_replay.py [--log-s 20] [--runs 5] [--nets fixture mlp]
+    PYTHONPATH=$PWD python benchmarks/bench_replay.py [--log-s 20] [--runs 5] [--nets fixture mlp] [--models models]
 """
 
 from __future__ import annotations
@@ -133,6 +134,8 @@ def main() -> int:
     p.add_argument("--log-s", type=float, default=20.0, help="simulated seconds of the recorded log")
     p.add_argument("--runs", type=int, default=5)
     p.add_argument("--nets", nargs="+", choices=("fixture", "mlp"), default=["fixture", "mlp"])
+    p.add_argument("--models", type=Path, action="append", default=[], metavar="DIR",
+                   help="also measure with the networks of this folder (manifest.json), e.g. models; repeatable")
     p.add_argument("--json", type=Path, help="also write the results here")
     args = p.parse_args()
     result: dict[str, Any] = {
@@ -154,6 +157,9 @@ def main() -> int:
         for nets in args.nets:
             models = load_models(fixture_dir, require_policy=True) if nets == "fixture" else mlp_models(d / "mlp")
             result[nets] = measure(log, config, models, args.runs, d)
+        for directory in args.models:
+            models = load_models(directory, require_policy=config.models.action_source == "policy")
+            result[f"models:{directory}"] = measure(log, config, models, args.runs, d)
         result["machine"]["load_avg_1m_at_end"] = os.getloadavg()[0]
     text = json.dumps(result, indent=2)
     print(text)

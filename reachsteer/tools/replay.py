@@ -25,15 +25,15 @@ Nothing is sent anywhere unless a `transmit` bus is given: the replay itself nev
 
 from __future__ import annotations
 
-import heapq
-import itertools
 import json
 import math
 import time
+from bisect import bisect_right
 from collections import Counter
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
+from operator import itemgetter
 from typing import Any, Literal
 
 import can
@@ -51,6 +51,7 @@ TICK_SOURCES: tuple[str, ...] = ("auto", "grid", "commands")
 # stamps a command 10 us before its next tick, so this must stay well below 10 us.
 TIME_TOLERANCE_S = 5e-6
 _COUNTER_MODULO = 16
+_TIME = itemgetter(0)
 
 
 class ReplayError(ValueError):
@@ -150,6 +151,7 @@ class LogReplay:
         transmit: can.BusABC | None = None,
         pace: Callable[[float], None] | None = None,
         on_tick: Callable[[int], None] | None = None,
+        reader: CanCodec | None = None,
     ) -> None:
         if ticks not in ("grid", "commands"):
             raise ValueError(f"ticks must be 'grid' or 'commands' (resolve 'auto' first), got {ticks!r}")
@@ -161,7 +163,8 @@ class LogReplay:
         self.ticks = ticks
         self.period_s = self.ctl.period_s
         self.tick_offset_s = tick_offset_s
-        self.reader = CanCodec(self.ctl.codec.dbc_path)  # decodes logged frames; the controller's codec sends
+        # decodes logged frames (never encodes); the controller's codec sends
+        self.reader = reader if reader is not None else CanCodec(self.ctl.codec.dbc_path)
         self._tx_ids = self.ctl.codec.tx_ids
         self._command_id = self.reader.spec(COMMAND).frame_id
         self._status_id = self.reader.spec(STATUS).frame_id
@@ -171,8 +174,8 @@ class LogReplay:
         self.pace = pace
         self.on_tick = on_tick
         self.counts: Counter[str] = Counter()
-        self._pending: list[tuple[float, int, can.Message]] = []  # heap of (t, seq, frame) not yet received
-        self._seq = itertools.count()
+        # (t, frame) not yet received, sorted by t, equal t in file order (logs are nearly sorted)
+        self._pending: list[tuple[float, can.Message]] = []
         self._last_tick_s = -math.inf
         self._window: tuple[int, float, list[can.Message], list[can.Message]] | None = None  # grid: open tick window
         self._k = 0  # grid: the next tick
@@ -183,11 +186,11 @@ class LogReplay:
 
     def _tick(self, t_s: float) -> tuple[TickOutput, list[can.Message]]:
         ctl, pending = self.ctl, self._pending
-        n = 0
-        while pending and pending[0][0] <= t_s + TIME_TOLERANCE_S:
-            _, _, msg = heapq.heappop(pending)
-            ctl.receive(msg, t_s)
-            n += 1
+        n = self._due(t_s + TIME_TOLERANCE_S)
+        receive = ctl.receive
+        for _, msg in pending[:n]:
+            receive(msg, t_s)
+        del pending[:n]
         self.events.t_s = t_s
         out = ctl.update(t_s)
         ctl.events.flush()
@@ -213,13 +216,29 @@ class LogReplay:
     def _push(self, t_s: float, msg: can.Message) -> None:
         if t_s < self._last_tick_s - TIME_TOLERANCE_S:
             self.counts["late_frames"] += 1  # after its tick in the file: received at the next one
-        heapq.heappush(self._pending, (t_s, next(self._seq), msg))
+        pending = self._pending
+        if not pending or t_s >= pending[-1][0]:
+            pending.append((t_s, msg))
+        else:  # out of file order: after the frames with the same time, as they came first
+            pending.insert(bisect_right(pending, t_s, key=_TIME), (t_s, msg))
+
+    def _due(self, t_s: float) -> int:
+        """How many pending frames are stamped at or before t_s (they lead the list)."""
+        pending = self._pending
+        if not pending or pending[0][0] > t_s:
+            return 0
+        if pending[-1][0] <= t_s:
+            return len(pending)
+        return bisect_right(pending, t_s, key=_TIME)
 
     def _drop_before(self, t_s: float, what: str) -> None:
         pending = self._pending
-        while pending and pending[0][0] < t_s - TIME_TOLERANCE_S:
-            heapq.heappop(pending)
-            self.counts[what] += 1
+        n = 0
+        while n < len(pending) and pending[n][0] < t_s - TIME_TOLERANCE_S:
+            n += 1
+        if n:
+            del pending[:n]
+            self.counts[what] += n
 
     def _restart(self, t_s: float) -> None:
         """The logged controller started again: a fresh one, which hears only what came after its start."""
@@ -389,9 +408,9 @@ def replay_log(
     `options` go to `LogReplay` (tick_offset_s, tolerance_lsb, transmit, pace, on_tick)."""
     if ticks not in TICK_SOURCES:
         raise ValueError(f"ticks must be one of {TICK_SOURCES}, got {ticks!r}")
+    reader = CanCodec(config.dbc)
     if ticks == "auto":
-        has = log_has_commands(read_log(path), CanCodec(config.dbc), scan_s)
-        ticks = "commands" if has else "grid"
-    result = LogReplay(controller_factory(config, models), ticks=ticks, **options).run(read_log(path))
+        ticks = "commands" if log_has_commands(read_log(path), reader, scan_s) else "grid"
+    result = LogReplay(controller_factory(config, models), ticks=ticks, reader=reader, **options).run(read_log(path))
     result.summary = {"log": str(path), "models": models.hashes(), **result.summary}
     return result

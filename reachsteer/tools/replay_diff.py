@@ -14,7 +14,6 @@ from collections.abc import Sequence
 from typing import Any
 
 import can
-import cantools
 
 from reachsteer.controller.can import CanCodec, CanFrameError, UnknownFrameError
 from reachsteer.controller.loop import AUTHORITY, COMMAND, STATUS
@@ -63,8 +62,7 @@ class FrameDiff:
         self.tolerance_lsb = tolerance_lsb
         self._keep = keep
         self._ids = {codec.spec(name).frame_id: name for name in COMPARED}
-        db = cantools.database.load_file(str(codec.dbc_path), database_format="dbc")
-        self._masks = {name: _payload_mask(db.get_message_by_name(name), COMPARED[name]) for name in COMPARED}
+        self._masks = {name: _payload_mask(codec.spec(name)._dbc, COMPARED[name]) for name in COMPARED}
         # Integer signals (flags, enumerations, bit fields) are compared exactly.
         self._tol = {
             (msg, sig): 0.0 if spec.is_integer else tolerance_lsb * spec.scale * (1.0 + 1e-9)
@@ -95,7 +93,10 @@ class FrameDiff:
         ids = self._ids
         mine = {ids[m.arbitration_id]: m for m in replayed if m.arbitration_id in ids}
         seen: set[str] = set()
-        bad: list[Mismatch] = []
+        # Mismatch records only while they are kept (the first, and up to `keep`); after that
+        # a mismatching tick only counts, so a replay with other networks stays fast.
+        bad: list[Mismatch] | None = [] if self.first is None or len(self.mismatches) < self._keep else None
+        n_bad = 0
         flat: dict[str, float] = {}
         for msg in logged:
             name = ids.get(msg.arbitration_id)
@@ -108,7 +109,9 @@ class FrameDiff:
             values = self._decode(msg)
             if values is None:
                 self.undecodable += 1
-                bad.append(Mismatch(tick, t_s, name, "(frame)", None, None, 0.0, "the logged frame fails the DBC/E2E checks"))
+                n_bad += 1
+                if bad is not None:
+                    bad.append(Mismatch(tick, t_s, name, "(frame)", None, None, 0.0, "the logged frame fails the DBC/E2E checks"))
                 continue
             self._compared_frames[name] += 1
             for sig in COMPARED[name]:
@@ -119,21 +122,23 @@ class FrameDiff:
             mask = self._masks[name]
             if ours is not None and _payload(ours) & mask == _payload(msg) & mask:
                 continue
-            bad.extend(self._signal_diff(tick, t_s, name, ours, values))
+            n_bad += self._signal_diff(tick, t_s, name, ours, values, bad)
         if seen:
             self.compared_ticks += 1
-        if bad:
+        if n_bad:
             self.mismatched_ticks += 1
-            if self.first is None:
-                self.first = bad[0]
-            room = self._keep - len(self.mismatches)
-            self.mismatches.extend(bad[: max(room, 0)])
+            if bad:
+                if self.first is None:
+                    self.first = bad[0]
+                room = self._keep - len(self.mismatches)
+                self.mismatches.extend(bad[: max(room, 0)])
         return flat
 
     def _signal_diff(self, tick: int, t_s: float, name: str, ours: can.Message | None,
-                     values: dict[str, float]) -> list[Mismatch]:  # fmt: skip
+                     values: dict[str, float], bad: list[Mismatch] | None) -> int:  # fmt: skip
+        """Count (and, into `bad` unless None, record) the signals outside their tolerance."""
         mine = self._decode(ours) if ours is not None else None
-        bad = []
+        n = 0
         for sig in COMPARED[name]:
             want = float(values[sig])
             got = float(mine[sig]) if mine is not None else None
@@ -144,13 +149,16 @@ class FrameDiff:
                 if err <= tol:
                     continue
             self._signal_mismatches[(name, sig)] += 1
+            n += 1
+            if bad is None:
+                continue
             detail = "" if got is not None else "the replay produced no such frame"
             if sig == "fault_bits" and got is not None:
                 detail = f"replayed {fault_names(int(got)) or 'none'}, logged {fault_names(int(want)) or 'none'}"
                 if int(want) & _OVERRUN and not int(got) & _OVERRUN:
                     detail += " (the logged controller overran its deadline: a replay cannot reproduce that)"
             bad.append(Mismatch(tick, t_s, name, sig, got, want, tol, detail))
-        return bad
+        return n
 
     @property
     def matched(self) -> bool:

@@ -1,14 +1,14 @@
 """Per-tick record of a controller: what it saw (the latest accepted inputs) and what it decided.
 
-One row per tick, in columns of 8-byte arrays (a one-hour log is 360,000 ticks). Used by the
-log replay (its CSV and plots) and by the demo (the same plots for the live runs).
+One row per tick, kept as float64 columns. Used by the log replay (its CSV and plots) and by
+the demo (the same plots for the live runs).
 """
 
 from __future__ import annotations
 
 import csv
 import math
-from array import array
+from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -80,50 +80,80 @@ def fault_names(bits: int) -> str:
 
 
 class TickTable:
-    """Rows appended per tick; `column(name)` as a float64 array; `write_csv` once at the end."""
+    """Rows appended per tick; `column(name)` as a float64 array; `write_csv` once at the end.
+
+    A tick keeps references only (its TickOutput and the monitor's value mappings, which the
+    monitor replaces whole on each accepted frame, never mutates), so it costs one small list
+    instead of 45 appends; every `_CHUNK` rows they become float64 columns, which bounds the
+    memory (a one-hour log is 360,000 ticks).
+    """
+
+    _CHUNK = 4096
 
     def __init__(self) -> None:
-        self._cols: dict[str, array] = {name: array("d") for name in NUMERIC_COLUMNS}
-        by_message: dict[str, list[tuple[array, str]]] = {}
-        for c, msg, sig in INPUT_COLUMNS:
-            by_message.setdefault(msg, []).append((self._cols[c], sig))
-        self._inputs = tuple((msg, tuple(cols)) for msg, cols in by_message.items())
-        self._logged = tuple((self._cols[c], sig) for c, sig in LOGGED_COLUMNS)
+        self._chunks: list[dict[str, NDArray[np.float64]]] = []  # _CHUNK rows each
+        self._rows: list[list[Any]] = []  # [TickOutput, frames_in, input mappings, logged or None]
+        self._inputs = tuple(dict.fromkeys(msg for _, msg, _ in INPUT_COLUMNS))
+        self._input_index = tuple((c, self._inputs.index(msg), sig) for c, msg, sig in INPUT_COLUMNS)
+        self._cols: dict[str, NDArray[np.float64]] | None = None  # all rows, built when read
 
     def __len__(self) -> int:
-        return len(self._cols["t_s"])
+        return len(self._chunks) * self._CHUNK + len(self._rows)
 
     def add(self, ctl: Controller, out: TickOutput, frames_in: int, logged: dict[str, float] | None = None) -> None:
-        c = self._cols
-        c["t_s"].append(out.t_s)
-        c["frames_in"].append(frames_in)
         values = ctl.monitor.values
-        for msg, cols in self._inputs:
-            v = values(msg)
-            for col, sig in cols:
-                col.append(_NAN if v is None else v[sig])
-        c["v_h"].append(out.vh)
-        c["q_h_driver"].append(out.qh_driver)
-        c["caa"].append(out.caa)
-        c["cai"].append(out.cai)
-        c["gamma"].append(out.gamma)
-        c["u_m_rad"].append(out.u_m_rad)
-        c["u_f_rad"].append(out.command_angle_rad)
-        c["target_rad"].append(out.target_angle_rad)
-        c["cmd_active"].append(1.0 if out.active else 0.0)
-        c["mode"].append(int(out.mode))
-        c["fault_bits"].append(int(out.faults))
-        for col, sig in self._logged:
-            col.append(_NAN if logged is None else logged.get(sig, _NAN))
+        self._rows.append([out, frames_in, tuple(values(msg) for msg in self._inputs), logged])
+        self._cols = None
+        if len(self._rows) == self._CHUNK:
+            self._chunks.append(self._build(self._rows))
+            self._rows = []
 
     def set_logged(self, row: int, logged: dict[str, float]) -> None:
         """Fill the log's own controller values of an earlier row (they arrive after the tick)."""
-        for col, sig in self._logged:
-            if sig in logged:
-                col[row] = logged[sig]
+        self._cols = None
+        chunk, i = divmod(row, self._CHUNK)
+        if chunk < len(self._chunks):
+            cols = self._chunks[chunk]
+            for c, sig in LOGGED_COLUMNS:
+                if sig in logged:
+                    cols[c][i] = logged[sig]
+        else:
+            r = self._rows[i]
+            r[3] = logged if r[3] is None else {**r[3], **logged}
+
+    def _columns(self) -> dict[str, NDArray[np.float64]]:
+        if self._cols is None:
+            parts = self._chunks + [self._build(self._rows)]
+            self._cols = {name: np.concatenate([p[name] for p in parts]) for name in NUMERIC_COLUMNS}
+        return self._cols
+
+    def _build(self, rows: list[list[Any]]) -> dict[str, NDArray[np.float64]]:
+        n = len(rows)
+        outs: list[TickOutput] = [r[0] for r in rows]
+
+        def col(values: Iterable[float]) -> NDArray[np.float64]:
+            return np.fromiter(values, dtype=np.float64, count=n)
+
+        c = {"t_s": col(o.t_s for o in outs), "frames_in": col(r[1] for r in rows)}
+        for name, i, sig in self._input_index:
+            c[name] = col(_NAN if r[2][i] is None else r[2][i][sig] for r in rows)
+        c["v_h"] = col(o.vh for o in outs)
+        c["q_h_driver"] = col(o.qh_driver for o in outs)
+        c["caa"] = col(o.caa for o in outs)
+        c["cai"] = col(o.cai for o in outs)
+        c["gamma"] = col(o.gamma for o in outs)
+        c["u_m_rad"] = col(o.u_m_rad for o in outs)
+        c["u_f_rad"] = col(o.command_angle_rad for o in outs)
+        c["target_rad"] = col(o.target_angle_rad for o in outs)
+        c["cmd_active"] = col(1.0 if o.active else 0.0 for o in outs)
+        c["mode"] = col(int(o.mode) for o in outs)
+        c["fault_bits"] = col(int(o.faults) for o in outs)
+        for name, sig in LOGGED_COLUMNS:
+            c[name] = col(_NAN if r[3] is None else r[3].get(sig, _NAN) for r in rows)
+        return c
 
     def column(self, name: str) -> NDArray[np.float64]:
-        return np.frombuffer(self._cols[name], dtype=np.float64).copy() if len(self) else np.zeros(0)
+        return self._columns()[name].copy() if len(self) else np.zeros(0)
 
     def columns(self) -> dict[str, NDArray[np.float64]]:
         return {name: self.column(name) for name in NUMERIC_COLUMNS}
@@ -132,7 +162,8 @@ class TickTable:
         """Numbers in Python's shortest round-trip form, so two identical runs give identical bytes."""
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
-        cols = [self._cols[name] for name in NUMERIC_COLUMNS]
+        built = self._columns()
+        cols = [built[name].tolist() for name in NUMERIC_COLUMNS]
         i_mode, i_bits = NUMERIC_COLUMNS.index("mode"), NUMERIC_COLUMNS.index("fault_bits")
         ints = {NUMERIC_COLUMNS.index(n) for n in ("frames_in", "cmd_active", "mode", "fault_bits", "sbw_status",
                                                      "obstacle_valid", "enable_request")}  # fmt: skip

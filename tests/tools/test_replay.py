@@ -24,7 +24,7 @@ from reachsteer.controller.loop import COMMAND, Controller, TickOutput
 from reachsteer.controller.models import Models, load_models
 from reachsteer.controller.safety import Mode
 from reachsteer.tools.replay import LogReplay, ReplayError, controller_factory, read_log, replay_log
-from reachsteer.tools.ticks import CSV_COLUMNS, read_csv
+from reachsteer.tools.ticks import CSV_COLUMNS, TickTable, read_csv
 from tests.controller import onnx_models as om
 from tests.controller.vehicle import Vehicle
 
@@ -161,6 +161,18 @@ def test_two_runs_write_identical_csv(live, config, models, tmp_path: Path) -> N
     assert a == b
     header = a.split(b"\n", 1)[0].decode()
     assert header.split(",") == list(CSV_COLUMNS)
+
+
+def test_the_tick_table_gives_the_same_csv_across_its_column_chunks(live, config, models, tmp_path: Path,
+                                                                      monkeypatch) -> None:  # fmt: skip
+    path, _, _ = live
+    whole = replay_log(path, config, models)
+    monkeypatch.setattr(TickTable, "_CHUNK", 7)  # many chunks, logged values filled across a boundary
+    chunked = replay_log(path, config, models)
+    assert len(chunked.table._chunks) == len(chunked.table) // 7 > 1
+    assert whole.write(tmp_path / "a")["ticks"].read_bytes() == chunked.write(tmp_path / "b")["ticks"].read_bytes()
+    for name in ("log_u_f_rad", "v_h", "x_m"):
+        np.testing.assert_array_equal(chunked.table.column(name), whole.table.column(name))
 
 
 def test_grid_ticks_on_the_inputs_alone_give_the_same_decisions(live, config, models, tmp_path: Path) -> None:
