@@ -35,13 +35,14 @@ Limits = tuple[tuple[float, float], tuple[float, float]]
 
 
 def network_vh(network: Network) -> VhFn:
-    """The V_h network as a batch function (float32 inference, any number of rows)."""
+    """The V_h network as a batch function (float32 inference): features [..., len(VH_FEATURES)]
+    -> V_h [...]. Also the simulated driver's vh_fn (`vsim.sim.driver_vh`)."""
     session, name = network.session, network.entry.input_name
 
     def vh(features: F64) -> F64:
         x = np.ascontiguousarray(np.asarray(features, dtype=np.float32).reshape(-1, len(VH_FEATURES)))
         (y,) = session.run(None, {name: x})
-        return np.asarray(y, dtype=np.float64).reshape(-1)
+        return np.asarray(y, dtype=np.float64).reshape(np.shape(features)[:-1])
 
     return vh
 

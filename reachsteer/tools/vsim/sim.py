@@ -35,7 +35,7 @@ import numpy as np
 import structlog
 
 from reachsteer.controller.can import CONTROLLER_NODE, CanCodec, InputMonitor, RxFault
-from reachsteer.controller.geometry import VH_FEATURES, h_ellipse
+from reachsteer.controller.geometry import h_ellipse
 from reachsteer.controller.recorder import BusRecorder
 from reachsteer.tools.vsim.actuator import COMMAND, ActuatorParams, SteerByWire
 from reachsteer.tools.vsim.config import SimConfig
@@ -57,26 +57,13 @@ _TICK_GRACE_S = 0.002  # lockstep: after a command, how long to wait for the res
 _TIME_TOL_S = 1e-6
 
 
-class OnnxVh:
-    """The trained V_h network as the driver model's vh_fn (features in VH_FEATURES order)."""
-
-    def __init__(self, models_dir: Any) -> None:
-        from reachsteer.controller.models import load_models
-
-        network = load_models(models_dir, require_policy=False).vh
-        self._session, self._input = network.session, network.entry.input_name
-
-    def __call__(self, features: np.ndarray) -> np.ndarray:
-        x = np.ascontiguousarray(np.asarray(features, dtype=np.float32).reshape(-1, len(VH_FEATURES)))
-        (y,) = self._session.run(None, {self._input: x})
-        return np.asarray(y, dtype=np.float64).reshape(np.shape(features)[:-1])
-
-
 def driver_vh(config: SimConfig) -> VhFn:
     if config.driver_vh.source == "models":
+        from reachsteer.controller.models import load_models
         from reachsteer.resources import models_dir
+        from reachsteer.tools.replay_plots import network_vh
 
-        return OnnxVh(config.driver_vh.models_dir or models_dir())
+        return network_vh(load_models(config.driver_vh.models_dir or models_dir(), require_policy=False).vh)
     from reachsteer.training.sim.vh_proxy import GeometricVh
 
     return GeometricVh(mu=config.scenario.mu)
