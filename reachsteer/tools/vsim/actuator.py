@@ -17,8 +17,7 @@ from enum import IntEnum
 import can
 
 from reachsteer.controller.can import CanCodec, InputMonitor, MonitorConfig, RxFault
-
-COMMAND = "REACHSTEER_Command"
+from reachsteer.controller.loop import COMMAND
 
 
 class SbwStatus(IntEnum):

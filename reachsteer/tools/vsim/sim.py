@@ -36,6 +36,7 @@ import structlog
 
 from reachsteer.controller.can import CONTROLLER_NODE, CanCodec, InputMonitor, RxFault
 from reachsteer.controller.geometry import h_ellipse
+from reachsteer.controller.loop import AUTHORITY, STATUS
 from reachsteer.controller.recorder import BusRecorder
 from reachsteer.tools.vsim.actuator import COMMAND, ActuatorParams, SteerByWire
 from reachsteer.tools.vsim.config import SimConfig
@@ -50,8 +51,6 @@ from reachsteer.training.sim.scenario import ScenarioBatch
 
 log = structlog.get_logger("reachsteer.sim")
 
-STATUS = "REACHSTEER_Status"
-AUTHORITY = "REACHSTEER_Authority"
 _FLOOD_SLOT_S = 0.001  # paced runs spread the flood over 1 ms slots
 _TICK_GRACE_S = 0.002  # lockstep: after a command, how long to wait for the rest of its tick's frames
 _TIME_TOL_S = 1e-6
