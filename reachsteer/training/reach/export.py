@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import json
 import os
-import subprocess
 import warnings
 from datetime import datetime, timezone
 from pathlib import Path
@@ -39,6 +38,7 @@ from reachsteer.controller.manifest import (
 from reachsteer.controller.models import FEATURES_METADATA_KEY, session_options
 from reachsteer.training.reach.dataset import TransitionDataset
 from reachsteer.training.reach.learn import Networks, QEnsemble, TrainResult, dataset_fingerprint
+from reachsteer.training.reach.provenance import git_commit
 
 OPSET = 17
 INPUT_NAME = "features"
@@ -97,22 +97,12 @@ def parity_error(net: nn.Module, onnx_path: Path, n: int = PARITY_ROWS) -> float
     return float(np.max(np.abs(got - want)))
 
 
-def git_commit(repo: Path | None = None) -> tuple[str, bool]:
-    """(HEAD commit or 'unknown', whether the work tree has uncommitted changes)."""
-    repo = repo or Path(__file__).resolve().parents[3]
-    try:
-        head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=repo, capture_output=True, text=True, check=True).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=repo,
-                               capture_output=True, text=True, check=True).stdout.strip() != ""
-        return head, dirty
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown", False
-
-
 def training_record(result: TrainResult, ds: TransitionDataset, recipe: str | None, train_command: str | None) -> Training:
     """Provenance stored with both networks: config as run, dataset identity, recipe, metrics."""
     cfg = result.networks.config
-    commit, dirty = git_commit()
+    source = git_commit()
+    # bool(): an unknown tree (outside git) is recorded as not dirty, as before.
+    commit, dirty = source["git_commit"], bool(source["git_dirty"])
     config: dict[str, Any] = {
         "learn": cfg.model_dump(),
         "steps_done": result.step,
