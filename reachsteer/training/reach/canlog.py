@@ -44,6 +44,7 @@ from reachsteer.training.reach.transitions import (
     EpisodeRules,
     add_stats,
     build_transitions,
+    decision_steps,
     empty_stats,
     merge_stats,
     summarize,
@@ -80,15 +81,13 @@ class LogImportConfig(BaseModel):
 
     @model_validator(mode="after")
     def _consistent(self) -> LogImportConfig:
-        ratio = self.decision_dt_s / self.sim_dt_s
-        if abs(ratio - round(ratio)) > 1e-6 or round(ratio) < 1:
-            raise ValueError(f"decision_dt_s ({self.decision_dt_s}) must be a whole multiple of sim_dt_s ({self.sim_dt_s})")
+        decision_steps(self.decision_dt_s, self.sim_dt_s)
         check_ranges(self)
         return self
 
     @property
     def steps_per_decision(self) -> int:
-        return round(self.decision_dt_s / self.sim_dt_s)
+        return decision_steps(self.decision_dt_s, self.sim_dt_s)
 
 
 @dataclass

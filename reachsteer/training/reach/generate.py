@@ -48,6 +48,7 @@ from reachsteer.training.reach.transitions import (
     EpisodeRules,
     add_stats,
     build_transitions,
+    decision_steps,
     empty_stats,
     merge_stats,
     summarize,
@@ -166,9 +167,7 @@ class GenerateConfig(BaseModel):
 
     @model_validator(mode="after")
     def _consistent(self) -> GenerateConfig:
-        ratio = self.decision_dt_s / self.sim_dt_s
-        if abs(ratio - round(ratio)) > 1e-6 or round(ratio) < 1:
-            raise ValueError(f"decision_dt_s ({self.decision_dt_s}) must be a whole multiple of sim_dt_s ({self.sim_dt_s})")
+        decision_steps(self.decision_dt_s, self.sim_dt_s)
         if self.horizon_s < self.decision_dt_s:
             raise ValueError("horizon_s must cover at least one decision interval")
         unknown = set(self.strategy_weights) - set(STRATEGIES)
@@ -181,7 +180,7 @@ class GenerateConfig(BaseModel):
 
     @property
     def steps_per_decision(self) -> int:
-        return round(self.decision_dt_s / self.sim_dt_s)
+        return decision_steps(self.decision_dt_s, self.sim_dt_s)
 
     @property
     def fine_steps(self) -> int:

@@ -43,6 +43,14 @@ class EpisodeRules(BaseModel):
     roi_lateral_m: float = Field(8.0, gt=0.0, description="|y_rel| > b + this truncates the episode")
 
 
+def decision_steps(decision_dt_s: float, sim_dt_s: float) -> int:
+    """Fine steps per transition; decision_dt_s must be a whole multiple (>= 1) of sim_dt_s."""
+    ratio = decision_dt_s / sim_dt_s
+    if abs(ratio - round(ratio)) > 1e-6 or round(ratio) < 1:
+        raise ValueError(f"decision_dt_s ({decision_dt_s}) must be a whole multiple of sim_dt_s ({sim_dt_s})")
+    return round(ratio)
+
+
 def build_transitions(
     states: NDArray[np.float64],
     inputs: NDArray[np.float64],
