@@ -137,6 +137,8 @@ class Controller:
         self._obstacle: tuple[float, float, float, float, float] | None = None  # x, y, yaw, a, b
         self._obstacle_present = False
         self._obstacle_consistent_s: float | None = None
+        # How long the two obstacle frames may disagree: the monitor's timeout of the shape frame.
+        self._obstacle_mismatch_limit_s = self.codec.spec(SHAPE).cycle_time_s * config.monitor.timeout_cycles
         self._state = np.empty(len(VH_FEATURES))  # this tick's V_h features, written in place
         self._last_mode = Mode.OFF
         self._last_faults = 0
@@ -206,8 +208,7 @@ class Controller:
                 shape["obstacle_a_m"], shape["obstacle_b_m"],
             )
             return 0
-        limit_s = self.codec.spec(SHAPE).cycle_time_s * self.config.monitor.timeout_cycles
-        if self._obstacle_consistent_s is None or now_s - self._obstacle_consistent_s > limit_s:
+        if self._obstacle_consistent_s is None or now_s - self._obstacle_consistent_s > self._obstacle_mismatch_limit_s:
             return _INPUT_INVALID
         return 0
 
