@@ -53,7 +53,7 @@ def main(args: argparse.Namespace) -> int:
     from reachsteer.controller.config import ConfigError, load_config
     from reachsteer.controller.logs import configure_logging
     from reachsteer.controller.loop import Controller
-    from reachsteer.controller.manifest import ManifestError
+    from reachsteer.controller.manifest import ROLES, ManifestError
     from reachsteer.controller.models import load_models
     from reachsteer.controller.rt import apply_realtime, collect_young, freeze_gc
     from reachsteer.controller.sdnotify import SdNotifier
@@ -118,7 +118,7 @@ def main(args: argparse.Namespace) -> int:
         model_provenance={
             role: {"file": e.file, "git_commit": e.training.git_commit, "seed": e.training.seed,
                    "validation": e.training.validation}
-            for role in ("vh", "qh", "policy") if (e := models.manifest.entry(role)) is not None
+            for role in ROLES if (e := models.manifest.entry(role)) is not None
         },
         dbc=str(ctl.codec.dbc_path),
         tx_ids=sorted(f"0x{i:03X}" for i in ctl.codec.tx_ids),
