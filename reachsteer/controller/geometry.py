@@ -98,6 +98,17 @@ def h_ellipse(x_rel_m: ArrayLike, y_rel_m: ArrayLike, a_m: ArrayLike, b_m: Array
     return 1.0 - (x / np.asarray(a_m)) ** 2 - (y / np.asarray(b_m)) ** 2
 
 
+def h_ellipse_rate(
+    x_rel_m: ArrayLike, y_rel_m: ArrayLike, vel_x_mps: ArrayLike, vel_y_mps: ArrayLike, a_m: ArrayLike, b_m: ArrayLike
+) -> NDArray[np.float64]:
+    """dh/dt of h_ellipse for a CG moving at (vel_x, vel_y) in the obstacle frame [1/s]."""
+    x = np.asarray(x_rel_m, dtype=np.float64)
+    y = np.asarray(y_rel_m, dtype=np.float64)
+    a = np.asarray(a_m)
+    b = np.asarray(b_m)
+    return -2.0 * (x * np.asarray(vel_x_mps) / a**2 + y * np.asarray(vel_y_mps) / b**2)
+
+
 def vh_features(
     x: ArrayLike,
     obstacle_xy_m: ArrayLike,

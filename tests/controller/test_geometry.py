@@ -52,3 +52,14 @@ def test_features_written_into_a_reused_buffer_equal_a_fresh_computation(out_dty
     np.testing.assert_array_equal(out_batch, vh_features(batch, [1.0, 2.0], 0.3, 8.0, 5.0))
     np.testing.assert_array_equal(to_obstacle_frame(batch, [1.0, 2.0], 0.3, out=np.empty((7, 6))),
                                   to_obstacle_frame(batch, [1.0, 2.0], 0.3))
+
+
+def test_h_rate_matches_a_finite_difference():
+    from reachsteer.controller.geometry import h_ellipse_rate
+
+    rng = np.random.default_rng(3)
+    x, y = rng.normal(size=(2, 100)) * 10
+    vx, vy = rng.normal(size=(2, 100)) * 5
+    dt = 1e-6
+    numeric = (h_ellipse(x + vx * dt, y + vy * dt, 8.0, 5.0) - h_ellipse(x - vx * dt, y - vy * dt, 8.0, 5.0)) / (2 * dt)
+    np.testing.assert_allclose(h_ellipse_rate(x, y, vx, vy, 8.0, 5.0), numeric, rtol=1e-6, atol=1e-8)

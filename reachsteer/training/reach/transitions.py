@@ -26,7 +26,7 @@ import numpy as np
 from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, Field
 
-from reachsteer.controller.geometry import h_ellipse, vh_features
+from reachsteer.controller.geometry import h_ellipse, h_ellipse_rate, vh_features
 
 OUTCOMES: tuple[str, ...] = ("collision", "passed", "stopped", "left_roi", "time_limit")
 SOURCES: tuple[str, ...] = ("original", "translated", "mirrored")  # where a transition came from
@@ -144,7 +144,7 @@ def boundary_ends(
     x, y, yaw, vx, vy = (s[..., i] for i in range(5))
     vel_x = vx * np.cos(yaw) - vy * np.sin(yaw)  # CG velocity in the obstacle frame
     vel_y = vx * np.sin(yaw) + vy * np.cos(yaw)
-    dh_dt = -2.0 * (x * vel_x / a**2 + y * vel_y / b**2)
+    dh_dt = h_ellipse_rate(x, y, vel_x, vel_y, a, b)
     passed = (np.abs(x) > a) & (x * vel_x > 0.0) & (dh_dt <= 0.0)
     stopped = vx <= rules.v_stop_mps
     left = np.abs(y) > b + rules.roi_lateral_m
