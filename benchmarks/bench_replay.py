@@ -158,8 +158,11 @@ def main() -> int:
             models = load_models(fixture_dir, require_policy=True) if nets == "fixture" else mlp_models(d / "mlp")
             result[nets] = measure(log, config, models, args.runs, d)
         for directory in args.models:
-            models = load_models(directory, require_policy=config.models.action_source == "policy")
-            result[f"models:{directory}"] = measure(log, config, models, args.runs, d)
+            # its own action source: the reachability argmin where the folder has no policy (models/)
+            config_dir = parse_config(sc.controller_raw(directory, {"interface": "virtual"}))
+            models = load_models(directory, require_policy=config_dir.models.action_source == "policy")
+            result[f"models:{directory}"] = {"action_source": config_dir.models.action_source,
+                                             **measure(log, config_dir, models, args.runs, d)}
         result["machine"]["load_avg_1m_at_end"] = os.getloadavg()[0]
     text = json.dumps(result, indent=2)
     print(text)

@@ -250,7 +250,8 @@ class Controller:
             vh, qh_d, caa, cai, gamma, u_m, faults = self._reachability(now_s, pose, motion, driver, measured, faults)
             if not faults & _REAL:
                 intervene = vh > self._authority.vh_activation
-                target = float(blend(gamma, u_m, driver["delta_d_rad"]))
+                if intervene:
+                    target = float(blend(gamma, u_m, driver["delta_d_rad"]))
                 q_h = self.inference.qh_grid
         else:
             self._u_m_prev_rad = None  # the machine action's history restarts after a gap
@@ -265,7 +266,14 @@ class Controller:
         )
 
     def _reachability(self, now_s: float, pose: Any, motion: Any, driver: Any, measured: float, faults: int):
-        """V_h, Q_h(x, u_d), CAA, CAI, gamma and u_m for a described obstacle and valid inputs."""
+        """V_h, Q_h(x, u_d), CAA, CAI, gamma and u_m for a described obstacle and valid inputs.
+
+        The reachability action (argmin of Q_h over the steering grid) is computed only while
+        V_h asks for an intervention (u_m is NaN otherwise); its batch also holds Q_h(x, u_d)
+        when u_d lies inside the envelope, and the shield later reuses its grid rows (the
+        Inference keeps them for this tick's state). The policy runs every tick: it needs
+        its own previous action.
+        """
         ox, oy, oyaw, a, b = self._obstacle  # type: ignore[misc]
         vx = motion["vx_mps"]
         x = (pose["x_m"], pose["y_m"], motion["yaw_rad"], vx, motion["vy_mps"], motion["yaw_rate_radps"])
@@ -273,10 +281,18 @@ class Controller:
         delta_d, torque_d = driver["delta_d_rad"], driver["torque_d_nm"]
         inf = self.inference
         nan = math.nan
+        bound = self.safety.envelope.angle_bound_rad(vx)  # None: too fast for any command
+        best = None
         try:
             inf.set_state(state, torque_d)
             vh = inf.vh()
-            qh_d = inf.qh(delta_d)
+            if not self._use_policy and bound is not None and vh > self._authority.vh_activation:
+                best = self._argmin.least_unsafe(delta_d, bound, inf.qh_grid)
+                if best.error:
+                    return vh, nan, nan, nan, nan, nan, faults | _MODEL_ERROR
+            # row 0 of the argmin's batch is u_d clipped into the envelope
+            inside = best is not None and -bound <= delta_d <= bound  # type: ignore[operator]
+            qh_d = best.q_target if inside else inf.qh(delta_d)  # type: ignore[union-attr]
         except Exception as e:
             self.events.add("error", "model_error", now_s, error=repr(e))
             return nan, nan, nan, nan, nan, nan, faults | _MODEL_ERROR
@@ -284,20 +300,19 @@ class Controller:
             return vh, qh_d, nan, nan, nan, nan, faults | _NONFINITE_OUTPUT
         caa_a, cai_a, gamma_a = allocate(vh, qh_d, self._authority)
         caa, cai, gamma = float(caa_a), float(cai_a), float(gamma_a)
+        if not self._use_policy:
+            u_m = best.target_rad if best is not None else delta_d if vh > self._authority.vh_activation else nan
+            return vh, qh_d, caa, cai, gamma, u_m, faults
         u_prev = self._u_m_prev_rad if self._u_m_prev_rad is not None else measured
-        u_m = nan
-        if self._use_policy:
-            try:
-                u_m = inf.policy(vh, caa, cai, gamma, delta_d, torque_d, u_prev)
-            except Exception as e:
-                self.events.add("error", "model_error", now_s, error=repr(e))
-                return vh, qh_d, caa, cai, gamma, nan, faults | _MODEL_ERROR
+        try:
+            u_m = inf.policy(vh, caa, cai, gamma, delta_d, torque_d, u_prev)
+        except Exception as e:
+            self.events.add("error", "model_error", now_s, error=repr(e))
+            return vh, qh_d, caa, cai, gamma, nan, faults | _MODEL_ERROR
         if not math.isfinite(u_m):
-            if self._use_policy:
-                faults |= _POLICY_FALLBACK
-            bound = self.safety.envelope.angle_bound_rad(vx)
-            if bound is None:  # too fast for any command: the safety layer keeps it inactive
-                u_m = delta_d
+            faults |= _POLICY_FALLBACK
+            if bound is None:
+                u_m = delta_d  # the safety layer keeps the command inactive at this speed
             else:
                 best = self._argmin.least_unsafe(delta_d, bound, inf.qh_grid)
                 if best.error:

@@ -165,7 +165,9 @@ class Inference:
     """Per-tick network calls on pre-allocated buffers: set the state once, then ask.
 
     `qh_grid` is the `QhBatch` of the safety package's shield: Q_h at the current state and
-    driver torque for a batch of `grid_rows` front-wheel angles.
+    driver torque for a batch of `grid_rows` front-wheel angles. It keeps the rows after the
+    first for the current state: a second batch at the same state whose rows 1.. are the same
+    angles (the action grid and then the shield's, one tick) costs one single-row call.
     """
 
     def __init__(self, models: Models, grid_rows: int) -> None:
@@ -174,9 +176,13 @@ class Inference:
         self._qh_grid = models.qh.batch(grid_rows)
         self._policy = models.policy.batch(1) if models.policy is not None else None
         self.grid_rows = grid_rows
+        self._kept_angles = np.full(grid_rows - 1, np.nan)  # rows 1.. of the last batch at this state
+        self._kept_q = np.zeros(grid_rows, dtype=np.float32)
+        self._kept = False
 
     def set_state(self, state: NDArray[np.float64], torque_nm: float) -> None:
         """state: the V_h features (VH_FEATURES order) of this tick; torque: the driver's."""
+        self._kept = False
         self._vh.x[0] = state
         for b in (self._qh_one, self._qh_grid):
             b.x[:, :_N_STATE] = state
@@ -192,8 +198,16 @@ class Inference:
         return float(self._qh_one.run()[0])
 
     def qh_grid(self, delta_f_rad: NDArray[np.float64]) -> NDArray[np.float32]:
+        kept = self._kept_q
+        if self._kept and np.array_equal(delta_f_rad[1:], self._kept_angles):
+            kept[0] = self.qh(float(delta_f_rad[0]))
+            return kept
         self._qh_grid.x[:, _QH_DELTA] = delta_f_rad
-        return self._qh_grid.run()
+        q = self._qh_grid.run()
+        kept[:] = q
+        self._kept_angles[:] = delta_f_rad[1:]
+        self._kept = True
+        return q
 
     def policy(self, vh: float, caa: float, cai: float, gamma: float,
                delta_d_rad: float, torque_d_nm: float, u_m_prev_rad: float) -> float:

@@ -135,6 +135,37 @@ def test_reachability_source_takes_the_argmin_of_qh(models) -> None:
         r.close()
 
 
+def test_reachability_action_only_while_intervening(models) -> None:
+    """Below the activation threshold the reachability argmin is not evaluated (u_m NaN, the
+    target is the driver's angle); above it, one tick runs V_h once, the Q_h grid once (its
+    row 0 is Q_h(x, u_d)) and one single-row Q_h for the shield's blended target."""
+    r = make_rig(models, models={"action_source": "reachability"})
+    calls: list[str] = []
+    inf = r.ctl.inference
+    for name in ("_vh", "_qh_one", "_qh_grid"):
+        batch = getattr(inf, name)
+        batch.run = (lambda run, n: lambda: calls.append(n) or run())(batch.run, name)
+    try:
+        r.vehicle.values["DRIVER_Input"]["delta_d_rad"] = 0.03
+        r.vehicle.values["INS_Pose"]["x_m"] = 110.0  # V_h = 0.5 * -21 + 1.5 - 2 = -11 < -10
+        out = r.run(RECOVERY + 3)[-1]
+        ref = reference(r.vehicle.values, r.ctl.config.authority)
+        assert ref["vh"] < r.ctl.config.authority.vh_activation
+        assert out.mode is Mode.STANDBY and not out.active and math.isnan(out.u_m_rad)
+        assert out.qh_driver == pytest.approx(ref["qh"], abs=2e-5) and out.gamma == 0.0
+        assert out.target_angle_rad == r.ctl.monitor.values("DRIVER_Input")["delta_d_rad"]  # as decoded
+        calls.clear()
+        r.vehicle.values["INS_Pose"]["x_m"] = 120.5
+        out = r.run(1)[-1]
+        ref = reference(r.vehicle.values, r.ctl.config.authority)
+        assert out.mode is Mode.ACTIVE and math.isfinite(out.u_m_rad)
+        assert out.qh_driver == pytest.approx(ref["qh"], abs=2e-5)
+        assert out.gamma == pytest.approx(ref["gamma"], abs=2e-5)
+        assert sorted(calls) == ["_qh_grid", "_qh_one", "_vh"]
+    finally:
+        r.close()
+
+
 def test_reachability_source_needs_no_policy(tmp_path: Path) -> None:
     m = load_models(om.write_default_models(tmp_path, with_policy=False), require_policy=False)
     r = Rig(m, config(models={"action_source": "reachability"}))

@@ -11,7 +11,7 @@ import pytest
 
 from reachsteer.controller.geometry import POLICY_FEATURES, QH_FEATURES, VH_FEATURES
 from reachsteer.controller.manifest import MANIFEST_NAME, ManifestError, load_manifest
-from reachsteer.controller.models import load_models
+from reachsteer.controller.models import Inference, load_models
 from tests.controller import onnx_models as om
 
 
@@ -158,3 +158,47 @@ def test_wrong_output_shape(models_dir: Path) -> None:
     model = om._model(nodes, [om._const("w", np.ones((n, 2)))], n, None, n_out=2)
     _replace_model(models_dir, "vh", model)
     _raises(models_dir, "vh.onnx", "vh.output.name")
+
+
+def test_qh_grid_keeps_its_rows_for_the_state(models_dir: Path) -> None:
+    """A second batch at the same state with the same rows 1.. (the action grid, then the
+    shield's) gives what a fresh evaluation gives, in one single-row call; a new state, new
+    angles or a new torque evaluate the whole batch again."""
+    m = load_models(models_dir, require_policy=False)
+    inf = Inference(m, 6)
+    fresh = Inference(m, 6)
+    rng = np.random.default_rng(3)
+    grid = np.linspace(-0.2, 0.2, 5)
+    calls: list[int] = []
+    inf._qh_grid.run = _counting(inf._qh_grid.run, calls, 6)  # type: ignore[method-assign]
+    inf._qh_one.run = _counting(inf._qh_one.run, calls, 1)  # type: ignore[method-assign]
+
+    def want(state: np.ndarray, torque: float, angles: np.ndarray) -> np.ndarray:
+        fresh.set_state(state, torque)
+        return fresh.qh_grid(angles).copy()
+
+    state = rng.normal(size=len(VH_FEATURES))
+    inf.set_state(state, 10.0)
+    first = np.concatenate([[0.05], grid])
+    np.testing.assert_array_equal(inf.qh_grid(first), want(state, 10.0, first))
+    second = np.concatenate([[-0.13], grid])
+    got = inf.qh_grid(second).copy()
+    np.testing.assert_allclose(got, want(state, 10.0, second), rtol=1e-6, atol=1e-6)
+    assert calls == [6, 1]
+    other = np.concatenate([[-0.13], grid * 0.5])
+    np.testing.assert_array_equal(inf.qh_grid(other), want(state, 10.0, other))
+    assert calls == [6, 1, 6]
+    state2 = state + 0.5
+    inf.set_state(state2, 10.0)
+    np.testing.assert_array_equal(inf.qh_grid(other), want(state2, 10.0, other))
+    inf.set_state(state2, -300.0)
+    np.testing.assert_array_equal(inf.qh_grid(other), want(state2, -300.0, other))
+    assert calls == [6, 1, 6, 6, 6]
+
+
+def _counting(run, calls: list[int], rows: int):
+    def wrapped():
+        calls.append(rows)
+        return run()
+
+    return wrapped
