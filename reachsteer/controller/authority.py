@@ -1,14 +1,18 @@
 """Human-machine authority allocation (paper eqs 8-11).
 
 One implementation, imported by the runtime loop and by training, so both compute
-gamma identically. All functions are pure and broadcast over numpy arrays; the loop calls
-them on scalars every 10 ms, so they avoid numpy calls with a high fixed cost (np.clip,
-np.broadcast_shapes), without changing a bit of the result.
+gamma identically. All functions are pure and broadcast over numpy arrays. The loop calls
+them on Python floats every 10 ms; each formula is written once against a small set of
+operations that exist for arrays (numpy) and for floats (builtins, ~20x cheaper on one
+value), with the same result bit for bit.
 
 Sign convention: V_h < 0 is safe and more negative is safer; V_h > 0 is the CARS.
 """
 
 from __future__ import annotations
+
+import math
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -47,10 +51,77 @@ class AuthorityParams(BaseModel):
         return self
 
 
-def _f64(x: ArrayLike) -> F64:
-    """float64 array, or a numpy float64 scalar for a scalar: arithmetic on a 0-d array costs a
-    ufunc call per operation, on a scalar a few tens of ns, with the same IEEE result."""
-    return np.asarray(x, dtype=np.float64)[()]
+class _Arrays:
+    """numpy on arrays: what training's batches use."""
+
+    maximum = staticmethod(np.maximum)
+    minimum = staticmethod(np.minimum)
+    isfinite = staticmethod(np.isfinite)
+    where = staticmethod(np.where)
+    tanh = staticmethod(np.tanh)
+
+    @staticmethod
+    def ratio(q: F64, v: F64, defined: NDArray[np.bool_]) -> F64:
+        return np.divide(q, v, out=np.zeros(np.broadcast(q, v).shape), where=defined)
+
+
+class _Floats:
+    """The same operations on Python floats, for the 100 Hz loop: a numpy ufunc costs about a
+    microsecond on one value. Same IEEE results bit for bit (tested): +, -, *, / round alike,
+    maximum/minimum propagate NaN as numpy's do, and tanh is numpy's (math.tanh differs in the
+    last bit)."""
+
+    @staticmethod
+    def maximum(a: float, b: float) -> float:
+        return a if a != a or a > b else b  # equal: b, as numpy (signed zeros)
+
+    @staticmethod
+    def minimum(a: float, b: float) -> float:
+        return a if a != a or a < b else b
+
+    isfinite = staticmethod(math.isfinite)
+    tanh = staticmethod(np.tanh)
+
+    @staticmethod
+    def where(condition: bool, a: float, b: float) -> float:
+        return a if condition else b
+
+    @staticmethod
+    def ratio(q: float, v: float, defined: bool) -> float:
+        return q / v if defined else 0.0
+
+
+_Ops = type[_Arrays] | type[_Floats]
+
+
+def _operands(*xs: ArrayLike) -> tuple[_Ops, tuple[Any, ...]]:
+    """Python floats stay floats (the loop's scalars); anything else becomes float64 arrays."""
+    if all(type(x) is float for x in xs):
+        return _Floats, xs
+    return _Arrays, tuple(np.asarray(x, dtype=np.float64) for x in xs)
+
+
+def _result(x: Any) -> F64:
+    return np.float64(x) if isinstance(x, float) else x[()]  # a numpy scalar for scalar input, as before
+
+
+def _caa(xp: _Ops, v: Any, p: AuthorityParams) -> Any:
+    return 1.0 / (1.0 + p.alpha_caa * xp.maximum(v + p.c_caa, 0.0))
+
+
+def _cai(xp: _Ops, q: Any, v: Any, p: AuthorityParams) -> Any:
+    defined = (v < -p.vh_epsilon) & (q <= 0.0) & xp.isfinite(q)
+    return xp.minimum(xp.maximum(0.0, xp.ratio(q, v, defined)), 1.0)  # the ratio is never NaN
+
+
+def _sigmoid(xp: _Ops, z: Any) -> Any:
+    return 0.5 * (1.0 + xp.tanh(0.5 * z))  # = 1/(1+exp(-z)) without overflow
+
+
+def _gamma(xp: _Ops, i: Any, a: Any, p: AuthorityParams) -> Any:
+    s_cai = _sigmoid(xp, p.k_cai1 * (i - p.k_cai2))
+    s_caa = _sigmoid(xp, p.k_caa1 * (a - p.k_caa2))
+    return xp.maximum(p.gamma_min, (1.0 - s_cai) * (1.0 - s_caa))
 
 
 def caa(vh: ArrayLike, p: AuthorityParams) -> F64:
@@ -59,8 +130,8 @@ def caa(vh: ArrayLike, p: AuthorityParams) -> F64:
     The denominator 1 + alpha*(V_h + C) reaches 0 at V_h = -C - 1/alpha and goes negative
     beyond; V_h + C is clamped at 0 so CAA stays in (0, 1] and is monotone non-increasing in V_h.
     """
-    v = _f64(vh)
-    return 1.0 / (1.0 + p.alpha_caa * np.maximum(v + p.c_caa, 0.0))
+    xp, (v,) = _operands(vh)
+    return _result(_caa(xp, v, p))
 
 
 def cai(qh_driver: ArrayLike, vh: ArrayLike, p: AuthorityParams) -> F64:
@@ -70,23 +141,14 @@ def cai(qh_driver: ArrayLike, vh: ArrayLike, p: AuthorityParams) -> F64:
     CARS (V_h > -epsilon, where no driver action has insight left), or on non-finite input.
     Learned networks can give Q_h slightly below V_h (= min Q_h); the ratio then exceeds 1 and is clipped.
     """
-    q = _f64(qh_driver)
-    v = _f64(vh)
-    defined = (v < -p.vh_epsilon) & (q <= 0.0) & np.isfinite(q)
-    ratio = np.divide(q, v, out=np.zeros(np.broadcast(q, v).shape), where=defined)
-    # = np.clip(ratio, 0, 1) bit for bit (ratio is never NaN), at half its cost on a scalar
-    return np.minimum(np.maximum(0.0, ratio), 1.0)
-
-
-def _sigmoid(z: F64) -> F64:
-    return 0.5 * (1.0 + np.tanh(0.5 * z))  # = 1/(1+exp(-z)) without overflow
+    xp, (q, v) = _operands(qh_driver, vh)
+    return _result(_cai(xp, q, v, p))
 
 
 def gamma(cai_value: ArrayLike, caa_value: ArrayLike, p: AuthorityParams) -> F64:
     """Machine weight, eq 10: max(gamma_min, (1 - s_CAI)(1 - s_CAA)). Falls as insight or ability rise."""
-    s_cai = _sigmoid(p.k_cai1 * (_f64(cai_value) - p.k_cai2))
-    s_caa = _sigmoid(p.k_caa1 * (_f64(caa_value) - p.k_caa2))
-    return np.maximum(p.gamma_min, (1.0 - s_cai) * (1.0 - s_caa))
+    xp, (i, a) = _operands(cai_value, caa_value)
+    return _result(_gamma(xp, i, a, p))
 
 
 def blend(gamma_value: ArrayLike, u_m: ArrayLike, u_d: ArrayLike) -> F64:
@@ -94,16 +156,16 @@ def blend(gamma_value: ArrayLike, u_m: ArrayLike, u_d: ArrayLike) -> F64:
 
     gamma broadcasts against the leading dims of u; give gamma[..., None] for u[..., k].
     """
-    g = _f64(gamma_value)
-    return g * _f64(u_m) + (1.0 - g) * _f64(u_d)
+    _, (g, m, d) = _operands(gamma_value, u_m, u_d)
+    return _result(g * m + (1.0 - g) * d)
 
 
 def allocate(vh: ArrayLike, qh_driver: ArrayLike, p: AuthorityParams) -> tuple[F64, F64, F64]:
     """(CAA, CAI, gamma) for the current state. gamma is 0 (the driver alone) while
     V_h <= vh_activation, and follows eq 10 above it; non-finite V_h gives gamma 0, the
     caller's fault handling decides what happens then."""
-    v = _f64(vh)
-    a = caa(v, p)
-    i = cai(qh_driver, v, p)
-    g = np.where(np.isfinite(v) & (v > p.vh_activation), gamma(i, a, p), 0.0)
-    return a, i, g
+    xp, (v, q) = _operands(vh, qh_driver)
+    a = _caa(xp, v, p)
+    i = _cai(xp, q, v, p)
+    g = xp.where(xp.isfinite(v) & (v > p.vh_activation), _gamma(xp, i, a, p), 0.0)
+    return _result(a), _result(i), _result(g)

@@ -176,13 +176,12 @@ class Inference:
         self._qh_grid = models.qh.batch(grid_rows)
         self._policy = models.policy.batch(1) if models.policy is not None else None
         self.grid_rows = grid_rows
-        self._kept_angles = np.full(grid_rows - 1, np.nan)  # rows 1.. of the last batch at this state
+        self._kept_angles = b""  # rows 1.. of the last batch at this state, as bytes (cheapest to compare)
         self._kept_q = np.zeros(grid_rows, dtype=np.float32)
-        self._kept = False
 
     def set_state(self, state: NDArray[np.float64], torque_nm: float) -> None:
         """state: the V_h features (VH_FEATURES order) of this tick; torque: the driver's."""
-        self._kept = False
+        self._kept_angles = b""
         self._vh.x[0] = state
         for b in (self._qh_one, self._qh_grid):
             b.x[:, :_N_STATE] = state
@@ -199,14 +198,14 @@ class Inference:
 
     def qh_grid(self, delta_f_rad: NDArray[np.float64]) -> NDArray[np.float32]:
         kept = self._kept_q
-        if self._kept and np.array_equal(delta_f_rad[1:], self._kept_angles):
+        angles = delta_f_rad[1:].tobytes()
+        if angles == self._kept_angles:
             kept[0] = self.qh(float(delta_f_rad[0]))
             return kept
         self._qh_grid.x[:, _QH_DELTA] = delta_f_rad
         q = self._qh_grid.run()
         kept[:] = q
-        self._kept_angles[:] = delta_f_rad[1:]
-        self._kept = True
+        self._kept_angles = angles
         return q
 
     def policy(self, vh: float, caa: float, cai: float, gamma: float,

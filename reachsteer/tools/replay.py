@@ -315,8 +315,8 @@ class LogReplay:
             return None
 
     def _commands(self, messages: Iterable[can.Message]) -> None:
-        # the last command, its alive counter and the controller frames after it
-        window: tuple[float, int | None, list[can.Message]] | None = None
+        # the last command, its alive counter, the controller frames after it, whether a status frame is among them
+        window: list[Any] | None = None
         for t, msg, own in self._stamped(messages):
             if not own:
                 self._push(t, msg)
@@ -326,24 +326,24 @@ class LogReplay:
                     self._drop_before(t - self.period_s, "frames_before_start")
                 else:
                     self._close_command_window(window, t, counter)
-                window = (t, counter, [msg])
+                window = [t, counter, [msg], False]
             elif window is None:
                 self.counts["controller_frames_before_first_tick"] += 1
             else:
                 window[2].append(msg)
+                if msg.arbitration_id == self._status_id:
+                    window[3] = True
         if window is not None:
             self._close_command_window(window, None, None)
         self.counts["frames_after_last_tick"] += len(self._pending)
         self._pending.clear()
 
-    def _close_command_window(self, window: tuple[float, int | None, list[can.Message]], t_next: float | None,
-                              next_counter: int | None) -> None:  # fmt: skip
+    def _close_command_window(self, window: list[Any], t_next: float | None, next_counter: int | None) -> None:
         """Tick at this window's command, unless it is a stopping controller's final frame. A
         restart shows as the next command's alive counter starting again at 0 (a fresh codec)."""
-        t, counter, logged = window
+        t, counter, logged, has_status = window
         restart = (t_next is not None and next_counter == 0 and counter is not None
                    and counter != _COUNTER_MODULO - 1)  # fmt: skip
-        has_status = any(m.arbitration_id == self._status_id for m in logged)
         if not has_status and (restart or t_next is None):
             self._stop_frame(logged[0])
         else:

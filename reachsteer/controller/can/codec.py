@@ -10,6 +10,7 @@ by a rounding error. Scaling is applied only here; callers see SI values.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -146,7 +147,7 @@ def _check_e2e_layout(message: DbcMessage) -> None:
             raise DbcContractError(f"{message.name}.{name}: must be unsigned Intel bits {start}..{start + length - 1}")
 
 
-def _message_spec(message: DbcMessage, nodes: set[str]) -> MessageSpec:
+def _message_spec(message: DbcMessage, nodes: frozenset[str]) -> MessageSpec:
     name = message.name
     if message.is_extended_frame or message.is_fd or message.is_container:
         raise DbcContractError(f"{name}: only classic CAN frames with 11-bit IDs are supported")
@@ -188,6 +189,23 @@ def _message_spec(message: DbcMessage, nodes: set[str]) -> MessageSpec:
     )
 
 
+@functools.lru_cache(maxsize=8)
+def _load_contract(path: str, mtime_ns: int, size: int) -> tuple[tuple[MessageSpec, ...], frozenset[str]]:
+    """The checked message specs and node names of a DBC file. Parsed once per file version
+    (path, modification time, size): a log replay builds a codec at every restart it finds,
+    and a parse costs about 10 ms. The specs are immutable, so codecs can share them."""
+    try:
+        db = cantools.database.load_file(path, database_format="dbc", strict=True)
+    except (OSError, cantools.database.UnsupportedDatabaseFormatError) as exc:
+        raise DbcContractError(f"{path}: {exc}") from exc
+    nodes = frozenset(n.name for n in db.nodes)
+    specs = tuple(_message_spec(m, nodes) for m in db.messages)
+    data_ids = [s.data_id for s in specs]
+    if len(set(data_ids)) != len(data_ids):
+        raise DbcContractError("E2E_DataID values must be unique per message")
+    return specs, nodes
+
+
 class CanCodec:
     """Decoder and encoder for every frame of the DBC contract.
 
@@ -203,16 +221,12 @@ class CanCodec:
             dbc_path = default_dbc_path()
         self.dbc_path = Path(dbc_path)
         try:
-            db = cantools.database.load_file(str(self.dbc_path), database_format="dbc", strict=True)
-        except (OSError, cantools.database.UnsupportedDatabaseFormatError) as exc:
+            st = self.dbc_path.stat()
+        except OSError as exc:
             raise DbcContractError(f"{self.dbc_path}: {exc}") from exc
-        nodes = {n.name for n in db.nodes}
+        specs, nodes = _load_contract(str(self.dbc_path.resolve()), st.st_mtime_ns, st.st_size)
         if node not in nodes:
             raise DbcContractError(f"node {node!r} is not defined in {self.dbc_path} (nodes: {sorted(nodes)})")
-        specs = [_message_spec(m, nodes) for m in db.messages]
-        data_ids = [s.data_id for s in specs]
-        if len(set(data_ids)) != len(data_ids):
-            raise DbcContractError("E2E_DataID values must be unique per message")
         self.node = node
         self.messages: Mapping[str, MessageSpec] = MappingProxyType({s.name: s for s in specs})
         self._by_id: dict[int, MessageSpec] = {s.frame_id: s for s in specs}

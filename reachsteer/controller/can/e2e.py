@@ -28,6 +28,9 @@ def _crc8_table(poly: int) -> bytes:
 
 
 _TABLE = _crc8_table(CRC8_POLY)
+# Two bytes a step: _PAIRS[(crc ^ a) << 8 | b] = the register after a, then b. 64 KiB, built in
+# a few ms; the 100 Hz loop checks or computes about ten frame CRCs a tick.
+_PAIRS = bytes(_TABLE[_TABLE[x] ^ y] for x in range(256) for y in range(256))
 
 
 def crc8_update(crc: int, data: bytes | bytearray | memoryview) -> int:
@@ -52,7 +55,10 @@ def crc_start(data_id: int) -> int:
 
 def frame_crc(start: int, frame: bytes | bytearray) -> int:
     """CRC of an 8-byte frame (its byte 0 excluded), given the message's `crc_start`."""
-    return crc8_update(start, memoryview(frame)[1:]) ^ CRC8_XOR_OUT
+    pairs = _PAIRS
+    _, b1, b2, b3, b4, b5, b6, b7 = frame
+    crc = pairs[(pairs[(pairs[(start ^ b1) << 8 | b2] ^ b3) << 8 | b4] ^ b5) << 8 | b6]
+    return _TABLE[crc ^ b7] ^ CRC8_XOR_OUT
 
 
 def next_counter(counter: int) -> int:

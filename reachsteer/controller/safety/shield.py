@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Callable
+from typing import NamedTuple
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -53,8 +54,7 @@ class ShieldParams:
         ShieldConfig.model_validate(dataclasses.asdict(self))
 
 
-@dataclasses.dataclass(frozen=True, slots=True)
-class ShieldResult:
+class ShieldResult(NamedTuple):  # built twice a tick: a tuple is 1 us cheaper than a frozen dataclass
     target_rad: float  # the target to shape toward (the blended one unless replaced)
     replaced: bool  # the shield replaced the blended target
     error: bool  # Q_h raised, had the wrong size or was non-finite: nothing was decided
@@ -87,15 +87,16 @@ class CarsShield:
         cand[0] = min(max(target_rad, -bound_rad), bound_rad)  # where the shaper will take it; keeps Q_h in range
         np.multiply(self._unit_grid, bound_rad, out=self._grid)
         try:
-            q = np.asarray(q_h(self._candidates_view), dtype=np.float64).reshape(-1)
+            q = np.asarray(q_h(self._candidates_view)).reshape(-1)  # float32 from the network: compared as it is
+            finite = np.count_nonzero(np.isfinite(q))  # = isfinite.all(), cheaper; raises on a non-numeric result
         except Exception:  # any failure of the model call is a MODEL_ERROR, never a crash
             return ShieldResult(target_rad, False, True, float("nan"), float("nan"))
-        if q.shape != cand.shape or np.count_nonzero(np.isfinite(q)) != q.size:  # = not isfinite.all(), cheaper
+        if q.shape != cand.shape or finite != q.size:
             return ShieldResult(target_rad, False, True, float("nan"), float("nan"))
         grid_q = q[1:]
         i = int(grid_q.argmin())
         q_best = float(grid_q[i])
-        is_best = grid_q == q_best
+        is_best = grid_q == grid_q[i]
         if np.count_nonzero(is_best) > 1:  # ties: rare, so looked for only when there are some
             ties = is_best.nonzero()[0]
             i = int(ties[np.argmin(np.abs(self._grid[ties] - target_rad))])

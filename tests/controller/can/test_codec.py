@@ -1,4 +1,6 @@
 import math
+import os
+import shutil
 
 import can
 import cantools
@@ -9,6 +11,7 @@ from reachsteer.controller.can import (
     CanCodec,
     CanFrameError,
     CrcError,
+    DbcContractError,
     DlcError,
     FrameTypeError,
     NotFiniteError,
@@ -278,3 +281,21 @@ def test_encode_leaves_the_counter_alone_when_it_fails(codec):
     with pytest.raises(SignalRangeError):
         codec.encode("INS_Pose", {"x_m": 1e5, "y_m": 0.0})
     assert codec.encode("INS_Pose", NOMINAL["INS_Pose"]).data[1] & 0xF == 0
+
+
+def test_codecs_of_one_dbc_share_its_parse_but_not_their_counters(tmp_path):
+    path = tmp_path / "contract.dbc"
+    shutil.copy(dbc_path(), path)
+    a, b = CanCodec(path), CanCodec(path)
+    assert a.spec("REACHSTEER_Command") is b.spec("REACHSTEER_Command")  # parsed once
+    assert a.encode("REACHSTEER_Command", {"delta_f_cmd_rad": 0.0, "cmd_active": 0, "gamma": 0.0}).data[1] & 0xF == 0
+    assert a.encode("REACHSTEER_Command", {"delta_f_cmd_rad": 0.0, "cmd_active": 0, "gamma": 0.0}).data[1] & 0xF == 1
+    assert b.encode("REACHSTEER_Command", {"delta_f_cmd_rad": 0.0, "cmd_active": 0, "gamma": 0.0}).data[1] & 0xF == 0
+    # an edited file is read again
+    text = path.read_text()
+    path.write_text(text.replace("BO_ ", "BO_  ", 1))
+    os.utime(path, ns=(path.stat().st_atime_ns, path.stat().st_mtime_ns + 1_000_000))
+    assert CanCodec(path).spec("REACHSTEER_Command") is not a.spec("REACHSTEER_Command")
+    path.write_text("not a dbc")
+    with pytest.raises(DbcContractError):
+        CanCodec(path)

@@ -150,6 +150,7 @@ class TestNegativeMargin(ShieldCase):
         (lambda a: np.float64(0.0), "a scalar"),
         (lambda a: 1 / 0, "raises"),
         (lambda a: "not numbers", "not numeric"),
+        (lambda a: [None] * a.shape[0], "objects of the right length"),
     ],
 )
 def test_a_broken_q_h_is_an_error_not_a_decision(fn, why: str) -> None:
