@@ -137,7 +137,12 @@ def summary_table(runs: list[DemoRun]) -> str:
         ("max. lateral deviation [m]", lambda s: _f(s["outcome"]["lateral_deviation_m"], ".2f")),
         ("max. driver front-wheel angle [deg]", lambda s: _f(_deg(s["steering"]["max_abs_delta_driver_rad"]), ".1f")),
         ("max. actual front-wheel angle [deg]", lambda s: _f(_deg(s["steering"]["max_abs_delta_actual_rad"]), ".1f")),
-        ("machine intervention share after the event", lambda s: _f(s["controller"]["intervention_share_after_event"], ".0%")),
+        ("machine's steering change after the event, M.N.S.A.D.",
+         lambda s: _f(s["steering"]["mnsad_after_event"], ".0%")),
+        ("mean \\|δ_f − δ_d\\| after the event [deg]",
+         lambda s: _f(_deg(s["steering"]["mean_abs_machine_change_after_event_rad"]), ".2f")),
+        ("ticks with the machine's command engaged, after the event",
+         lambda s: _f(s["controller"]["engagement_share_after_event"], ".0%")),
         ("max. gamma", lambda s: _f(s["controller"]["gamma_max"], ".2f")),
     ]  # fmt: skip
     lines = ["| | " + " | ".join(r.label for r in runs) + " |", "|---|" + "---|" * len(runs)]
@@ -182,6 +187,11 @@ def write_report(out_dir: Path, runs: list[DemoRun], config: ControllerConfig, m
         "simulated per run (a collision ends it).",
         "",
         table,
+        "",
+        "M.N.S.A.D. = mean |δ_f − δ_d| / mean |δ_d| over the ticks from the event to the end of the run: δ_f the "
+        "front-wheel angle the steer-by-wire was told to hold (the controller's command while it follows one, "
+        "else the driver's), δ_d the driver's; 0 by construction for the driver alone (docs/vsim.md, Summary). "
+        "The engaged share counts ticks with an active command, however little it changed.",
         "",
         f"Networks: {models.directory} (" + ", ".join(f"{k} {v[:12]}" for k, v in models.hashes().items()) + ")"
         + (". These are the FIXTURE networks of the tests, not trained ones." if is_fixture(models) else ""),

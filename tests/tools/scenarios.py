@@ -50,6 +50,13 @@ STEADY: dict[str, Any] = {
 }  # fmt: skip
 FAULT_AT_S = 1.6
 
+# "The machine's intervention stays small" in (b): its steering change after the event is at most
+# half of the driver's own mean steering (M.N.S.A.D., the simulator summary's mnsad_after_event;
+# definition in docs/vsim.md, Summary). Measured with the shipped networks, 20 driver-noise seeds
+# (benchmarks/measure_intervention.py): (b) 0.33-0.34, 0.30-0.36 at friction 0.75 / 0.9, 4x the
+# noise or in the demo's scene over 6 s; (a) 1.4-1.5; (b) with gamma_min 0.9 (takes over) 0.78.
+MNSAD_SMALL_MAX = 0.5
+
 # One of each injected fault on a required input; the window outlasts every timeout (5 cycles).
 FAULTS: dict[str, dict[str, Any]] = {
     "drop": {"kind": "drop", "message": "INS_Motion", "duration_s": 0.3},
@@ -159,7 +166,7 @@ def assert_healthy_intervention(summary: dict[str, Any], trace: Any, slack_ticks
     (separate processes on a shared machine): a FAULT that a late tick alone explains, and its
     recovery, is no failure; any other fault is."""
     c = summary["controller"]
-    assert c["seen"] and c["intervention_share_after_event"] > 0.0
+    assert c["seen"] and c["engagement_share_after_event"] > 0.0
     healthy = trace.t_s > 0.5
     assert_no_fault_but_late_ticks(trace, 0.5, allow_late_ticks)
     active = trace.ctrl_mode == Mode.ACTIVE

@@ -39,7 +39,7 @@ def test_the_report_is_complete(report: Path) -> None:
                  "driver_alone_ticks.csv", "shared_control_ticks.csv", "shared_control.blf"):  # fmt: skip
         assert (report / name).stat().st_size > 0, name
     md = (report / "summary.md").read_text()
-    assert "| | driver alone | shared control |" in md and "| collision |" in md and "M.F.D." in md
+    assert "| | driver alone | shared control |" in md and "| collision |" in md and "M.F.D." in md and "M.N.S.A.D." in md
     summary = json.loads((report / "summary.json").read_text())
     assert set(summary["runs"]) == {"driver_alone", "shared_control"}
     assert summary["driver"] == {"cai": 0.3, "t_m_s": 0.75} and summary["duration_s"] == float(FAST_S)
@@ -55,9 +55,11 @@ def test_only_shared_control_intervenes(report: Path) -> None:
     # The unarmed controller monitors (it computes V_h once the obstacle is described) but never commands.
     assert not (alone["mode"] == Mode.ACTIVE).any() and not alone["cmd_active"].any()
     assert np.isfinite(alone["v_h"]).any()
-    assert summary["runs"]["driver_alone"]["controller"]["intervention_share"] == 0.0
+    assert summary["runs"]["driver_alone"]["controller"]["engagement_share"] == 0.0
+    assert summary["runs"]["driver_alone"]["steering"]["mnsad_after_event"] == 0.0  # nothing but the driver steered
     assert (shared["mode"] == Mode.ACTIVE).any() and shared["cmd_active"].any()
-    assert summary["runs"]["shared_control"]["controller"]["intervention_share"] > 0.0
+    assert summary["runs"]["shared_control"]["controller"]["engagement_share"] > 0.0
+    assert summary["runs"]["shared_control"]["steering"]["mnsad_after_event"] > 0.0
     # Identical until the machine first acts: same driver, same noise, same car.
     first = int(np.flatnonzero(shared["cmd_active"] > 0)[0])
     np.testing.assert_array_equal(alone["x_m"][:first], shared["x_m"][:first])

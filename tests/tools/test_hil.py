@@ -198,7 +198,7 @@ def steady_models(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 def test_low_insight_driver_alone_collides(tmp_path: Path) -> None:
     s = _driver_alone(tmp_path, sc.SCENARIO_A)
-    assert s["outcome"]["collided"] is True and s["controller"]["intervention_share"] == 0.0
+    assert s["outcome"]["collided"] is True and s["controller"]["engagement_share"] == 0.0
 
 
 def test_high_insight_driver_alone_avoids(tmp_path: Path) -> None:
@@ -228,10 +228,13 @@ def test_high_insight_driver_with_shared_control(tmp_path: Path, transport: str,
     run = run_hil(tmp_path, transport, sc.SCENARIO_B, scenario_models)
     summary = run["summary"]
     _timing(f"(b) on {transport}", run)
+    print(f"(b) on {transport}: M.N.S.A.D. {summary['steering']['mnsad_after_event']:.3f}, mean gamma while "
+          f"following {summary['controller']['gamma_mean_while_following']:.3f}")  # fmt: skip
     sc.assert_healthy_intervention(summary, run["trace"], slack_ticks=1, allow_late_ticks=not sc.STRICT_TIMING)
     sc.assert_commands_in_envelope(_commands(run["out"]))
     if sc.real_models_dir() is not None:  # needs the trained V_h/Q_h
         assert summary["outcome"]["collided"] is False
+        assert summary["steering"]["mnsad_after_event"] < sc.MNSAD_SMALL_MAX  # the machine's change stays small
         assert summary["controller"]["gamma_mean_while_following"] < 0.3
 
 

@@ -27,6 +27,8 @@ from reachsteer.tools.vsim.config import FloodConfig, SimConfig, load_sim_config
 from reachsteer.tools.vsim.faults import FaultInjector, Flood
 from reachsteer.tools.vsim.rig import InProcessRig
 from reachsteer.tools.vsim.sim import VehicleSimulator
+from reachsteer.tools.vsim.summary import machine_change
+from reachsteer.tools.vsim.trace import Trace
 from reachsteer.training.sim.episode import run_episodes
 from tests.tools import scenarios as sc
 
@@ -556,7 +558,7 @@ def _run(raw: dict[str, Any], models_dir: Path | None, on_tick: Any = None) -> t
 def test_a_low_insight_driver_alone_collides(scenario_models: Path) -> None:
     res, _ = _run({**sc.SCENARIO_A, "arming": {"enabled": False}}, scenario_models)
     assert res.summary["outcome"]["collided"] is True
-    assert res.summary["controller"]["intervention_share"] == 0.0
+    assert res.summary["controller"]["engagement_share"] == 0.0
     assert set(np.unique(res.trace.ctrl_mode[res.trace.t_s > 0.5])) == {Mode.OFF}
 
 
@@ -592,11 +594,25 @@ def test_a_high_insight_driver_with_shared_control_mechanics(shared_b: Any) -> N
 def test_a_high_insight_driver_with_shared_control_avoids_with_little_intervention(shared_a: Any, shared_b: Any) -> None:
     s = shared_b.summary
     assert s["outcome"]["collided"] is False
+    # the machine changed the steering by well under half of what the driver steered; for the
+    # low-insight driver of the same scene it had to change more than the driver steered
+    assert s["steering"]["mnsad_after_event"] < sc.MNSAD_SMALL_MAX
+    assert shared_a.summary["steering"]["mnsad_after_event"] > 2 * sc.MNSAD_SMALL_MAX
     # the insight term (CAI, eq 9) gives the capable driver clearly less machine authority
     # than the low-insight driver of the same scene gets
     gamma_b = s["controller"]["gamma_mean_while_following"]
     assert gamma_b < 0.3
     assert gamma_b < 0.6 * shared_a.summary["controller"]["gamma_mean_while_following"]
+
+
+@sc.needs_real_models
+def test_a_machine_that_takes_over_fails_the_small_intervention_bound(scenario_models: Path) -> None:
+    """The bound can fail: with gamma_min 0.9 the machine steers (b) nearly alone, and still avoids."""
+    rig = InProcessRig(parse_sim_config(sc.SCENARIO_B), _factory(scenario_models, authority={"gamma_min": 0.9}))
+    with rig:
+        s = rig.run().summary
+    assert s["outcome"]["collided"] is False
+    assert s["steering"]["mnsad_after_event"] > 1.3 * sc.MNSAD_SMALL_MAX
 
 
 @pytest.mark.parametrize("name", sorted(sc.FAULTS))
@@ -715,7 +731,6 @@ def test_the_controller_takes_an_exact_copy_of_its_last_frame_as_the_interfaces_
 
 def test_the_trace_saves_loads_and_plots_as_an_episode(listened_run: dict[str, Any], tmp_path: Path) -> None:
     from reachsteer.tools.plots import plot_episodes
-    from reachsteer.tools.vsim.trace import Trace
 
     trace = listened_run["result"].trace
     back = Trace.load(trace.save(tmp_path / "run.npz"))
@@ -726,6 +741,37 @@ def test_the_trace_saves_loads_and_plots_as_an_episode(listened_run: dict[str, A
     assert np.all(np.isnan(traj.u_m)) and np.all(traj.gamma == 0.0)  # driver alone: no command followed
     png = plot_episodes([("driver alone", traj)], tmp_path / "run.png")
     assert png.stat().st_size > 10_000
+
+
+def _hand_trace(delta_d: list[float], delta_cmd: list[float], following: list[bool]) -> Trace:
+    tr = Trace.allocate(len(delta_d), 8.0, 5.0)
+    tr.t_s[:] = 0.01 * np.arange(len(delta_d))
+    tr.u_d[:, 0] = delta_d
+    tr.delta_cmd_rad[:] = delta_cmd
+    tr.following[:] = following
+    tr.steps = len(delta_d)
+    return tr
+
+
+def test_the_machines_steering_change_is_the_commanded_minus_the_drivers_angle_after_the_event() -> None:
+    # ticks 0-1 lie before the event (t = 0.02 s): tick 1's large change must not count; tick 4's
+    # command is not followed, so the axle holds the driver's angle there
+    tr = _hand_trace(delta_d=[0.0, 0.1, 0.2, -0.2, 0.1, 0.0], delta_cmd=[np.nan, 0.5, 0.25, -0.1, 0.3, 0.05],
+                     following=[False, True, True, True, False, True])  # fmt: skip
+    got = machine_change(tr, tr.t_s >= 0.02)
+    # after the event: |delta_f - delta_d| = 0.05, 0.1, 0, 0.05 (sum 0.2); |delta_d| = 0.2, 0.2, 0.1, 0 (sum 0.5)
+    assert got["mean_abs_machine_change_after_event_rad"] == pytest.approx(0.2 / 4)
+    assert got["mean_abs_driver_after_event_rad"] == pytest.approx(0.5 / 4)
+    assert got["mnsad_after_event"] == pytest.approx(0.4)
+
+
+def test_the_steering_change_is_zero_for_the_driver_alone_and_undefined_without_a_scale() -> None:
+    alone = _hand_trace([0.1, -0.2, 0.3], [np.nan, 0.4, 0.0], [False, False, False])
+    assert machine_change(alone, np.ones(3, dtype=bool))["mnsad_after_event"] == 0.0
+    no_driver = _hand_trace([0.0, 0.0, 0.0], [0.1, 0.2, 0.3], [True, True, True])
+    got = machine_change(no_driver, np.ones(3, dtype=bool))
+    assert got["mnsad_after_event"] is None and got["mean_abs_machine_change_after_event_rad"] == pytest.approx(0.2)
+    assert set(machine_change(alone, np.zeros(3, dtype=bool)).values()) == {None}  # no event
 
 
 class _DeadBus(can.BusABC):

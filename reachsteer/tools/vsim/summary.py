@@ -41,6 +41,27 @@ def _quantiles_us(x: np.ndarray) -> dict[str, float | None]:
             "max_us": float(np.max(x) * 1e6)}  # fmt: skip
 
 
+def machine_change(tr: Trace, after: np.ndarray) -> dict[str, float | None]:
+    """How much the machine changed the steering over the ticks `after` (the event to the end):
+    M.N.S.A.D. = sum |delta_f - delta_d| / sum |delta_d| = mean |delta_f - delta_d| / mean |delta_d|,
+    delta_f the angle the steer-by-wire was told to hold (the controller's command while it follows
+    one, else the driver's angle) and delta_d the driver's angle of the same tick. 0: the machine
+    changed nothing; 0.5: it changed the wheels by half of the driver's own mean steering. The
+    commanded, not the measured, angle: the axle's lag alone would read as a change.
+    None without an event; also where the driver never steered but the machine did (no scale)."""
+    if not after.any():
+        return {"mean_abs_driver_after_event_rad": None, "mean_abs_machine_change_after_event_rad": None,
+                "mnsad_after_event": None}  # fmt: skip
+    delta_d = tr.u_d[after, 0]
+    delta_f = np.where(tr.following[after], tr.delta_cmd_rad[after], delta_d)
+    change = float(np.sum(np.abs(delta_f - delta_d)))
+    driver = float(np.sum(np.abs(delta_d)))
+    ratio = 0.0 if change == 0.0 else (change / driver if driver > 0.0 else None)
+    return {"mean_abs_driver_after_event_rad": _num(driver / delta_d.size),
+            "mean_abs_machine_change_after_event_rad": _num(change / delta_d.size),
+            "mnsad_after_event": _num(ratio)}  # fmt: skip
+
+
 def summarise(sim: VehicleSimulator, tr: Trace, outcome: dict[str, Any]) -> dict[str, Any]:
     cfg = sim.config
     n = tr.steps
@@ -72,11 +93,13 @@ def summarise(sim: VehicleSimulator, tr: Trace, outcome: dict[str, Any]) -> dict
             "max_abs_delta_command_rad": _max_abs(np.where(following, tr.delta_cmd_rad, np.nan)),
             "max_abs_actual_minus_driver_rad": _max_abs(tr.delta_actual_rad - tr.u_d[:, 0]),
             "max_abs_rate_actual_radps": _max_abs(rate),
+            **machine_change(tr, after),
         },
         "controller": {
             "seen": bool(seen.any()),
-            "intervention_share": float(np.mean(following)) if n else 0.0,
-            "intervention_share_after_event": float(np.mean(following[after])) if after.any() else None,
+            # ticks the axle followed an active command: engagement, not how much it steered
+            "engagement_share": float(np.mean(following)) if n else 0.0,
+            "engagement_share_after_event": float(np.mean(following[after])) if after.any() else None,
             "gamma_max": _max_abs(np.where(following, tr.gamma_cmd, np.nan)),
             "gamma_mean_while_following": _num(np.mean(tr.gamma_cmd[following])) if following.any() else None,
             "mode_share": mode_share,
@@ -136,9 +159,12 @@ def format_table(summary: dict[str, Any]) -> str:
         ("", "max |command| while following [rad]", s["max_abs_delta_command_rad"]),
         ("", "max |actual - driver| [rad]", s["max_abs_actual_minus_driver_rad"]),
         ("", "max |rate actual| [rad/s]", s["max_abs_rate_actual_radps"]),
+        ("", "after event: mean |cmd - driver| / mean |driver| [rad]",
+         f"{_fmt(s['mean_abs_machine_change_after_event_rad'])} / {_fmt(s['mean_abs_driver_after_event_rad'])}"),
+        ("", "M.N.S.A.D. after event (ratio of the two)", s["mnsad_after_event"]),
         ("controller", "seen on the bus", c["seen"]),
-        ("", "intervention share (all / after event)",
-         f"{_fmt(c['intervention_share'])} / {_fmt(c['intervention_share_after_event'])}"),
+        ("", "engaged share of ticks (all / after event)",
+         f"{_fmt(c['engagement_share'])} / {_fmt(c['engagement_share_after_event'])}"),
         ("", "gamma max / mean while following", f"{_fmt(c['gamma_max'])} / {_fmt(c['gamma_mean_while_following'])}"),
         ("", "mode share", c["mode_share"]),
         ("", "first FAULT at [s]", c["first_fault_s"]),
