@@ -14,7 +14,9 @@ Q_h, the policy and the shield's Q_h grid (the most expensive tick), recorded by
 as .blf. Networks: the fixture ones the log was recorded with (the diff matches), and random
 2 x 256 tanh MLPs of a realistic size (--nets), whose outputs differ from the log's (the diff
 then reports mismatches; its cost is the same), and with --models DIR a trained set such as
-the shipped models/ (3 x 128 MLPs; results under "models:DIR", diff mismatching likewise).
+the shipped models/ (3 x 128 MLPs; results under "models:DIR", diff mismatching likewise), then
+again on a log those networks recorded themselves in scenario (a) over --log-s ("models:DIR:own_log":
+ACTIVE from the event on, the most expensive ticks for them, and the diff matches).
 
     PYTHONPATH=$PWD python benchmarks/bench_replay.py [--log-s 20] [--runs 5] [--nets fixture mlp] [--models models]
 """
@@ -46,13 +48,13 @@ from tests.controller import onnx_models as om  # noqa: E402
 from tests.tools import scenarios as sc  # noqa: E402
 
 
-def record_log(path: Path, models_dir: Path, duration_s: float) -> ControllerConfig:
+def record_log(path: Path, models_dir: Path, duration_s: float, scenario: dict[str, Any] = sc.STEADY) -> ControllerConfig:
     config = parse_config(sc.controller_raw(models_dir, {"interface": "virtual"}))
-    models = load_models(models_dir, require_policy=True)
+    models = load_models(models_dir, require_policy=config.models.action_source == "policy")
     recorder = BusRecorder(path, channel=0)  # the rig's random channel name breaks BLF
     try:
         make = lambda bus, clock: Controller(config, models, bus, clock=clock)  # noqa: E731
-        with InProcessRig(parse_sim_config({**sc.STEADY, "duration_s": duration_s}), make, recorder=recorder) as rig:
+        with InProcessRig(parse_sim_config({**scenario, "duration_s": duration_s}), make, recorder=recorder) as rig:
             rig.run()
     finally:
         recorder.close()
@@ -163,6 +165,12 @@ def main() -> int:
             models = load_models(directory, require_policy=config_dir.models.action_source == "policy")
             result[f"models:{directory}"] = {"action_source": config_dir.models.action_source,
                                              **measure(log, config_dir, models, args.runs, d)}
+            # ... and on a log these networks recorded themselves: scenario (a), ACTIVE from the
+            # event on, so most ticks run V_h, the Q_h grid and the shield (the diff matches)
+            own_log = d / "sudden_own.blf"
+            record_log(own_log, directory, args.log_s, sc.SCENARIO_A)
+            result[f"models:{directory}:own_log"] = {"action_source": config_dir.models.action_source,
+                                                     **measure(own_log, config_dir, models, args.runs, d)}
         result["machine"]["load_avg_1m_at_end"] = os.getloadavg()[0]
     text = json.dumps(result, indent=2)
     print(text)
