@@ -135,10 +135,9 @@ def driver_section(repeats: int) -> list[Row]:
             return step(x, driver.step(x, obstacle, perceived, cai).u_d, params, DT_S, mu)
 
         features = vh_features(x, obstacle.xy_m, obstacle.yaw_rad, obstacle.a_m, obstacle.b_m)
-        base = baseline_s(batch, repeats)
+        base = baseline(batch, repeats)
         for case, fn in (("driver+vehicle", closed_loop), ("V_h proxy", lambda: proxy(features))):
-            call = median_call_s(fn, repeats)
-            rows.append(Row("driver", case, batch, call * 1e6, batch / call, base * 1e6, call / base))
+            rows.append(row("driver", case, batch, median_call(fn, repeats), base))
     return rows
 
 

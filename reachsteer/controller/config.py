@@ -16,6 +16,7 @@ from reachsteer.controller.authority import AuthorityParams
 from reachsteer.controller.can.monitor import MonitorConfig
 from reachsteer.controller.rt import RealtimeConfig
 from reachsteer.controller.safety.config import SafetyConfig
+from reachsteer.controller.validation import first_error
 
 
 class ConfigError(ValueError):
@@ -122,10 +123,7 @@ def validate_config(model: type[_Model], raw: dict[str, Any], source: str | Path
     try:
         return model.model_validate(raw)
     except ValidationError as e:
-        err = e.errors()[0]
-        field = ".".join(str(p) for p in err["loc"]) or "(root)"
-        more = f" (and {len(e.errors()) - 1} more)" if len(e.errors()) > 1 else ""
-        raise ConfigError(source, field, f"{err['msg']}{more}") from None
+        raise ConfigError(source, *first_error(e)) from None
 
 
 def read_toml(path: str | Path) -> dict[str, Any]:

@@ -16,6 +16,7 @@ from typing import Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from reachsteer.controller.geometry import FEATURE_UNITS, POLICY_FEATURES, QH_FEATURES, VH_FEATURES
+from reachsteer.controller.validation import first_error
 
 MANIFEST_NAME = "manifest.json"
 SCHEMA_VERSION = 1
@@ -149,9 +150,7 @@ def load_manifest(path: str | Path) -> Manifest:
     try:
         manifest = Manifest.model_validate(raw)
     except ValidationError as e:
-        err = e.errors()[0]
-        field = ".".join(str(p) for p in err["loc"]) or "(root)"
-        raise ManifestError(path, field, f"{err['msg']} ({len(e.errors())} problem(s) in total)") from None
+        raise ManifestError(path, *first_error(e)) from None
     for role in ROLES:
         entry = manifest.entry(role)
         if entry is not None:

@@ -289,3 +289,18 @@ def test_the_systemd_unit_and_network_files() -> None:
     assert _unit(REPO / "deploy" / "vcan0.netdev")["NetDev"] == {"Name": "vcan0", "Kind": "vcan"}
     # the DBC's bus speed is the one networkd configures
     assert "500 kbit/s" in CanCodec().dbc_path.read_text()
+
+
+def test_config_and_manifest_errors_read_alike(tmp_path) -> None:
+    """Both name the first bad field and count the rest the same way."""
+    from reachsteer.controller.config import ConfigError, parse_config
+    from reachsteer.controller.manifest import ManifestError, load_manifest
+
+    with pytest.raises(ConfigError) as c:
+        parse_config({"loop": {"period_s": -1.0}, "logging": {"rate_limit_s": "x"}})
+    path = tmp_path / "manifest.json"
+    path.write_text('{"schema_version": "x", "created_utc": 3}')
+    with pytest.raises(ManifestError) as m:
+        load_manifest(path)
+    for err in (c.value, m.value):
+        assert err.field and err.field in str(err) and "more)" in str(err), str(err)

@@ -19,6 +19,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from reachsteer.controller.geometry import VH_FEATURES, wrap_angle
+from reachsteer.training.reach.dataset import FIELDS
+from reachsteer.training.reach.transitions import EpisodeRules, add_stats, build_transitions
 
 _MIRROR_STATE = [VH_FEATURES.index(n) for n in ("y_rel_m", "yaw_rel_rad", "vy_mps", "yaw_rate_radps")]
 _YAW = VH_FEATURES.index("yaw_rel_rad")
@@ -43,3 +45,32 @@ def translate_states(states: NDArray[np.float64], dx_m: NDArray[np.float64]) -> 
     out = np.array(states, dtype=np.float64, copy=True)
     out[..., 0] += np.asarray(dx_m, dtype=np.float64).reshape(-1, *([1] * (out.ndim - 2)))
     return out
+
+
+class AugmentedTransitions:
+    """The transitions of one batch of state sequences (simulated or logged) and of their
+    augmented copies, with the statistics per source ("original", "translated", "mirrored").
+    `add` builds one set of sequences (the originals or a translated copy) and, if `mirror`,
+    its mirror image; `merged` joins everything in the dataset's field types."""
+
+    def __init__(self, inputs: NDArray[np.float64], a_m: NDArray[np.float64], b_m: NDArray[np.float64],
+                 steps_per_decision: int, rules: EpisodeRules, stats: dict[str, Any], *, mirror: bool,
+                 n_steps: NDArray[np.int64] | None = None) -> None:  # fmt: skip
+        self._args = (inputs, a_m, b_m, steps_per_decision, rules, n_steps)
+        self.stats = stats
+        self._mirror = mirror
+        self._parts: list[dict[str, NDArray[Any]]] = []
+
+    def add(self, source: str, states: NDArray[np.float64]) -> NDArray[np.int64]:
+        """Transitions of `states` (and their mirror image); returns each sequence's outcome."""
+        inputs, a_m, b_m, spd, rules, n_steps = self._args
+        batch, outcome, n_trans = build_transitions(states, inputs, a_m, b_m, spd, rules, n_steps)
+        add_stats(self.stats, source, outcome, n_trans, batch)
+        self._parts.append(batch)
+        if self._mirror:
+            add_stats(self.stats, "mirrored", outcome, n_trans, batch)
+            self._parts.append(mirror_batch(batch))
+        return outcome
+
+    def merged(self) -> dict[str, NDArray[Any]]:
+        return {k: np.concatenate([p[k] for p in self._parts]).astype(FIELDS[k][0], copy=False) for k in FIELDS}

@@ -36,14 +36,12 @@ from tqdm import tqdm
 from reachsteer import __version__
 from reachsteer.controller.can import CanCodec, CanFrameError
 from reachsteer.controller.geometry import to_obstacle_frame, wrap_angle
-from reachsteer.training.reach.augment import mirror_batch, translate_states
+from reachsteer.training.reach.augment import AugmentedTransitions, translate_states
 from reachsteer.training.reach.dataset import FIELDS, DatasetManifest, ShardWriter
 from reachsteer.training.reach.strategies import Range, check_ranges
 from reachsteer.training.reach.provenance import git_commit
 from reachsteer.training.reach.transitions import (
     EpisodeRules,
-    add_stats,
-    build_transitions,
     decision_steps,
     empty_stats,
     merge_stats,
@@ -234,29 +232,20 @@ def segment_transitions(
     segs: Sequence[Segment], cfg: LogImportConfig, rng: np.random.Generator
 ) -> tuple[dict[str, NDArray[Any]], dict[str, Any]]:
     """All transitions of some segments (with augmentation) and their statistics."""
-    stats = empty_stats()
-    parts: list[dict[str, NDArray[Any]]] = []
     if not segs:
-        return {k: np.empty((0,) + (() if w is None else (w,)), dtype=dt) for k, (dt, w) in FIELDS.items()}, stats
+        return {k: np.empty((0,) + (() if w is None else (w,)), dtype=dt) for k, (dt, w) in FIELDS.items()}, empty_stats()
     n_max = max(len(s.inputs) for s in segs)
     states = np.stack([np.concatenate([s.states, np.repeat(s.states[-1:], n_max - len(s.inputs), axis=0)]) for s in segs])
     inputs = np.stack([np.concatenate([s.inputs, np.zeros((n_max - len(s.inputs), 2))]) for s in segs])
     n_steps = np.array([len(s.inputs) for s in segs], dtype=np.int64)
     a = np.array([s.a_m for s in segs])
     b = np.array([s.b_m for s in segs])
-
-    def emit(source: str, st: NDArray[np.float64]) -> None:
-        batch, outcome, n_trans = build_transitions(st, inputs, a, b, cfg.steps_per_decision, cfg.rules, n_steps)
-        add_stats(stats, source, outcome, n_trans, batch)
-        parts.append(batch)
-        if cfg.mirror:
-            add_stats(stats, "mirrored", outcome, n_trans, batch)
-            parts.append(mirror_batch(batch))
-
-    emit("original", states)
+    out = AugmentedTransitions(inputs, a, b, cfg.steps_per_decision, cfg.rules, empty_stats(), mirror=cfg.mirror,
+                               n_steps=n_steps)  # fmt: skip
+    out.add("original", states)
     for _ in range(cfg.translations):
-        emit("translated", translate_states(states, rng.uniform(*cfg.translate_m, size=len(segs))))
-    return {k: np.concatenate([p[k] for p in parts]).astype(FIELDS[k][0], copy=False) for k in FIELDS}, stats
+        out.add("translated", translate_states(states, rng.uniform(*cfg.translate_m, size=len(segs))))
+    return out.merged(), out.stats
 
 
 def import_logs(

@@ -31,8 +31,8 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 from tqdm import tqdm
 
 from reachsteer import __version__
-from reachsteer.training.reach.augment import mirror_batch, translate_states
-from reachsteer.training.reach.dataset import FIELDS, DatasetManifest, ShardWriter
+from reachsteer.training.reach.augment import AugmentedTransitions, translate_states
+from reachsteer.training.reach.dataset import DatasetManifest, ShardWriter
 from reachsteer.training.reach.provenance import git_commit
 from reachsteer.training.reach.strategies import (
     SCRIPTED,
@@ -46,8 +46,6 @@ from reachsteer.training.reach.transitions import (
     OUTCOMES,
     EndTracker,
     EpisodeRules,
-    add_stats,
-    build_transitions,
     decision_steps,
     empty_stats,
     merge_stats,
@@ -356,27 +354,16 @@ def generate_batch(cfg: GenerateConfig, index: int, params: VehicleParams | None
     tracker = EndTracker(shifts, episodes.a_m, episodes.b_m, spd, cfg.rules)
     states, inputs = simulate(episodes.x0, episodes.friction, policy, params, cfg.sim_dt_s, cfg.fine_steps, tracker)
 
-    stats = empty_stats(STRATEGIES)
-    parts: list[dict[str, NDArray[Any]]] = []
-
-    def emit(src: str, st: NDArray[np.float64]) -> None:
-        batch, outcome, n_trans = build_transitions(st, inputs, episodes.a_m, episodes.b_m, spd, cfg.rules)
-        add_stats(stats, src, outcome, n_trans, batch)
-        parts.append(batch)
-        if src == "original":
-            for s in STRATEGIES:
-                sel = episodes.strategy == s
-                for i, name in enumerate(OUTCOMES):
-                    stats["by_strategy"][s][name] += int(np.sum(outcome[sel] == i))
-        if cfg.augment.mirror:
-            add_stats(stats, "mirrored", outcome, n_trans, batch)
-            parts.append(mirror_batch(batch))
-
-    emit("original", states)
+    out = AugmentedTransitions(inputs, episodes.a_m, episodes.b_m, spd, cfg.rules, empty_stats(STRATEGIES),
+                               mirror=cfg.augment.mirror)  # fmt: skip
+    outcome = out.add("original", states)
+    for s in STRATEGIES:
+        sel = episodes.strategy == s
+        for i, name in enumerate(OUTCOMES):
+            out.stats["by_strategy"][s][name] += int(np.sum(outcome[sel] == i))
     for j in range(1, shifts.shape[1]):
-        emit("translated", translate_states(states, shifts[:, j]))
-    merged = {k: np.concatenate([p[k] for p in parts]).astype(FIELDS[k][0], copy=False) for k in FIELDS}
-    return merged, stats
+        out.add("translated", translate_states(states, shifts[:, j]))
+    return out.merged(), out.stats
 
 
 def recipe(cfg: GenerateConfig, params: VehicleParams) -> dict[str, Any]:

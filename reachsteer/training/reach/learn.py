@@ -45,6 +45,7 @@ from torch import nn
 from tqdm import tqdm
 
 from reachsteer.controller.geometry import QH_FEATURES, VH_FEATURES
+from reachsteer.controller.validation import first_error
 from reachsteer.training.reach.dataset import MANIFEST_NAME, TransitionDataset
 
 log = structlog.get_logger("reachsteer.train_reach")
@@ -484,9 +485,8 @@ def load_config(path: Path | None, seed: int | None, steps: int | None) -> Learn
     try:
         return LearnConfig.model_validate(raw)
     except ValidationError as e:
-        err = e.errors()[0]
-        field = ".".join(str(p) for p in err["loc"]) or "(config)"
-        raise ValueError(f"config {path or '(defaults)'}: {field}: {err['msg']}") from None
+        field, problem = first_error(e)
+        raise ValueError(f"config {path or '(defaults)'}: {field}: {problem}") from None
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

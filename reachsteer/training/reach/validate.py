@@ -22,7 +22,6 @@ same code evaluates the ONNX network, a grid value or a test double. Unsafe mean
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import time
 from collections.abc import Callable
