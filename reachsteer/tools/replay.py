@@ -211,7 +211,7 @@ class LogReplay:
 
     def _compare(self, row: int, t_s: float, replayed: list[can.Message], logged: list[can.Message]) -> None:
         if logged:
-            self.table.set_logged(row, self.diff.compare(row, t_s, replayed, logged))
+            self.diff.add(row, t_s, replayed, logged)
 
     def _push(self, t_s: float, msg: can.Message) -> None:
         if t_s < self._last_tick_s - TIME_TOLERANCE_S:
@@ -369,6 +369,7 @@ class LogReplay:
     def run(self, messages: Iterable[can.Message]) -> ReplayResult:
         wall0 = time.perf_counter()
         (self._commands if self.ticks == "commands" else self._grid)(messages)
+        self.table.set_logged(*self.diff.finish())
         wall_s = time.perf_counter() - wall0
         if self.counts["frames"] == 0:
             raise ReplayError("the log holds no frames")

@@ -14,8 +14,11 @@ from collections.abc import Sequence
 from typing import Any
 
 import can
+import numpy as np
+from numpy.typing import NDArray
 
-from reachsteer.controller.can import CanCodec, CanFrameError, UnknownFrameError
+from reachsteer.controller.can import CanCodec
+from reachsteer.controller.can.codec import FRAME_LENGTH
 from reachsteer.controller.loop import AUTHORITY, COMMAND, STATUS
 from reachsteer.controller.safety import FaultFlags
 from reachsteer.tools.ticks import fault_names
@@ -47,13 +50,34 @@ class Mismatch:
         )
 
 
+class _Pending:
+    """The entries of one compared message not yet checked: a few bytes each, so the memory
+    stays bounded whatever the log's length (checked every `_FLUSH_ENTRIES`)."""
+
+    def __init__(self) -> None:
+        self.clear()
+
+    def clear(self) -> None:
+        self.seq: list[int] = []  # order of arrival over all messages (the records' order)
+        self.row: list[int] = []
+        self.t_s: list[float] = []
+        self.logged = bytearray()  # 8 bytes an entry; zeros where the frame is not a data frame of 8 bytes
+        self.frame_ok: list[bool] = []
+        self.replayed = bytearray()  # 8 bytes an entry; zeros where the replay made no such frame
+        self.has_replayed: list[bool] = []
+
+
 class FrameDiff:
     """Collects the comparison of every tick that has logged controller frames.
 
-    Fast path: the compared signals' bits of the replayed and the logged payload are equal
-    (the usual case), so nothing more needs decoding; otherwise both are decoded and each
-    signal is compared within its tolerance.
+    `add` keeps the payloads of a tick; they are checked in blocks (`CanCodec.decode_many`:
+    the DBC and E2E checks of every logged frame, vectorised) and compared: where the compared
+    signals' bits of the replayed and the logged payload are equal (the usual case) nothing
+    more is needed; otherwise each signal is compared within its tolerance. `finish` checks what
+    is left and returns the logged values per table row.
     """
+
+    _FLUSH_ENTRIES = 4096
 
     def __init__(self, codec: CanCodec, tolerance_lsb: float = 1.0, keep: int = _KEEP_DEFAULT) -> None:
         if not tolerance_lsb >= 0.0:
@@ -62,7 +86,7 @@ class FrameDiff:
         self.tolerance_lsb = tolerance_lsb
         self._keep = keep
         self._ids = {codec.spec(name).frame_id: name for name in COMPARED}
-        self._masks = {name: _payload_mask(codec.spec(name)._dbc, COMPARED[name]) for name in COMPARED}
+        self._masks = {name: np.uint64(_payload_mask(codec.spec(name)._dbc, COMPARED[name])) for name in COMPARED}
         # Integer signals (flags, enumerations, bit fields) are compared exactly.
         self._tol = {
             (msg, sig): 0.0 if spec.is_integer else tolerance_lsb * spec.scale * (1.0 + 1e-9)
@@ -81,23 +105,15 @@ class FrameDiff:
         self._signal_mismatches = {(m, s): 0 for m, sigs in COMPARED.items() for s in sigs}
         self._max_error = {(m, s): 0.0 for m, sigs in COMPARED.items() for s in sigs}
         self.notes: list[str] = []
+        self._pending = {name: _Pending() for name in COMPARED}
+        self._entries = 0
+        self._seq = 0
+        self._logged_values: list[tuple[NDArray[np.int64], dict[str, NDArray[np.float64]]]] = []
 
-    def _decode(self, msg: can.Message) -> dict[str, float] | None:
-        try:
-            return self.codec.decode(msg).values
-        except (CanFrameError, UnknownFrameError):
-            return None
-
-    def compare(self, tick: int, t_s: float, replayed: Sequence[can.Message], logged: Sequence[can.Message]) -> dict[str, float]:
-        """Compare one tick; returns the logged values (signal -> value) for the tick table."""
+    def add(self, tick: int, t_s: float, replayed: Sequence[can.Message], logged: Sequence[can.Message]) -> None:
+        """One tick's replayed frames and the log's controller frames at it (`tick`: its table row)."""
         ids = self._ids
-        mine = {ids[m.arbitration_id]: m for m in replayed if m.arbitration_id in ids}
         seen: set[str] = set()
-        # Mismatch records only while they are kept (the first, and up to `keep`); after that
-        # a mismatching tick only counts, so a replay with other networks stays fast.
-        bad: list[Mismatch] | None = [] if self.first is None or len(self.mismatches) < self._keep else None
-        n_bad = 0
-        flat: dict[str, float] = {}
         for msg in logged:
             name = ids.get(msg.arbitration_id)
             if name is None:
@@ -106,59 +122,101 @@ class FrameDiff:
                 self.duplicates += 1  # the tick grid does not match the recording; keep the first
                 continue
             seen.add(name)
-            values = self._decode(msg)
-            if values is None:
-                self.undecodable += 1
-                n_bad += 1
-                if bad is not None:
-                    bad.append(Mismatch(tick, t_s, name, "(frame)", None, None, 0.0, "the logged frame fails the DBC/E2E checks"))
-                continue
-            self._compared_frames[name] += 1
-            for sig in COMPARED[name]:
-                flat[sig] = float(values[sig])
-            if name == STATUS and int(values["fault_bits"]) & _OVERRUN:
-                self.logged_overruns += 1
-            ours = mine.get(name)
-            mask = self._masks[name]
-            if ours is not None and _payload(ours) & mask == _payload(msg) & mask:
-                continue
-            n_bad += self._signal_diff(tick, t_s, name, ours, values, bad)
+            p = self._pending[name]
+            p.seq.append(self._seq)
+            self._seq += 1
+            p.row.append(tick)
+            p.t_s.append(t_s)
+            data = msg.data
+            ok = (not (msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id or msg.is_fd)
+                  and msg.dlc == FRAME_LENGTH and data is not None and len(data) == FRAME_LENGTH)  # fmt: skip
+            p.frame_ok.append(ok)
+            p.logged += data if ok else _ZEROS
+            ours = next((m for m in replayed if m.arbitration_id == msg.arbitration_id), None)
+            p.has_replayed.append(ours is not None)
+            p.replayed += ours.data if ours is not None else _ZEROS
+            self._entries += 1
         if seen:
             self.compared_ticks += 1
-        if n_bad:
-            self.mismatched_ticks += 1
-            if bad:
-                if self.first is None:
-                    self.first = bad[0]
-                room = self._keep - len(self.mismatches)
-                self.mismatches.extend(bad[: max(room, 0)])
-        return flat
+        if self._entries >= self._FLUSH_ENTRIES:
+            self._flush()
 
-    def _signal_diff(self, tick: int, t_s: float, name: str, ours: can.Message | None,
-                     values: dict[str, float], bad: list[Mismatch] | None) -> int:  # fmt: skip
-        """Count (and, into `bad` unless None, record) the signals outside their tolerance."""
-        mine = self._decode(ours) if ours is not None else None
-        n = 0
-        for sig in COMPARED[name]:
-            want = float(values[sig])
-            got = float(mine[sig]) if mine is not None else None
-            tol = self._tol[(name, sig)]
-            if got is not None:
-                err = abs(got - want)
-                self._max_error[(name, sig)] = max(self._max_error[(name, sig)], err)
-                if err <= tol:
-                    continue
-            self._signal_mismatches[(name, sig)] += 1
-            n += 1
-            if bad is None:
+    def finish(self) -> tuple[NDArray[np.int64], dict[str, NDArray[np.float64]]]:
+        """Check what is pending; the table rows with logged controller frames, and the logged
+        values per signal at those rows (NaN where the frame failed its checks or is absent)."""
+        self._flush()
+        blocks, self._logged_values = self._logged_values, []
+        if not blocks:
+            return np.zeros(0, dtype=np.int64), {sig: np.zeros(0) for sig in _SIGNALS}
+        return np.concatenate([r for r, _ in blocks]), {sig: np.concatenate([v[sig] for _, v in blocks]) for sig in _SIGNALS}
+
+    # -- the vectorised check -------------------------------------------------------------
+
+    def _flush(self) -> None:
+        if not self._entries:
+            return
+        bad_ticks: set[int] = set()
+        found: list[tuple[int, int, str, int, float | None]] = []  # (seq, signal index or -1, message, entry, got)
+        checked: dict[str, tuple[_Pending, NDArray[np.bool_], dict[str, NDArray[np.float64]]]] = {}
+        for name, p in self._pending.items():
+            if not p.row:
                 continue
-            detail = "" if got is not None else "the replay produced no such frame"
-            if sig == "fault_bits" and got is not None:
-                detail = f"replayed {fault_names(int(got)) or 'none'}, logged {fault_names(int(want)) or 'none'}"
-                if int(want) & _OVERRUN and not int(got) & _OVERRUN:
-                    detail += " (the logged controller overran its deadline: a replay cannot reproduce that)"
-            bad.append(Mismatch(tick, t_s, name, sig, got, want, tol, detail))
-        return n
+            n = len(p.row)
+            logged = np.frombuffer(bytes(p.logged), dtype=np.uint8).reshape(n, FRAME_LENGTH)
+            values, ok = self.codec.decode_many(name, logged)
+            ok &= np.asarray(p.frame_ok, dtype=bool)
+            self.undecodable += int(n - np.count_nonzero(ok))
+            self._compared_frames[name] += int(np.count_nonzero(ok))
+            if name == STATUS:
+                overrun = (values["fault_bits"].astype(np.int64) & _OVERRUN) != 0
+                self.logged_overruns += int(np.count_nonzero(ok & overrun))
+            has = np.asarray(p.has_replayed, dtype=bool)
+            ours = np.frombuffer(bytes(p.replayed), dtype="<u8")
+            mask = self._masks[name]
+            check = ok & ~(has & ((logged.view("<u8")[:, 0] & mask) == (ours & mask)))
+            for k in np.flatnonzero(~ok).tolist():
+                bad_ticks.add(p.row[k])
+                found.append((p.seq[k], -1, name, k, None))
+            if check.any():
+                mine, _ = self.codec.decode_many(name, ours.view(np.uint8).reshape(n, FRAME_LENGTH))
+                with_ours = check & has
+                for j, sig in enumerate(COMPARED[name]):
+                    err = np.abs(mine[sig] - values[sig])
+                    if with_ours.any():
+                        self._max_error[(name, sig)] = max(self._max_error[(name, sig)], float(err[with_ours].max()))
+                    bad = check & (~has | (err > self._tol[(name, sig)]))
+                    self._signal_mismatches[(name, sig)] += int(np.count_nonzero(bad))
+                    for k in np.flatnonzero(bad).tolist():
+                        bad_ticks.add(p.row[k])
+                        found.append((p.seq[k], j, name, k, float(mine[sig][k]) if has[k] else None))
+            checked[name] = (p, ok, values)
+        self.mismatched_ticks += len(bad_ticks)
+        # records in the order the frames came, each frame's signals in COMPARED order; built only for those kept
+        found.sort(key=lambda f: (f[0], f[1]))
+        room = max(self._keep - len(self.mismatches), 0)
+        for i, (_, j, name, k, got) in enumerate(found[: max(room, 1 if self.first is None else 0)]):
+            p, _, values = checked[name]
+            if j < 0:
+                rec = Mismatch(p.row[k], p.t_s[k], name, "(frame)", None, None, 0.0, "the logged frame fails the DBC/E2E checks")
+            else:
+                sig = COMPARED[name][j]
+                rec = self._record(p.row[k], p.t_s[k], name, sig, got, float(values[sig][k]), self._tol[(name, sig)])
+            if self.first is None:
+                self.first = rec
+            if i < room:
+                self.mismatches.append(rec)
+        self._logged_values.append(_logged_block(checked))
+        for p in self._pending.values():
+            p.clear()
+        self._entries = 0
+
+    def _record(self, tick: int, t_s: float, name: str, sig: str, got: float | None, want: float, tol: float) -> Mismatch:
+        detail = "" if got is not None else "the replay produced no such frame"
+        if sig == "fault_bits" and got is not None:
+            detail = f"replayed {fault_names(int(got)) or 'none'}, logged {fault_names(int(want)) or 'none'}"
+            if int(want) & _OVERRUN and not int(got) & _OVERRUN:
+                detail += " (the logged controller overran its deadline: a replay cannot reproduce that)"
+        return Mismatch(tick, t_s, name, sig, got, want, tol, detail)
 
     @property
     def matched(self) -> bool:
@@ -193,10 +251,6 @@ class FrameDiff:
         }
 
 
-def _payload(msg: can.Message) -> int:
-    return int.from_bytes(msg.data, "little")
-
-
 def _payload_mask(message: Any, signals: Sequence[str]) -> int:
     """The payload bits (little-endian integer of the 8 bytes) of Intel signals."""
     mask = 0
@@ -204,3 +258,19 @@ def _payload_mask(message: Any, signals: Sequence[str]) -> int:
         s = message.get_signal_by_name(name)
         mask |= ((1 << s.length) - 1) << s.start
     return mask
+
+
+_SIGNALS: tuple[str, ...] = tuple(sig for sigs in COMPARED.values() for sig in sigs)
+_ZEROS = bytes(FRAME_LENGTH)
+
+
+def _logged_block(checked: dict[str, tuple[_Pending, NDArray[np.bool_], dict[str, NDArray[np.float64]]]],
+                  ) -> tuple[NDArray[np.int64], dict[str, NDArray[np.float64]]]:  # fmt: skip
+    """The block's table rows with logged frames and, per signal, the logged value at each (NaN: none)."""
+    rows = np.unique(np.concatenate([np.asarray(p.row, dtype=np.int64) for p, _, _ in checked.values()]))
+    out = {sig: np.full(rows.size, np.nan) for sig in _SIGNALS}
+    for name, (p, ok, values) in checked.items():
+        at = np.searchsorted(rows, np.asarray(p.row, dtype=np.int64)[ok])
+        for sig in COMPARED[name]:
+            out[sig][at] = values[sig][ok]
+    return rows, out

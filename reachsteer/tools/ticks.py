@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import csv
 import math
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -69,6 +69,7 @@ NUMERIC_COLUMNS: tuple[str, ...] = (
     ("t_s", "frames_in") + tuple(c for c, _, _ in INPUT_COLUMNS) + OUTPUT_COLUMNS + tuple(c for c, _ in LOGGED_COLUMNS)
 )
 CSV_COLUMNS: tuple[str, ...] = NUMERIC_COLUMNS + ("mode_name", "fault_names")
+_LOGGED = frozenset(c for c, _ in LOGGED_COLUMNS)
 _NAN = math.nan
 
 
@@ -92,7 +93,8 @@ class TickTable:
 
     def __init__(self) -> None:
         self._chunks: list[dict[str, NDArray[np.float64]]] = []  # _CHUNK rows each
-        self._rows: list[list[Any]] = []  # [TickOutput, frames_in, input mappings, logged or None]
+        self._rows: list[list[Any]] = []  # [TickOutput, frames_in, input mappings]
+        self._logged: list[tuple[NDArray[np.int64], dict[str, NDArray[np.float64]]]] = []  # (rows, signal -> values)
         self._inputs = tuple(dict.fromkeys(msg for _, msg, _ in INPUT_COLUMNS))
         self._input_index = tuple((c, self._inputs.index(msg), sig) for c, msg, sig in INPUT_COLUMNS)
         self._cols: dict[str, NDArray[np.float64]] | None = None  # all rows, built when read
@@ -100,31 +102,29 @@ class TickTable:
     def __len__(self) -> int:
         return len(self._chunks) * self._CHUNK + len(self._rows)
 
-    def add(self, ctl: Controller, out: TickOutput, frames_in: int, logged: dict[str, float] | None = None) -> None:
+    def add(self, ctl: Controller, out: TickOutput, frames_in: int) -> None:
         values = ctl.monitor.values
-        self._rows.append([out, frames_in, tuple(values(msg) for msg in self._inputs), logged])
+        self._rows.append([out, frames_in, tuple(values(msg) for msg in self._inputs)])
         self._cols = None
         if len(self._rows) == self._CHUNK:
             self._chunks.append(self._build(self._rows))
             self._rows = []
 
-    def set_logged(self, row: int, logged: dict[str, float]) -> None:
-        """Fill the log's own controller values of an earlier row (they arrive after the tick)."""
+    def set_logged(self, rows: NDArray[np.int64], values: Mapping[str, NDArray[np.float64]]) -> None:
+        """The log's own controller values (by signal name) at earlier rows: they are known
+        only after the tick, and the replay's diff hands them over in blocks."""
         self._cols = None
-        chunk, i = divmod(row, self._CHUNK)
-        if chunk < len(self._chunks):
-            cols = self._chunks[chunk]
-            for c, sig in LOGGED_COLUMNS:
-                if sig in logged:
-                    cols[c][i] = logged[sig]
-        else:
-            r = self._rows[i]
-            r[3] = logged if r[3] is None else {**r[3], **logged}
+        self._logged.append((np.asarray(rows, dtype=np.int64), dict(values)))
 
     def _columns(self) -> dict[str, NDArray[np.float64]]:
         if self._cols is None:
             parts = self._chunks + [self._build(self._rows)]
-            self._cols = {name: np.concatenate([p[name] for p in parts]) for name in NUMERIC_COLUMNS}
+            cols = {name: np.concatenate([p[name] for p in parts]) for name in NUMERIC_COLUMNS if name not in _LOGGED}
+            for name, sig in LOGGED_COLUMNS:
+                col = cols[name] = np.full(len(self), _NAN)
+                for rows, values in self._logged:
+                    col[rows] = values[sig]
+            self._cols = cols
         return self._cols
 
     def _build(self, rows: list[list[Any]]) -> dict[str, NDArray[np.float64]]:
@@ -148,8 +148,6 @@ class TickTable:
         c["cmd_active"] = col(1.0 if o.active else 0.0 for o in outs)
         c["mode"] = col(int(o.mode) for o in outs)
         c["fault_bits"] = col(int(o.faults) for o in outs)
-        for name, sig in LOGGED_COLUMNS:
-            c[name] = col(_NAN if r[3] is None else r[3].get(sig, _NAN) for r in rows)
         return c
 
     def column(self, name: str) -> NDArray[np.float64]:

@@ -20,7 +20,7 @@ import pytest
 from reachsteer import cli
 from reachsteer.controller.can import CanCodec
 from reachsteer.controller.config import ControllerConfig, parse_config
-from reachsteer.controller.loop import COMMAND, Controller, TickOutput
+from reachsteer.controller.loop import COMMAND, STATUS, Controller, TickOutput
 from reachsteer.controller.models import Models, load_models
 from reachsteer.controller.safety import Mode
 from reachsteer.tools.replay import LogReplay, ReplayError, controller_factory, read_log, replay_log
@@ -250,6 +250,31 @@ def test_a_corrupted_logged_frame_is_a_mismatch(live, config, models, tmp_path: 
     bad.data[0] ^= 0xFF  # CRC byte
     diff = replay_log(write_log(msgs[:i] + [bad] + msgs[i + 1 :], tmp_path / "crc.blf"), config, models).diff
     assert diff["undecodable_frames"] == 1 and diff["first_mismatch"]["tick"] == 50
+
+
+def test_the_diff_checks_in_blocks_with_the_same_result(live, config, models, tmp_path: Path, monkeypatch) -> None:
+    """Two altered commands and a corrupted status frame, checked in blocks of 7 frames (the
+    frames of a tick never split): the same report, the same records in order, the same table."""
+    from reachsteer.tools.replay_diff import FrameDiff
+
+    _, outs, msgs = live
+    k = next(i for i, o in enumerate(outs) if o.active) + 4
+    altered = _altered(_altered(msgs, k, 0.01), k + 9, -0.02)
+    i = [j for j, m in enumerate(altered) if m.arbitration_id == CanCodec().spec(STATUS).frame_id][k + 2]
+    bad = altered[i].__copy__()
+    bad.data = bytearray(bad.data)
+    bad.data[3] ^= 0x10
+    log = write_log(altered[:i] + [bad] + altered[i + 1 :], tmp_path / "three.blf")
+    whole = replay_log(log, config, models, tolerance_lsb=0.0)
+    monkeypatch.setattr(FrameDiff, "_FLUSH_ENTRIES", 7)
+    blocks = replay_log(log, config, models, tolerance_lsb=0.0)
+    assert blocks.diff == whole.diff
+    assert whole.diff["mismatched_ticks"] == 3 and whole.diff["undecodable_frames"] == 1
+    assert [(m["tick"], m["signal"]) for m in whole.diff["mismatches"]] == [
+        (k, "delta_f_cmd_rad"), (k + 2, "(frame)"), (k + 9, "delta_f_cmd_rad")]  # fmt: skip
+    assert (blocks.write(tmp_path / "b")["ticks"].read_bytes() == whole.write(tmp_path / "w")["ticks"].read_bytes())
+    logged_mode = whole.table.column("log_mode")
+    assert np.isnan(logged_mode[k + 2]) and logged_mode[k + 1] == logged_mode[k + 3] == int(outs[k + 1].mode)
 
 
 def test_the_cli_exits_1_on_a_mismatch_and_names_it(live, models_dir, tmp_path: Path, capsys) -> None:

@@ -19,6 +19,8 @@ from typing import Mapping, NamedTuple
 
 import can
 import cantools
+import numpy as np
+from numpy.typing import NDArray
 from cantools.database.can import Message as DbcMessage
 from cantools.database.can import Signal as DbcSignal
 
@@ -293,6 +295,26 @@ class CanCodec:
         """All stateless checks, then SI values. Raises UnknownFrameError or a CanFrameError subclass."""
         frame = self.unpack(msg)
         return DecodedFrame(frame.spec.name, frame.counter, self.to_physical(frame))
+
+    def decode_many(self, name: str, frames: NDArray[np.uint8]) -> tuple[dict[str, NDArray[np.float64]], NDArray[np.bool_]]:
+        """`decode` of N frames of message `name` at once, for logs: frames[N, 8] payloads whose
+        frame type and DLC the caller checked. Returns the SI values of every payload signal
+        (float64; meaningless where the frame fails) and which frames pass the checks `decode`
+        makes (CRC, raw limits, enumerations). The same arithmetic as `decode`, so the same values."""
+        spec = self.spec(name)
+        data = np.ascontiguousarray(frames, dtype=np.uint8).reshape(-1, FRAME_LENGTH)
+        ok = e2e.frame_crc_many(spec._crc_start, data) == data[:, e2e.CRC_BYTE]
+        word = data.view("<u8")[:, 0]
+        layout = {n: (start, mask, sign) for n, start, mask, sign in spec._layout}
+        values: dict[str, NDArray[np.float64]] = {}
+        for sig, lo, hi, allowed, scale, offset, is_integer in spec._checks:
+            start, mask, sign = layout[sig]
+            r = ((word >> np.uint64(start)) & np.uint64(mask)).astype(np.int64)
+            if sign:
+                r -= (r & sign) << 1  # two's complement
+            ok &= np.isin(r, sorted(allowed)) if allowed is not None else (r >= lo) & (r <= hi)
+            values[sig] = r.astype(np.float64) if is_integer else r * scale + offset
+        return values, ok
 
     # -- transmit -----------------------------------------------------------------------
 

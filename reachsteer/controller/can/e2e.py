@@ -9,6 +9,9 @@ init 0xFF, final XOR 0xFF, check value 0x4B over b"123456789".
 
 from __future__ import annotations
 
+import numpy as np
+from numpy.typing import NDArray
+
 CRC8_POLY = 0x1D
 CRC8_INIT = 0xFF
 CRC8_XOR_OUT = 0xFF
@@ -59,6 +62,17 @@ def frame_crc(start: int, frame: bytes | bytearray) -> int:
     _, b1, b2, b3, b4, b5, b6, b7 = frame
     crc = pairs[(pairs[(pairs[(start ^ b1) << 8 | b2] ^ b3) << 8 | b4] ^ b5) << 8 | b6]
     return _TABLE[crc ^ b7] ^ CRC8_XOR_OUT
+
+
+_TABLE_NP = np.frombuffer(_TABLE, dtype=np.uint8)
+
+
+def frame_crc_many(start: int, frames: NDArray[np.uint8]) -> NDArray[np.uint8]:
+    """`frame_crc` of frames[N, 8] at once (log replay, log import)."""
+    crc = np.full(frames.shape[0], start, dtype=np.uint8)
+    for k in range(1, 8):
+        crc = _TABLE_NP[crc ^ frames[:, k]]
+    return crc ^ np.uint8(CRC8_XOR_OUT)
 
 
 def next_counter(counter: int) -> int:

@@ -3,10 +3,12 @@ import os
 import shutil
 
 import can
+import numpy as np
 import cantools
 import pytest
 from hypothesis import given, settings, strategies as st
 
+from reachsteer.controller.can import e2e
 from reachsteer.controller.can import (
     CanCodec,
     CanFrameError,
@@ -241,6 +243,29 @@ def test_random_frames_raise_only_contract_errors(arbitration_id, data, extended
     for name, value in decoded.values.items():
         s = spec.signals[name]
         assert s.minimum - 1e-9 <= value <= s.maximum + 1e-9
+
+
+@given(st.sampled_from(NAMES), st.lists(st.tuples(st.binary(min_size=8, max_size=8), st.booleans()), min_size=1, max_size=30))
+def test_decode_many_is_decode_on_each_frame(name, payloads):
+    """Random payloads, about half with their CRC set right (so the range checks are reached):
+    the same pass/fail and the same values as `decode`, bit for bit."""
+    spec = SHARED.spec(name)
+    frames = []
+    for data, fix_crc in payloads:
+        data = bytearray(data)
+        if fix_crc:
+            data[0] = e2e.frame_crc(spec._crc_start, data)
+        frames.append(bytes(data))
+    values, ok = SHARED.decode_many(name, np.frombuffer(b"".join(frames), dtype=np.uint8).reshape(-1, 8))
+    for k, data in enumerate(frames):
+        try:
+            want = SHARED.decode(can.Message(arbitration_id=spec.frame_id, is_extended_id=False, data=data)).values
+        except CanFrameError:
+            assert not ok[k]
+            continue
+        assert ok[k]
+        for sig, v in want.items():
+            assert float(v) == values[sig][k], sig
 
 
 # -- encode errors ----------------------------------------------------------------------
