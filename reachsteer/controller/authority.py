@@ -1,14 +1,17 @@
-"""Human-machine authority allocation (paper eqs 8-11).
+"""Human-machine authority allocation (paper eqs 8-11) and the intervention trigger.
 
 One implementation, imported by the runtime loop and by training, so both compute
 gamma identically. All functions are pure and broadcast over numpy arrays; the loop calls
 them on scalars every 10 ms, so they avoid numpy calls with a high fixed cost (np.clip,
-np.broadcast_shapes), without changing a bit of the result.
+np.broadcast_shapes), without changing a bit of the result. `InterventionTrigger` is the
+one piece with memory: the hysteresis on V_h that decides whether the machine intervenes.
 
 Sign convention: V_h < 0 is safe and more negative is safer; V_h > 0 is the CARS.
 """
 
 from __future__ import annotations
+
+import math
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -32,6 +35,13 @@ class AuthorityParams(BaseModel):
     gamma_min: float = Field(0.1, ge=0.0, le=1.0, description="eq 10 floor of the machine weight while intervening")
     vh_activation: float = Field(
         -10.0, le=0.0, description="V_h above which the machine intervenes (paper Table I triggers at -10)"
+    )
+    vh_release_margin: float = Field(
+        1.0,
+        ge=0.0,
+        le=5.0,
+        description="hysteresis: an intervention ends only once V_h falls below vh_activation - vh_release_margin "
+        "(docs/safety.md: rides through the V_h dips measured on simulated runs, doubled sensor noise included)",
     )
     vh_epsilon: float = Field(
         1e-3, gt=0.0, description="|V_h| below which CAI is taken as 0: the ratio of eq 9 is meaningless at the CARS boundary"
@@ -98,12 +108,40 @@ def blend(gamma_value: ArrayLike, u_m: ArrayLike, u_d: ArrayLike) -> F64:
     return g * _f64(u_m) + (1.0 - g) * _f64(u_d)
 
 
-def allocate(vh: ArrayLike, qh_driver: ArrayLike, p: AuthorityParams) -> tuple[F64, F64, F64]:
-    """(CAA, CAI, gamma) for the current state. gamma is 0 (the driver alone) while
-    V_h <= vh_activation, and follows eq 10 above it; non-finite V_h gives gamma 0, the
-    caller's fault handling decides what happens then."""
+def allocate(vh: ArrayLike, qh_driver: ArrayLike, p: AuthorityParams, intervening: ArrayLike) -> tuple[F64, F64, F64]:
+    """(CAA, CAI, gamma) for the current state. gamma follows eq 10 where `intervening` (the
+    trigger's decision, `InterventionTrigger`) and is 0 (the driver alone) elsewhere;
+    non-finite V_h gives gamma 0, the caller's fault handling decides what happens then."""
     v = _f64(vh)
     a = caa(v, p)
     i = cai(qh_driver, v, p)
-    g = np.where(np.isfinite(v) & (v > p.vh_activation), gamma(i, a, p), 0.0)
+    g = np.where(np.isfinite(v) & np.asarray(intervening, dtype=bool), gamma(i, a, p), 0.0)
     return a, i, g
+
+
+class InterventionTrigger:
+    """Whether the machine intervenes, with hysteresis: it starts when V_h rises above
+    vh_activation and ends only when V_h falls below vh_activation - vh_release_margin, so
+    V_h wandering around the threshold does not switch the intervention on and off.
+
+    `reset` (after a fault, without an obstacle, on a non-finite V_h) forgets a running
+    intervention: the next one needs V_h above vh_activation again.
+    """
+
+    def __init__(self, p: AuthorityParams) -> None:
+        self._enter = p.vh_activation
+        self._leave = p.vh_activation - p.vh_release_margin
+        self.intervening = False
+
+    def update(self, vh: float) -> bool:
+        """This tick's decision from this tick's V_h."""
+        if not math.isfinite(vh):
+            self.intervening = False
+        elif self.intervening:
+            self.intervening = not vh < self._leave
+        else:
+            self.intervening = vh > self._enter
+        return self.intervening
+
+    def reset(self) -> None:
+        self.intervening = False

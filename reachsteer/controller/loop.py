@@ -3,9 +3,10 @@ the latest checked inputs, `publish` sends the controller's own frames, `run` ke
 fixed rate on absolute deadlines of an injected clock.
 
 One tick: drain the receive queue (`bus.recv(timeout=0)` until empty, in this thread) ->
-input monitor -> obstacle-frame features -> V_h, Q_h(x, u_d) -> CAA, CAI, gamma (eqs 8-10)
--> machine action u_m (policy, or argmin of Q_h over the steering grid) -> blend (eq 11)
--> safety layer (modes, CARS shield, shaping from the measured angle, final gate) -> send.
+input monitor -> obstacle-frame features -> V_h -> intervention trigger (hysteresis) ->
+Q_h(x, u_d) -> CAA, CAI, gamma (eqs 8-10) -> machine action u_m (policy, or argmin of Q_h
+over the steering grid) -> blend (eq 11) -> safety layer (modes and hand-back, CARS shield,
+shaping from the measured angle, final gate) -> send.
 
 Nothing in a tick raises: an exception anywhere makes the command inactive with the
 INTERNAL_ERROR bit. `update` needs no bus, so a log replay drives `receive` and `update`
@@ -23,7 +24,7 @@ from typing import Any, Protocol
 import can
 import numpy as np
 
-from reachsteer.controller.authority import AuthorityParams, allocate, blend
+from reachsteer.controller.authority import AuthorityParams, InterventionTrigger, allocate, blend
 from reachsteer.controller.can.codec import CanCodec
 from reachsteer.controller.can.errors import RxFault
 from reachsteer.controller.can.monitor import InputMonitor
@@ -32,7 +33,7 @@ from reachsteer.controller.geometry import VH_FEATURES, vh_features
 from reachsteer.controller.logs import EventLog
 from reachsteer.controller.models import Inference, Models
 from reachsteer.controller.recorder import BusRecorder
-from reachsteer.controller.safety import INFORMATIONAL, CarsShield, FaultFlags, Mode, SafetyLayer
+from reachsteer.controller.safety import INFORMATIONAL, CarsShield, FaultFlags, Mode, SafetyLayer, finite_or_zero
 
 POSE, MOTION, DRIVER, SBW = "INS_Pose", "INS_Motion", "DRIVER_Input", "SBW_Feedback"
 CENTRE, SHAPE, ARMING = "PERCEPTION_ObstacleCentre", "PERCEPTION_ObstacleShape", "OPERATOR_Arming"
@@ -111,6 +112,7 @@ class Controller:
         self.monitor = InputMonitor(self.codec, config.monitor, REQUIRED_INPUTS)
         self.safety = SafetyLayer.from_config(config.safety, self.period_s)
         self._authority: AuthorityParams = config.authority
+        self._trigger = InterventionTrigger(config.authority)  # the one place the intervention decision lives
         self._use_policy = config.models.action_source == "policy"
         if self._use_policy and models.policy is None:
             raise ValueError("models.action_source is 'policy' but no policy network is loaded")
@@ -241,20 +243,23 @@ class Controller:
 
         nan = math.nan
         vh = qh_d = caa = cai = gamma = u_m = nan
-        # Without intervention the target is the driver's own angle (a NaN target is a fault).
-        target = driver["delta_d_rad"] if driver is not None else (measured if math.isfinite(measured) else 0.0)
+        # Without intervention the target is the driver's own angle, which a hand-back returns
+        # to (a NaN target is a fault).
+        target = driver["delta_d_rad"] if driver is not None else finite_or_zero(measured)
         intervene = False
         q_h = None
         if not faults & _REAL and self._obstacle_present:
             # No fault bit means every required input is valid, so none of these is None.
             vh, qh_d, caa, cai, gamma, u_m, faults = self._reachability(now_s, pose, motion, driver, measured, faults)
             if not faults & _REAL:
-                intervene = vh > self._authority.vh_activation
+                intervene = self._trigger.intervening
                 if intervene:
                     target = float(blend(gamma, u_m, driver["delta_d_rad"]))
                 q_h = self.inference.qh_grid
         else:
             self._u_m_prev_rad = None  # the machine action's history restarts after a gap
+        if faults & _REAL or not self._obstacle_present:
+            self._trigger.reset()  # so does the intervention: after a gap it needs V_h above the threshold again
 
         s = self.safety.update(
             armed=armed, intervene=intervene, faults=faults, measured_angle_rad=measured,
@@ -266,10 +271,11 @@ class Controller:
         )
 
     def _reachability(self, now_s: float, pose: Any, motion: Any, driver: Any, measured: float, faults: int):
-        """V_h, Q_h(x, u_d), CAA, CAI, gamma and u_m for a described obstacle and valid inputs.
+        """V_h, Q_h(x, u_d), CAA, CAI, gamma and u_m for a described obstacle and valid inputs;
+        steps the intervention trigger with this tick's V_h.
 
         The reachability action (argmin of Q_h over the steering grid) is computed only while
-        V_h asks for an intervention (u_m is NaN otherwise); its batch also holds Q_h(x, u_d)
+        the trigger says intervene (u_m is NaN otherwise); its batch also holds Q_h(x, u_d)
         when u_d lies inside the envelope, and the shield later reuses its grid rows (the
         Inference keeps them for this tick's state). The policy runs every tick: it needs
         its own previous action.
@@ -286,7 +292,8 @@ class Controller:
         try:
             inf.set_state(state, torque_d)
             vh = inf.vh()
-            if not self._use_policy and bound is not None and vh > self._authority.vh_activation:
+            intervening = self._trigger.update(vh)
+            if not self._use_policy and bound is not None and intervening:
                 best = self._argmin.least_unsafe(delta_d, bound, inf.qh_grid)
                 if best.error:
                     return vh, nan, nan, nan, nan, nan, faults | _MODEL_ERROR
@@ -298,10 +305,10 @@ class Controller:
             return nan, nan, nan, nan, nan, nan, faults | _MODEL_ERROR
         if not (math.isfinite(vh) and math.isfinite(qh_d)):
             return vh, qh_d, nan, nan, nan, nan, faults | _NONFINITE_OUTPUT
-        caa_a, cai_a, gamma_a = allocate(vh, qh_d, self._authority)
+        caa_a, cai_a, gamma_a = allocate(vh, qh_d, self._authority, intervening)
         caa, cai, gamma = float(caa_a), float(cai_a), float(gamma_a)
         if not self._use_policy:
-            u_m = best.target_rad if best is not None else delta_d if vh > self._authority.vh_activation else nan
+            u_m = best.target_rad if best is not None else delta_d if intervening else nan
             return vh, qh_d, caa, cai, gamma, u_m, faults
         u_prev = self._u_m_prev_rad if self._u_m_prev_rad is not None else measured
         try:
@@ -323,10 +330,10 @@ class Controller:
 
     def _fail_safe(self, now_s: float) -> TickOutput:
         """After an unexpected exception: FAULT through the safety layer, else by hand."""
-        sbw = self.monitor.values(SBW)
-        measured = sbw["delta_f_actual_rad"] if sbw is not None else 0.0
+        measured = finite_or_zero(self._measured_angle_rad())
         faults = FaultFlags.INTERNAL_ERROR
         mode = Mode.FAULT
+        self._trigger.reset()
         try:
             s = self.safety.update(
                 armed=False, intervene=False, faults=faults, measured_angle_rad=measured,
@@ -336,8 +343,7 @@ class Controller:
         except Exception as e:
             self.events.add("error", "tick_exception", now_s, key="fail_safe_exception", error=repr(e))
         nan = math.nan
-        return TickOutput(now_s, mode, False, measured if math.isfinite(measured) else 0.0, 0.0,
-                          nan, nan, nan, nan, nan, nan, faults)
+        return TickOutput(now_s, mode, False, measured, 0.0, nan, nan, nan, nan, nan, nan, faults)
 
     def _record(self, out: TickOutput) -> None:
         self.ticks += 1
@@ -377,8 +383,8 @@ class Controller:
                 "overrun_count": min(self.overruns, 0xFFFF),
             }, saturate=True))
             frames.append(enc(AUTHORITY, {
-                "v_h": _finite(out.vh), "q_h_driver": _finite(out.qh_driver),
-                "caa": _finite(out.caa), "cai": _finite(out.cai),
+                "v_h": finite_or_zero(out.vh), "q_h_driver": finite_or_zero(out.qh_driver),
+                "caa": finite_or_zero(out.caa), "cai": finite_or_zero(out.cai),
             }, saturate=True))
         except Exception as e:  # telemetry only; the command frame is already built
             self.events.add("error", "status_encode_error", out.t_s, error=repr(e))
@@ -395,9 +401,13 @@ class Controller:
             return self.inactive_command()
 
     def inactive_command(self) -> can.Message:
-        sbw = self.monitor.values(SBW)
-        angle = sbw["delta_f_actual_rad"] if sbw is not None else 0.0
+        angle = finite_or_zero(self._measured_angle_rad())
         return self.codec.encode(COMMAND, {"delta_f_cmd_rad": angle, "cmd_active": 0, "gamma": 0.0})
+
+    def _measured_angle_rad(self) -> float:
+        """The steer-by-wire's last valid measured angle; NaN before any."""
+        sbw = self.monitor.values(SBW)
+        return sbw["delta_f_actual_rad"] if sbw is not None else math.nan
 
     def publish(self, out: TickOutput) -> None:
         """Send this tick's frames; a failing send is SEND_ERROR on the next tick, never a raise."""
@@ -470,10 +480,6 @@ class Controller:
         except Exception as e:
             self.events.add("error", "final_command_send_error", self.clock.now(), error=repr(e))
         self.events.flush()
-
-
-def _finite(v: float) -> float:
-    return v if math.isfinite(v) else 0.0
 
 
 def _names(flags: FaultFlags) -> list[str]:

@@ -6,7 +6,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 from pydantic import ValidationError
 
-from reachsteer.controller.authority import AuthorityParams, allocate, blend, caa, cai, gamma
+from reachsteer.controller.authority import AuthorityParams, InterventionTrigger, allocate, blend, caa, cai, gamma
 
 P = AuthorityParams()
 finite = st.floats(-1e6, 1e6, allow_nan=False)
@@ -75,10 +75,47 @@ def test_blend_vector_actions():
     np.testing.assert_allclose(uf, [[0.0, -100.0], [1.0, 100.0]])
 
 
-def test_allocate_no_intervention_below_activation():
-    _, _, g = allocate(np.array([-20.0, -10.0, -9.9, 1.0, np.nan]), np.array([-20.0, -9.0, -9.0, 2.0, -1.0]), P)
-    assert g[0] == 0.0 and g[1] == 0.0 and g[4] == 0.0
+def test_allocate_gives_the_machine_weight_only_while_intervening():
+    vh, qh = np.array([-20.0, -10.5, -9.9, 1.0, np.nan]), np.array([-20.0, -9.0, -9.0, 2.0, -1.0])
+    _, _, g = allocate(vh, qh, P, np.array([False, True, True, True, True]))
+    assert g[0] == 0.0 and g[4] == 0.0  # not intervening; a NaN V_h never gets a weight
+    # inside the hysteresis band (-10.5 < vh_activation) eq 10 still holds while intervening
+    assert g[1] == pytest.approx(gamma(cai(-9.0, -10.5, P), caa(-10.5, P), P)) and g[1] >= P.gamma_min
     assert g[2] >= P.gamma_min and g[3] == pytest.approx(gamma(0.0, caa(1.0, P), P))
+    assert np.all(allocate(vh, qh, P, False)[2] == 0.0)
+
+
+def _trigger_run(vh: list[float], p: AuthorityParams = P) -> list[bool]:
+    trigger = InterventionTrigger(p)
+    return [trigger.update(v) for v in vh]
+
+
+def test_trigger_enters_above_the_activation_and_leaves_below_the_release_threshold():
+    act, m = P.vh_activation, P.vh_release_margin
+    assert m > 0.0
+    vh = [act - 0.01, act, act + 0.01, act - 0.01, act - m + 0.01, act - m, act - m - 0.01, act - 0.01, act + 0.01]
+    assert _trigger_run(vh) == [False, False, True, True, True, True, False, False, True]
+
+
+def test_trigger_holds_through_noise_around_the_threshold():
+    rng = np.random.default_rng(3)
+    noise = 0.4 * P.vh_release_margin
+    vh = P.vh_activation + rng.uniform(-noise, noise, 500)
+    vh[0] = P.vh_activation + 0.01  # enters on the first tick
+    out = _trigger_run(list(vh))
+    assert all(out)  # one intervention, no chatter
+    without = _trigger_run(list(vh), AuthorityParams(vh_release_margin=0.0))
+    assert sum(a != b for a, b in zip(without[1:], without[:-1])) > 50  # what the margin prevents
+
+
+def test_trigger_forgets_on_reset_and_on_a_nonfinite_vh():
+    trigger = InterventionTrigger(P)
+    band = P.vh_activation - 0.5 * P.vh_release_margin
+    assert trigger.update(P.vh_activation + 1.0) and trigger.update(band)
+    for forget in (trigger.reset, lambda: trigger.update(math.nan)):
+        assert trigger.update(P.vh_activation + 1.0)
+        forget()
+        assert not trigger.intervening and not trigger.update(band)  # needs V_h above the activation again
 
 
 def test_params_validation_names_the_field():
@@ -88,6 +125,9 @@ def test_params_validation_names_the_field():
         AuthorityParams(vh_activation=-20.0, c_caa=15.0)
     with pytest.raises(ValidationError, match="extra"):
         AuthorityParams(gama_min=0.1)
+    for bad in (-0.1, 6.0):
+        with pytest.raises(ValidationError, match="vh_release_margin"):
+            AuthorityParams(vh_release_margin=bad)
 
 
 # The loop calls the authority functions on scalars, training on arrays: both must give the same bits.
@@ -109,10 +149,10 @@ def test_scalar_calls_give_the_bits_of_the_array_call(pairs):
     vh = np.array([p[0] for p in pairs])
     qh = np.array([p[1] for p in pairs])
     with np.errstate(invalid="ignore"):  # 0 * inf in the blend of the non-finite edges
-        arrays = allocate(vh, qh, P)
+        arrays = allocate(vh, qh, P, vh > P.vh_activation)
         u_f = blend(arrays[2], qh, vh)
         for k, (v, q) in enumerate(pairs):
-            scalars = allocate(v, q, P)
+            scalars = allocate(v, q, P, v > P.vh_activation)
             for s, a in zip(scalars, arrays):
                 assert np.ndim(s) == 0 and _same_bits(np.float64(s), a[k])
             assert _same_bits(np.float64(blend(float(scalars[2]), q, v)), u_f[k])

@@ -15,6 +15,7 @@ from hypothesis import strategies as st
 
 from reachsteer.controller.can import e2e
 from reachsteer.controller.config import parse_config
+from reachsteer.controller.geometry import VH_FEATURES
 from reachsteer.controller.loop import Controller, REQUIRED_INPUTS
 from reachsteer.controller.models import load_models
 from reachsteer.controller.safety import FaultFlags, Mode
@@ -162,6 +163,117 @@ def test_reachability_action_only_while_intervening(models) -> None:
         assert out.qh_driver == pytest.approx(ref["qh"], abs=2e-5)
         assert out.gamma == pytest.approx(ref["gamma"], abs=2e-5)
         assert sorted(calls) == ["_qh_grid", "_qh_one", "_vh"]
+    finally:
+        r.close()
+
+
+# -- intervention trigger (hysteresis) and hand-back, end to end ------------------------------
+
+
+def _set_vh(r: Rig, vh: float) -> None:
+    """Move the car along the obstacle's axis to where the fixture's V_h = w_x x_rel + w_v vx + c is `vh`."""
+    v = r.vehicle.values
+    rest = om.W_VH[VH_FEATURES.index("vx_mps")] * v["INS_Motion"]["vx_mps"] + om.C_VH
+    x_rel = (vh - rest) / om.W_VH[VH_FEATURES.index("x_rel_m")]
+    v["INS_Pose"]["x_m"] = v["PERCEPTION_ObstacleCentre"]["obstacle_x_m"] + x_rel
+
+
+def _switches(outs) -> int:
+    active = np.array([o.mode is Mode.ACTIVE for o in outs])
+    return int(np.sum(active[1:] != active[:-1]))
+
+
+@pytest.mark.parametrize("margin", [1.0, 0.0])
+def test_vh_wandering_around_the_threshold_does_not_chatter(models, margin: float) -> None:
+    r = make_rig(models, models={"action_source": "reachability"}, authority={"vh_release_margin": margin})
+    try:
+        act = r.ctl.config.authority.vh_activation
+        _set_vh(r, act + 0.5)
+        assert r.run(RECOVERY + 5)[-1].mode is Mode.ACTIVE
+        outs = []
+        for k in range(200):  # +-0.6 around the threshold, period 0.2 s: noise inside the 1.0 margin
+            _set_vh(r, act + 0.6 * math.sin(2 * math.pi * k / 20))
+            outs.append(r.tick())
+        vh = np.array([o.vh for o in outs])
+        assert vh.min() < act - 0.5 and vh.max() > act + 0.5  # it did cross the threshold, often
+        if margin == 0.0:  # without hysteresis: the chatter the margin prevents
+            assert _switches(outs) > 10
+            return
+        assert all(o.mode is Mode.ACTIVE and o.faults == FaultFlags.NONE for o in outs)  # no hand-back either
+        assert all(o.gamma > 0.0 and math.isfinite(o.u_m_rad) for o in outs)  # eq 10 and the argmin in the band
+        _set_vh(r, act - 1.5)  # now below the release threshold: one hand-back, then the driver
+        after = r.run(30)
+        assert after[0].faults & FaultFlags.HANDBACK or after[0].mode is Mode.STANDBY
+        assert after[-1].mode is Mode.STANDBY and _switches(after) == 1
+        assert math.isnan(after[-1].u_m_rad) and after[-1].gamma == 0.0
+    finally:
+        r.close()
+
+
+def _handback_rig(models) -> tuple[Rig, list]:
+    """ACTIVE with a large machine weight, then V_h drops below the release threshold."""
+    r = make_rig(models, authority={"gamma_min": 0.5})
+    r.vehicle.values["DRIVER_Input"]["delta_d_rad"] = 0.1
+    act = r.ctl.config.authority.vh_activation
+    _set_vh(r, act + 1.0)
+    before = r.run(RECOVERY + 60)
+    assert before[-1].mode is Mode.ACTIVE and before[-1].gamma >= 0.5
+    _set_vh(r, act - r.ctl.config.authority.vh_release_margin - 1.0)
+    return r, before
+
+
+def test_the_handback_brings_the_command_to_the_driver_without_a_step(models) -> None:
+    r, before = _handback_rig(models)
+    try:
+        driver = r.ctl.monitor.values("DRIVER_Input")["delta_d_rad"]  # as decoded
+        gap = abs(before[-1].command_angle_rad - driver)
+        assert gap > 10 * MAX_STEP  # what the release would have jumped without a hand-back
+        outs = r.run(40)
+        handing = [o for o in outs if o.faults & FaultFlags.HANDBACK]
+        n = len(handing)
+        assert n >= 10 and all(o.mode is Mode.ACTIVE and o.active for o in outs[:n])  # the hand-back comes first
+        assert all(o.gamma == 0.0 and o.target_angle_rad == driver for o in handing)
+        commands = np.array([before[-1].command_angle_rad] + [o.command_angle_rad for o in handing])
+        assert np.all(np.abs(np.diff(commands)) <= MAX_STEP + 1e-12)
+        tolerance = r.ctl.config.safety.modes.handback_tolerance_rad
+        assert abs(commands[-1] - driver) <= tolerance <= MAX_STEP  # the step the release leaves
+        assert outs[n].mode is Mode.STANDBY and not outs[n].active and outs[n].faults == FaultFlags.NONE
+        # on the bus: active frames with gamma 0 while handing back, then inactive ones
+        cmds = r.decoded("REACHSTEER_Command")[-40:]
+        assert all(c["cmd_active"] == 1 and c["gamma"] == 0.0 for c in cmds[:n])
+        assert all(c["cmd_active"] == 0 for c in cmds[n:])
+        assert abs(cmds[n - 1]["delta_f_cmd_rad"] - driver) <= MAX_STEP + 1e-4  # one DBC LSB
+    finally:
+        r.close()
+
+
+def test_a_fault_during_the_handback_lets_go_at_once(models) -> None:
+    r, _ = _handback_rig(models)
+    try:
+        assert all(o.faults & FaultFlags.HANDBACK for o in r.run(3))
+        r.vehicle.values["SBW_Feedback"]["sbw_status"] = 3  # the steer-by-wire reports FAULT
+        out = r.tick()
+        assert out.mode is Mode.FAULT and not out.active and out.faults & FaultFlags.ACTUATOR_FAULT
+        assert r.decoded("REACHSTEER_Command")[-1]["cmd_active"] == 0
+    finally:
+        r.close()
+
+
+def test_after_a_fault_an_intervention_needs_vh_above_the_threshold_again(models) -> None:
+    r = make_rig(models)
+    try:
+        act = r.ctl.config.authority.vh_activation
+        _set_vh(r, act + 0.5)
+        r.run(RECOVERY + 5)
+        _set_vh(r, act - 0.5)  # inside the band: the intervention goes on
+        assert r.run(5)[-1].mode is Mode.ACTIVE
+        r.vehicle.values["SBW_Feedback"]["sbw_status"] = 3
+        assert r.tick().mode is Mode.FAULT
+        r.vehicle.values["SBW_Feedback"]["sbw_status"] = 1
+        outs = r.run(RECOVERY + 5)
+        assert outs[-1].mode is Mode.STANDBY and outs[-1].gamma == 0.0  # still in the band, but not re-entered
+        _set_vh(r, act + 0.5)
+        assert r.run(2)[-1].mode is Mode.ACTIVE
     finally:
         r.close()
 

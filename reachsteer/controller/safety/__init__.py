@@ -6,7 +6,7 @@ Pure numpy/python, one `SafetyLayer.update` per 10 ms tick. See docs/safety.md.
 from reachsteer.controller.safety.config import SafetyConfig
 from reachsteer.controller.safety.faults import INFORMATIONAL, FaultFlags, fault_bits
 from reachsteer.controller.safety.gate import SafetyGate
-from reachsteer.controller.safety.layer import SafetyLayer, SafetyOutput
+from reachsteer.controller.safety.layer import SafetyLayer, SafetyOutput, finite_or_zero
 from reachsteer.controller.safety.limits import (
     Envelope,
     SteerLimits,
@@ -39,6 +39,7 @@ __all__ = [
     "SteerLimits",
     "SteerLimitsConfig",
     "fault_bits",
+    "finite_or_zero",
     "lat_accel_angle_limit_rad",
     "steady_state_lat_accel_mps2",
 ]

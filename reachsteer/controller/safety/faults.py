@@ -23,12 +23,15 @@ class FaultFlags(IntFlag):
     CONFIG = 1 << 8  # the runtime lacks something the configuration requires (e.g. shield without Q_h)
     INTERNAL_ERROR = 1 << 9  # an unexpected exception inside the tick (logged with its message)
     # Informational: reported, never a reason for FAULT.
+    HANDBACK = 1 << 12  # ACTIVE after the intervention ended: the command returns to the driver's angle
     POLICY_FALLBACK = 1 << 13  # the policy's output was not finite: u_m is the argmin of Q_h over the grid
     SHIELD_ACTIVE = 1 << 14  # the CARS shield replaced the blended target this tick
     ENGAGE_BLOCKED = 1 << 15  # intervention wanted, but the measured angle is outside the envelope
 
 
-INFORMATIONAL = FaultFlags.POLICY_FALLBACK | FaultFlags.SHIELD_ACTIVE | FaultFlags.ENGAGE_BLOCKED
+INFORMATIONAL = (
+    FaultFlags.HANDBACK | FaultFlags.POLICY_FALLBACK | FaultFlags.SHIELD_ACTIVE | FaultFlags.ENGAGE_BLOCKED
+)
 
 
 def fault_bits(flags: FaultFlags | int) -> FaultFlags:

@@ -6,6 +6,10 @@ only: CARS shield -> shaping from the measured angle -> final gate. Anything tha
 goes wrong on the way makes this tick's command inactive, raises its fault bit and
 puts the mode machine in FAULT at once. It never raises on numeric input (NaN, inf,
 huge values); a Q_h callable that raises is a MODEL_ERROR.
+
+When the intervention ends the layer hands back: it stays ACTIVE with the driver's angle
+as target, so the shaper brings the command there at the rate limit, and lets go once the
+command is within the hand-back tolerance of it (or after handback_max_ticks).
 """
 
 from __future__ import annotations
@@ -16,7 +20,7 @@ import math
 from reachsteer.controller.safety.config import SafetyConfig
 from reachsteer.controller.safety.faults import FaultFlags
 from reachsteer.controller.safety.gate import SafetyGate
-from reachsteer.controller.safety.limits import Envelope
+from reachsteer.controller.safety.limits import ANGLE_TOL_RAD, Envelope
 from reachsteer.controller.safety.modes import Mode, ModeMachine, ModeParams
 from reachsteer.controller.safety.shaping import CommandShaper
 from reachsteer.controller.safety.shield import CarsShield, QhBatch, ShieldParams
@@ -29,6 +33,12 @@ _MODEL_ERROR = int(FaultFlags.MODEL_ERROR)
 _SHIELD_ACTIVE = int(FaultFlags.SHIELD_ACTIVE)
 _ENVELOPE_REJECT = int(FaultFlags.ENVELOPE_REJECT)
 _ENGAGE_BLOCKED = int(FaultFlags.ENGAGE_BLOCKED)
+_HANDBACK = int(FaultFlags.HANDBACK)
+
+
+def finite_or_zero(value: float) -> float:
+    """The value, or 0.0 when it is NaN/inf: what an inactive frame or a telemetry signal carries."""
+    return value if math.isfinite(value) else 0.0
 
 
 @dataclasses.dataclass(frozen=True, slots=True)
@@ -49,7 +59,13 @@ class SafetyLayer:
         *,
         shaper: CommandShaper | None = None,
     ) -> None:
+        if mode_params.handback_tolerance_rad > envelope.max_step_rad + ANGLE_TOL_RAD:
+            raise ValueError(
+                f"safety.modes.handback_tolerance_rad ({mode_params.handback_tolerance_rad}) exceeds one rate step "
+                f"(max_rate_radps x period = {envelope.max_step_rad:g} rad): the release would be a larger step"
+            )
         self.envelope = envelope
+        self._tolerance_rad = mode_params.handback_tolerance_rad
         self._modes = ModeMachine(mode_params)
         self._shield = CarsShield(shield_params) if shield_params.enabled else None
         self._shaper = shaper if shaper is not None else CommandShaper(envelope)
@@ -82,10 +98,11 @@ class SafetyLayer:
     ) -> SafetyOutput:
         """One tick.
 
-        armed: operator enable request. intervene: V_h above the activation threshold.
-        faults: what the service found this tick (inputs, models, deadline, bus).
-        target_angle_rad: the blended u_f front-wheel angle. q_h: Q_h at the current
-        state for a batch of angles (required when the shield is enabled).
+        armed: operator enable request. intervene: the service's intervention trigger
+        (V_h with hysteresis). faults: what the service found this tick (inputs, models,
+        deadline, bus). target_angle_rad: the blended u_f front-wheel angle while
+        intervening, the driver's angle otherwise (what a hand-back returns to). q_h: Q_h
+        at the current state for a batch of angles (required when the shield is enabled).
         """
         flags = int(faults)
         # Checked here too, whatever the service found: a NaN must never reach the shaper as a start.
@@ -95,11 +112,16 @@ class SafetyLayer:
             flags |= _INPUT_INVALID
         bound = self.envelope.angle_bound_rad(vx_mps)
         engage_ok = bound is not None and abs(measured_angle_rad) <= bound
-        mode = self._modes.step(armed=armed, intervene=intervene, faults=flags, engage_ok=engage_ok)
+        mode = self._modes.step(
+            armed=armed, intervene=intervene, faults=flags, engage_ok=engage_ok,
+            at_driver=self._at_driver(target_angle_rad, bound),
+        )  # fmt: skip
 
         target = target_angle_rad
         command: float | None = None
         if mode is Mode.ACTIVE:
+            if self._modes.handing_back:
+                flags |= _HANDBACK
             if not self._commanding:
                 self._shaper.reset(measured_angle_rad)
             if self._shield is not None and bound is not None:
@@ -127,7 +149,7 @@ class SafetyLayer:
         self._commanding = command is not None
         if command is None:
             self._gate.release()
-            command_out = measured_angle_rad if math.isfinite(measured_angle_rad) else 0.0
+            command_out = finite_or_zero(measured_angle_rad)
         else:
             command_out = command
         return SafetyOutput(
@@ -137,3 +159,11 @@ class SafetyLayer:
             target_angle_rad=float(target),
             faults=FaultFlags(flags | int(self._modes.latched)),
         )
+
+    def _at_driver(self, driver_angle_rad: float, bound: float | None) -> bool:
+        """The last command lies within the hand-back tolerance of the driver's angle, clipped
+        into the envelope: a driver beyond the envelope is as close as a command may come."""
+        last = self._shaper.last_rad
+        if not self._commanding or last is None or bound is None:
+            return False
+        return abs(last - min(max(driver_angle_rad, -bound), bound)) <= self._tolerance_rad  # False for NaN

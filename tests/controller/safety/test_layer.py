@@ -14,7 +14,7 @@ from reachsteer.controller.safety import (
     Envelope,
     FaultFlags,
     Mode,
-    ModeParams,
+    ModeConfig,
     SafetyConfig,
     SafetyLayer,
     SafetyOutput,
@@ -38,7 +38,7 @@ def bound_rad(vx: float) -> float:
 
 
 def make_layer(shield: ShieldParams = NO_SHIELD, shaper: CommandShaper | None = None) -> SafetyLayer:
-    return SafetyLayer(Envelope(LIMITS, PERIOD_S), ModeParams(recovery_ticks=N), shield, shaper=shaper)
+    return SafetyLayer(Envelope(LIMITS, PERIOD_S), ModeConfig(recovery_ticks=N).build(), shield, shaper=shaper)
 
 
 class Car:
@@ -308,7 +308,9 @@ def test_random_ticks_never_raise_and_never_leave_the_envelope(shield_on: bool, 
         if tick_fault:
             assert out.mode is Mode.FAULT
         if out.active:
-            assert armed and intervene and healthy_run >= N
+            # blending, or handing back after an active tick (never a hand-back without one)
+            assert armed and (intervene or prev_active is not None) and healthy_run >= N
+            assert bool(out.faults & FaultFlags.HANDBACK) is (not intervene)
             ref = prev_active if prev_active is not None else measured
             assert abs(out.command_angle_rad - ref) <= STEP + 1e-9
             assert math.isfinite(vx) and abs(vx) <= LIMITS.max_speed_mps

@@ -1,5 +1,6 @@
 """Modes: the transition table of docs/safety.md, read from the document and checked row by row
-through the whole safety layer, plus invariants over random tick sequences."""
+through the whole safety layer, plus invariants over random tick sequences. The hand-back's
+own rules (rate, tolerance, time limit) are in test_handback.py."""
 
 from __future__ import annotations
 
@@ -16,8 +17,8 @@ from reachsteer.controller.safety import (
     Envelope,
     FaultFlags,
     Mode,
+    ModeConfig,
     ModeMachine,
-    ModeParams,
     SafetyLayer,
     SafetyOutput,
     ShieldParams,
@@ -25,11 +26,14 @@ from reachsteer.controller.safety import (
 )
 
 DOC = Path(__file__).resolve().parents[3] / "docs" / "safety.md"
-HEADER = "| from | armed | healthy | fault | intervene | engage_ok | to |"
-COLUMNS = ("armed", "healthy", "fault", "intervene", "engage_ok")
+HEADER = "| from | armed | healthy | fault | intervene | engage_ok | handed_back | to |"
+COLUMNS = ("armed", "healthy", "fault", "intervene", "engage_ok", "handed_back")
 N = 3  # recovery_ticks in these tests
+HANDBACK_MAX = 4  # handback_max_ticks in these tests
 VX = 10.0  # bound 0.252 rad with the default limits
 INSIDE, OUTSIDE = 0.0, 0.4  # measured angles inside / outside the envelope at VX
+AWAY_RAD = 0.1  # a driver's angle this far from the last command: not handed back (tolerance 0.008)
+INFO_BITS = ("ENGAGE_BLOCKED", "HANDBACK")  # informational bits a row's "to" may name
 
 
 def read_table() -> list[dict[str, str]]:
@@ -49,7 +53,8 @@ TABLE = read_table()
 
 def make_layer() -> SafetyLayer:
     env = Envelope(SteerLimitsConfig().build(), 0.01)
-    return SafetyLayer(env, ModeParams(recovery_ticks=N), ShieldParams(enabled=False, q_margin=0.0, grid_points=3))
+    modes = ModeConfig(recovery_ticks=N, handback_max_ticks=HANDBACK_MAX).build()
+    return SafetyLayer(env, modes, ShieldParams(enabled=False, q_margin=0.0, grid_points=3))
 
 
 def tick(
@@ -59,16 +64,21 @@ def tick(
     intervene: bool = False,
     fault: bool = False,
     engage_ok: bool = True,
+    handed_back: bool = True,
     fault_source: str = "service",
 ) -> SafetyOutput:
-    """fault_source: how a fault arrives: a bit from the service, or a NaN the layer finds itself."""
+    """fault_source: how a fault arrives: a bit from the service, or a NaN the layer finds itself.
+    handed_back: the target (the driver's angle when not intervening) is the last command, or
+    AWAY_RAD from it."""
+    last = layer._shaper.last_rad if layer.mode is Mode.ACTIVE else None
+    target = 0.0 if last is None else last if handed_back else last + AWAY_RAD
     return layer.update(
         armed=armed,
         intervene=intervene,
         faults=FaultFlags.INPUT_TIMEOUT if fault and fault_source == "service" else FaultFlags.NONE,
         measured_angle_rad=math.nan if fault and fault_source == "measured" else INSIDE if engage_ok else OUTSIDE,
         vx_mps=math.nan if fault and fault_source == "speed" else VX,
-        target_angle_rad=math.nan if fault and fault_source == "target" else 0.0,
+        target_angle_rad=math.nan if fault and fault_source == "target" else target,
     )
 
 
@@ -105,6 +115,12 @@ def _active(layer: SafetyLayer) -> None:
         tick(layer, armed=True, intervene=True)
 
 
+def _active_handing_back(layer: SafetyLayer) -> None:
+    _active(layer)
+    for _ in range(HANDBACK_MAX - 1):  # the next tick is the last one the time limit allows
+        assert tick(layer, armed=True, handed_back=False).faults == FaultFlags.HANDBACK
+
+
 def _fault_fresh(layer: SafetyLayer) -> None:
     _active(layer)
     tick(layer, armed=True, intervene=True, fault=True)
@@ -126,7 +142,7 @@ PRE_STATES: dict[tuple[str, bool], list[Callable[[SafetyLayer], None]]] = {
     ("OFF", False): [_off_fresh],
     ("OFF", True): [_off_counting, _off_long],
     ("STANDBY", True): [_standby],
-    ("ACTIVE", True): [_active],
+    ("ACTIVE", True): [_active, _active_handing_back],
     ("FAULT", False): [_fault_fresh],
     ("FAULT", True): [_fault_recovering, _fault_while_off],
 }
@@ -143,8 +159,9 @@ def _matching_rows(mode: str, values: dict[str, bool]) -> list[dict[str, str]]:
 def _cases() -> list[tuple[str, bool, dict[str, bool]]]:
     out = []
     for (mode, healthy), _ in PRE_STATES.items():
-        for armed, fault, intervene, engage_ok in itertools.product((False, True), repeat=4):
-            values = dict(armed=armed, healthy=healthy, fault=fault, intervene=intervene, engage_ok=engage_ok)
+        for armed, fault, intervene, engage_ok, handed_back in itertools.product((False, True), repeat=5):
+            values = dict(armed=armed, healthy=healthy, fault=fault, intervene=intervene, engage_ok=engage_ok,
+                          handed_back=handed_back)  # fmt: skip
             out.append((mode, healthy, values))
     return out
 
@@ -154,7 +171,8 @@ def test_table_is_read_and_well_formed() -> None:
     allowed = {"yes", "no", "–"}
     for row in TABLE:
         assert row["from"] in Mode.__members__, row
-        assert row["to"].split(" + ")[0] in Mode.__members__, row
+        to_mode, *extra = row["to"].split(" + ")
+        assert to_mode in Mode.__members__ and set(extra) <= set(INFO_BITS), row
         assert all(row[c] in allowed for c in COLUMNS), row
         if row["fault"] == "yes":
             assert row["to"] == "FAULT", row
@@ -186,11 +204,13 @@ def test_documented_transition(mode: str, healthy: bool, values: dict[str, bool]
             intervene=values["intervene"],
             fault=values["fault"],
             engage_ok=values["engage_ok"],
+            handed_back=values["handed_back"],
             fault_source=fault_source,
         )
         assert out.mode is Mode[to_mode], (setup.__name__, row)
         assert out.active is (out.mode is Mode.ACTIVE)
-        assert bool(out.faults & FaultFlags.ENGAGE_BLOCKED) is ("ENGAGE_BLOCKED" in extra)
+        for name in INFO_BITS:
+            assert bool(out.faults & FaultFlags[name]) is (name in extra), (setup.__name__, row, name)
         if values["fault"]:
             assert out.faults & FAULT_SOURCES[fault_source]
 
@@ -239,38 +259,41 @@ def test_latched_faults_are_reported_until_fault_is_left() -> None:
 
 
 def test_unnamed_fault_bits_are_faults() -> None:
-    machine = ModeMachine(ModeParams(recovery_ticks=1))
-    machine.step(armed=True, intervene=True, faults=FaultFlags.NONE, engage_ok=True)
+    machine = ModeMachine(ModeConfig(recovery_ticks=1).build())
+    machine.step(armed=True, intervene=True, faults=FaultFlags.NONE, engage_ok=True, at_driver=False)
     assert machine.mode is Mode.ACTIVE
-    assert machine.step(armed=True, intervene=True, faults=FaultFlags(1 << 20), engage_ok=True) is Mode.FAULT
-    assert machine.step(armed=True, intervene=True, faults=FaultFlags.SHIELD_ACTIVE, engage_ok=True) is Mode.ACTIVE
+    assert machine.step(armed=True, intervene=True, faults=FaultFlags(1 << 20), engage_ok=True, at_driver=False) is Mode.FAULT
+    for info in (FaultFlags.SHIELD_ACTIVE, FaultFlags.HANDBACK):
+        assert machine.step(armed=True, intervene=True, faults=info, engage_ok=True, at_driver=False) is Mode.ACTIVE
 
 
 FAULT_BITS = st.sampled_from(
     [FaultFlags.NONE] * 6
     + [FaultFlags.INPUT_TIMEOUT, FaultFlags.MODEL_ERROR, FaultFlags.SHIELD_ACTIVE, FaultFlags(1 << 20)]
 )
-TICK = st.tuples(st.booleans(), st.booleans(), FAULT_BITS, st.booleans())
+# armed, intervene, faults, engage_ok, at_driver (mostly not: hand-backs that run to the time limit)
+TICK = st.tuples(st.booleans(), st.booleans(), FAULT_BITS, st.booleans(), st.sampled_from([False] * 3 + [True]))
 
 
-@given(recovery_ticks=st.integers(1, 6), ticks=st.lists(TICK, max_size=200))
+@given(recovery_ticks=st.integers(1, 6), handback_max=st.integers(1, 5), ticks=st.lists(TICK, max_size=200))
 def test_no_path_reaches_active_without_arming_and_n_healthy_ticks(
-    recovery_ticks: int, ticks: list[tuple[bool, bool, FaultFlags, bool]]
+    recovery_ticks: int, handback_max: int, ticks: list[tuple[bool, bool, FaultFlags, bool, bool]]
 ) -> None:
-    machine = ModeMachine(ModeParams(recovery_ticks=recovery_ticks))
+    machine = ModeMachine(ModeConfig(recovery_ticks=recovery_ticks, handback_max_ticks=handback_max).build())
     healthy_run = 0  # consecutive ticks without a fault bit, counted here
+    handback_run = 0  # consecutive ACTIVE ticks without intervention, counted here
     latched = FaultFlags.NONE
     prev = Mode.OFF
-    for armed, intervene, faults, engage_ok in ticks:
+    for armed, intervene, faults, engage_ok, at_driver in ticks:
         real = FaultFlags(int(faults) & ~int(FaultFlags.SHIELD_ACTIVE | FaultFlags.ENGAGE_BLOCKED))
         healthy_run = 0 if real else healthy_run + 1
-        mode = machine.step(armed=armed, intervene=intervene, faults=faults, engage_ok=engage_ok)
+        mode = machine.step(armed=armed, intervene=intervene, faults=faults, engage_ok=engage_ok, at_driver=at_driver)
         if real:
             assert mode is Mode.FAULT
         if mode in (Mode.STANDBY, Mode.ACTIVE):
             assert armed and healthy_run >= recovery_ticks
         if mode is Mode.ACTIVE:
-            assert intervene and (prev is Mode.ACTIVE or engage_ok)
+            assert (intervene and (prev is Mode.ACTIVE or engage_ok)) or (prev is Mode.ACTIVE and not at_driver)
         if mode is Mode.FAULT and not real:
             assert prev is Mode.FAULT and healthy_run < recovery_ticks
         if mode is Mode.OFF:
@@ -281,8 +304,11 @@ def test_no_path_reaches_active_without_arming_and_n_healthy_ticks(
             if not armed or healthy_run < recovery_ticks:
                 assert mode is Mode.OFF
             else:
-                want_active = intervene and (prev is Mode.ACTIVE or engage_ok)
-                assert mode is (Mode.ACTIVE if want_active else Mode.STANDBY)
+                blend = intervene and (prev is Mode.ACTIVE or engage_ok)
+                hand_back = not intervene and prev is Mode.ACTIVE and not at_driver and handback_run < handback_max
+                assert mode is (Mode.ACTIVE if blend or hand_back else Mode.STANDBY)
+        handback_run = handback_run + 1 if mode is Mode.ACTIVE and not intervene else 0
+        assert machine.handing_back is (handback_run > 0) and machine.handback_ticks == handback_run
         if mode is Mode.FAULT:
             latched = (latched if prev is Mode.FAULT else FaultFlags.NONE) | real
         else:
