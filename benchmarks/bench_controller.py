@@ -126,10 +126,11 @@ class _Setup:
         self.car.shutdown()
 
 
-def _bare(inf: Inference, n: int, tick_calls: bool, grid: np.ndarray) -> np.ndarray:
+def _bare(inf: Inference, n: int, tick_calls: bool, grid: np.ndarray, state: np.ndarray) -> np.ndarray:
     out = np.empty(n)
     pc = time.perf_counter_ns
     for i in range(n):
+        inf.set_state(state, 100.0)  # a new tick: the Q_h grid is evaluated whole (Inference keeps it per state)
         t = pc()
         inf.vh()
         inf.qh(0.01)
@@ -170,8 +171,9 @@ def free_running(models, ticks: int, bus_kind: str) -> dict:
             tick[i + j] = (pc() - t) * 1e-9
             modes[out.mode] += 1
             shield_ticks += bool(out.faults & out.faults.SHIELD_ACTIVE)
-        bare3.append(_bare(inf, n // 4, False, grid))
-        bare_tick.append(_bare(inf, n // 4, True, grid))
+        state = ctl._state.copy()
+        bare3.append(_bare(inf, n // 4, False, grid, state))
+        bare_tick.append(_bare(inf, n // 4, True, grid, state))
         i += n
     s.close()
     b3, bt = np.concatenate(bare3), np.concatenate(bare_tick)
@@ -215,7 +217,7 @@ def soak(models, seconds: float) -> dict:
             count[0] = c + 1
         s.queue_inputs()
         if c % 20 == 10:  # bare inference in the same run, in the slack
-            bare.append(_bare(inf, 5, True, grid))
+            bare.append(_bare(inf, 5, True, grid, ctl._state.copy()))
 
     freeze_gc()
     ctl.run(should_stop=lambda: clock.now() >= t_end, on_slack=slack)

@@ -25,6 +25,7 @@ Nothing is sent anywhere unless a `transmit` bus is given: the replay itself nev
 
 from __future__ import annotations
 
+import gc
 import json
 import math
 import time
@@ -32,8 +33,8 @@ from bisect import bisect_right
 from collections import Counter
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
-from pathlib import Path
 from itertools import islice
+from pathlib import Path
 from operator import itemgetter
 from typing import Any, Literal
 
@@ -43,6 +44,7 @@ from reachsteer.controller.can import CanCodec, CanFrameError
 from reachsteer.controller.config import ControllerConfig
 from reachsteer.controller.loop import COMMAND, STATUS, Controller, TickOutput
 from reachsteer.controller.models import Models
+from reachsteer.controller.rt import collect_young
 from reachsteer.tools.replay_diff import FrameDiff
 from reachsteer.tools.ticks import TickTable, decisions
 
@@ -213,6 +215,7 @@ class LogReplay:
                     self.transmit.send(msg)
                 except can.CanError:
                     self.counts["transmit_errors"] += 1
+        collect_young()
         if self.on_tick is not None:
             self.on_tick(len(self.table))
         return out, frames
@@ -392,7 +395,16 @@ class LogReplay:
 
     def run(self, messages: Iterable[can.Message]) -> ReplayResult:
         wall0 = time.perf_counter()
-        (self._commands if self.ticks == "commands" else self._grid)(messages)
+        # As in the live loop: no automatic cyclic collection (a generation-2 pass over the
+        # growing tick table costs tens of ms, every few hundred ticks); the young generations
+        # are collected between ticks only if something made cycles.
+        automatic_gc = gc.isenabled()
+        gc.disable()
+        try:
+            (self._commands if self.ticks == "commands" else self._grid)(messages)
+        finally:
+            if automatic_gc:
+                gc.enable()
         self.table.set_logged(*self.diff.finish())
         wall_s = time.perf_counter() - wall0
         if self.counts["frames"] == 0:

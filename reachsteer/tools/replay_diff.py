@@ -67,6 +67,10 @@ class _Pending:
         self.has_replayed: list[bool] = []
 
 
+# a message's block after its check: entries, which logged frames pass, their values, the replayed values (if decoded)
+_Checked = tuple[_Pending, NDArray[np.bool_], dict[str, NDArray[np.float64]], dict[str, NDArray[np.float64]] | None]
+
+
 class FrameDiff:
     """Collects the comparison of every tick that has logged controller frames.
 
@@ -155,13 +159,15 @@ class FrameDiff:
     def _flush(self) -> None:
         if not self._entries:
             return
-        bad_ticks: set[int] = set()
-        found: list[tuple[int, int, str, int, float | None]] = []  # (seq, signal index or -1, message, entry, got)
-        checked: dict[str, tuple[_Pending, NDArray[np.bool_], dict[str, NDArray[np.float64]]]] = {}
+        # per failing (frame, signal): arrival order, signal index (-1: the frame), message, entry
+        found: list[tuple[NDArray[np.int64], int, str, NDArray[np.int64]]] = []
+        bad_rows: list[NDArray[np.int64]] = []
+        checked: dict[str, _Checked] = {}
         for name, p in self._pending.items():
             if not p.row:
                 continue
             n = len(p.row)
+            rows, seq = np.asarray(p.row, dtype=np.int64), np.asarray(p.seq, dtype=np.int64)
             logged = np.frombuffer(bytes(p.logged), dtype=np.uint8).reshape(n, FRAME_LENGTH)
             values, ok = self.codec.decode_many(name, logged)
             ok &= np.asarray(p.frame_ok, dtype=bool)
@@ -174,9 +180,10 @@ class FrameDiff:
             ours = np.frombuffer(bytes(p.replayed), dtype="<u8")
             mask = self._masks[name]
             check = ok & ~(has & ((logged.view("<u8")[:, 0] & mask) == (ours & mask)))
-            for k in np.flatnonzero(~ok).tolist():
-                bad_ticks.add(p.row[k])
-                found.append((p.seq[k], -1, name, k, None))
+            undecodable = np.flatnonzero(~ok)
+            found.append((seq[undecodable], -1, name, undecodable))
+            bad_rows.append(rows[undecodable])
+            mine = None
             if check.any():
                 mine, _ = self.codec.decode_many(name, ours.view(np.uint8).reshape(n, FRAME_LENGTH))
                 with_ours = check & has
@@ -184,22 +191,25 @@ class FrameDiff:
                     err = np.abs(mine[sig] - values[sig])
                     if with_ours.any():
                         self._max_error[(name, sig)] = max(self._max_error[(name, sig)], float(err[with_ours].max()))
-                    bad = check & (~has | (err > self._tol[(name, sig)]))
-                    self._signal_mismatches[(name, sig)] += int(np.count_nonzero(bad))
-                    for k in np.flatnonzero(bad).tolist():
-                        bad_ticks.add(p.row[k])
-                        found.append((p.seq[k], j, name, k, float(mine[sig][k]) if has[k] else None))
-            checked[name] = (p, ok, values)
-        self.mismatched_ticks += len(bad_ticks)
+                    bad = np.flatnonzero(check & (~has | (err > self._tol[(name, sig)])))
+                    self._signal_mismatches[(name, sig)] += int(bad.size)
+                    found.append((seq[bad], j, name, bad))
+                    bad_rows.append(rows[bad])
+            checked[name] = (p, ok, values, mine)
+        self.mismatched_ticks += int(np.unique(np.concatenate(bad_rows)).size) if bad_rows else 0
         # records in the order the frames came, each frame's signals in COMPARED order; built only for those kept
-        found.sort(key=lambda f: (f[0], f[1]))
         room = max(self._keep - len(self.mismatches), 0)
-        for i, (_, j, name, k, got) in enumerate(found[: max(room, 1 if self.first is None else 0)]):
-            p, _, values = checked[name]
+        wanted = max(room, 1 if self.first is None else 0)
+        # each array is in arrival order, so its first `wanted` hold every candidate
+        order = sorted((int(q), j, name, int(k)) for seqs, j, name, ks in found for q, k in zip(seqs[:wanted], ks[:wanted]))
+        for i, (_, j, name, k) in enumerate(order[:wanted]):
+            p, _, values, mine = checked[name]
             if j < 0:
-                rec = Mismatch(p.row[k], p.t_s[k], name, "(frame)", None, None, 0.0, "the logged frame fails the DBC/E2E checks")
+                rec = Mismatch(p.row[k], p.t_s[k], name, "(frame)", None, None, 0.0,
+                               "the logged frame fails the DBC/E2E checks")  # fmt: skip
             else:
                 sig = COMPARED[name][j]
+                got = float(mine[sig][k]) if mine is not None and p.has_replayed[k] else None
                 rec = self._record(p.row[k], p.t_s[k], name, sig, got, float(values[sig][k]), self._tol[(name, sig)])
             if self.first is None:
                 self.first = rec
@@ -264,12 +274,11 @@ _SIGNALS: tuple[str, ...] = tuple(sig for sigs in COMPARED.values() for sig in s
 _ZEROS = bytes(FRAME_LENGTH)
 
 
-def _logged_block(checked: dict[str, tuple[_Pending, NDArray[np.bool_], dict[str, NDArray[np.float64]]]],
-                  ) -> tuple[NDArray[np.int64], dict[str, NDArray[np.float64]]]:  # fmt: skip
+def _logged_block(checked: dict[str, _Checked]) -> tuple[NDArray[np.int64], dict[str, NDArray[np.float64]]]:
     """The block's table rows with logged frames and, per signal, the logged value at each (NaN: none)."""
-    rows = np.unique(np.concatenate([np.asarray(p.row, dtype=np.int64) for p, _, _ in checked.values()]))
+    rows = np.unique(np.concatenate([np.asarray(p.row, dtype=np.int64) for p, _, _, _ in checked.values()]))
     out = {sig: np.full(rows.size, np.nan) for sig in _SIGNALS}
-    for name, (p, ok, values) in checked.items():
+    for name, (p, ok, values, _) in checked.items():
         at = np.searchsorted(rows, np.asarray(p.row, dtype=np.int64)[ok])
         for sig in COMPARED[name]:
             out[sig][at] = values[sig][ok]

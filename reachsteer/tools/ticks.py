@@ -157,29 +157,31 @@ class TickTable:
         return {name: self.column(name) for name in NUMERIC_COLUMNS}
 
     def write_csv(self, path: str | Path) -> Path:
-        """Numbers in Python's shortest round-trip form, so two identical runs give identical bytes."""
+        """Numbers in Python's shortest round-trip form, so two identical runs give identical bytes.
+        Built column by column (a replay of an hour writes 360,000 rows); no cell needs quoting."""
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
         built = self._columns()
-        cols = [built[name].tolist() for name in NUMERIC_COLUMNS]
-        i_mode, i_bits = NUMERIC_COLUMNS.index("mode"), NUMERIC_COLUMNS.index("fault_bits")
-        ints = {NUMERIC_COLUMNS.index(n) for n in ("frames_in", "cmd_active", "mode", "fault_bits", "sbw_status",
-                                                     "obstacle_valid", "enable_request")}  # fmt: skip
+        cells = [_cells(built[name].tolist(), name in _INT_COLUMNS) for name in NUMERIC_COLUMNS]
+        modes = {int(m): m.name for m in Mode}
+        cells.append([modes[int(v)] for v in built["mode"].tolist()])
+        bits = built["fault_bits"].astype(np.int64)
+        names = {int(b): fault_names(int(b)) for b in np.unique(bits)}
+        cells.append([names[b] for b in bits.tolist()])
         with path.open("w", newline="", encoding="utf-8") as f:
-            w = csv.writer(f, lineterminator="\n")
-            w.writerow(CSV_COLUMNS)
-            for row in zip(*cols):
-                cells: list[Any] = [_cell(v, i in ints) for i, v in enumerate(row)]
-                cells.append(Mode(int(row[i_mode])).name)
-                cells.append(fault_names(int(row[i_bits])))
-                w.writerow(cells)
+            f.write(",".join(CSV_COLUMNS) + "\n")
+            f.writelines(",".join(row) + "\n" for row in zip(*cells))
         return path
 
 
-def _cell(v: float, integer: bool) -> str:
-    if v != v:  # NaN: nothing known
-        return ""
-    return str(int(v)) if integer else repr(v)
+_INT_COLUMNS = frozenset(("frames_in", "cmd_active", "mode", "fault_bits", "sbw_status", "obstacle_valid", "enable_request"))
+
+
+def _cells(values: list[float], integer: bool) -> list[str]:
+    """Empty for NaN (nothing known), else the integer or the shortest round-trip float."""
+    if integer:
+        return [str(int(v)) if v == v else "" for v in values]
+    return [repr(v) if v == v else "" for v in values]
 
 
 def read_csv(path: str | Path) -> dict[str, NDArray[np.float64]]:

@@ -296,7 +296,9 @@ class CanCodec:
         frame = self.unpack(msg)
         return DecodedFrame(frame.spec.name, frame.counter, self.to_physical(frame))
 
-    def decode_many(self, name: str, frames: NDArray[np.uint8]) -> tuple[dict[str, NDArray[np.float64]], NDArray[np.bool_]]:
+    def decode_many(
+        self, name: str, frames: NDArray[np.uint8]
+    ) -> tuple[dict[str, NDArray[np.float64]], NDArray[np.bool_]]:
         """`decode` of N frames of message `name` at once, for logs: frames[N, 8] payloads whose
         frame type and DLC the caller checked. Returns the SI values of every payload signal
         (float64; meaningless where the frame fails) and which frames pass the checks `decode`
