@@ -54,7 +54,7 @@ FAULT_AT_S = 1.6
 # half of the driver's own mean steering (M.N.S.A.D., the simulator summary's mnsad_after_event;
 # definition in docs/vsim.md, Summary). Measured with the shipped networks, 20 driver-noise seeds
 # (benchmarks/measure_intervention.py): (b) 0.33-0.34, 0.30-0.36 at friction 0.75 / 0.9, 4x the
-# noise or in the demo's scene over 6 s; (a) 1.4-1.5; (b) with gamma_min 0.9 (takes over) 0.78.
+# noise or in the demo's scene over 6 s; (a) 1.4-1.5; (b) with gamma_min 0.9 (takes over) 1.0.
 MNSAD_SMALL_MAX = 0.5
 
 # One of each injected fault on a required input; the window outlasts every timeout (5 cycles).
