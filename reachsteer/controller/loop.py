@@ -258,15 +258,17 @@ class Controller:
                 q_h = self.inference.qh_grid
         else:
             self._u_m_prev_rad = None  # the machine action's history restarts after a gap
-        if faults & _REAL or not self._obstacle_present:
-            self._trigger.reset()  # so does the intervention: after a gap it needs V_h above the threshold again
 
         s = self.safety.update(
             armed=armed, intervene=intervene, faults=faults, measured_angle_rad=measured,
             vx_mps=vx, target_angle_rad=target, q_h=q_h,
         )
-        return TickOutput(
-            now_s, s.mode, s.active, s.command_angle_rad, gamma if s.active else 0.0,
+        if s.mode is Mode.FAULT or not self._obstacle_present:
+            # so does the intervention: after a gap it needs V_h above the threshold again; FAULT
+            # also covers what the safety layer found (shield, shaping, gate) and its recovery
+            self._trigger.reset()
+        return TickOutput(  # gamma 0 while handing back: the machine adds no action of its own
+            now_s, s.mode, s.active, s.command_angle_rad, gamma if s.active and intervene else 0.0,
             vh, qh_d, caa, cai, u_m, s.target_angle_rad, s.faults,
         )
 
@@ -330,7 +332,10 @@ class Controller:
 
     def _fail_safe(self, now_s: float) -> TickOutput:
         """After an unexpected exception: FAULT through the safety layer, else by hand."""
-        measured = finite_or_zero(self._measured_angle_rad())
+        try:
+            measured = finite_or_zero(self._measured_angle_rad())
+        except Exception:  # the exception may have come from the monitor itself
+            measured = 0.0
         faults = FaultFlags.INTERNAL_ERROR
         mode = Mode.FAULT
         self._trigger.reset()

@@ -199,7 +199,7 @@ class Inference:
     def qh_grid(self, delta_f_rad: NDArray[np.float64]) -> NDArray[np.float32]:
         kept = self._kept_q
         angles = delta_f_rad[1:].tobytes()
-        if angles == self._kept_angles:
+        if angles == self._kept_angles and len(delta_f_rad) == self.grid_rows:  # b"": also a 1-angle batch
             kept[0] = self.qh(float(delta_f_rad[0]))
             return kept
         self._qh_grid.x[:, _QH_DELTA] = delta_f_rad

@@ -278,6 +278,46 @@ def test_after_a_fault_an_intervention_needs_vh_above_the_threshold_again(models
         r.close()
 
 
+def test_a_fault_of_the_safety_layer_also_resets_the_trigger(models) -> None:
+    """The shield's Q_h fails once (a MODEL_ERROR the safety layer finds, not the service): after
+    the recovery, V_h still inside the hysteresis band does not resume the intervention."""
+    r = make_rig(models)
+    try:
+        act = r.ctl.config.authority.vh_activation
+        _set_vh(r, act + 0.5)
+        r.run(RECOVERY + 5)
+        _set_vh(r, act - 0.5)
+        assert r.run(5)[-1].mode is Mode.ACTIVE
+        r.ctl.inference.qh_grid = lambda angles: np.full(len(angles), np.nan, dtype=np.float32)
+        out = r.tick()
+        assert out.mode is Mode.FAULT and out.faults & FaultFlags.MODEL_ERROR
+        del r.ctl.inference.qh_grid
+        outs = r.run(RECOVERY + 5)
+        assert outs[-1].vh < act and outs[-1].mode is Mode.STANDBY and not outs[-1].active
+        _set_vh(r, act + 0.5)
+        assert r.run(2)[-1].mode is Mode.ACTIVE
+    finally:
+        r.close()
+
+
+def test_the_obstacle_vanishing_during_an_intervention_hands_back_without_a_fault(models) -> None:
+    """Perception stops describing the obstacle while ACTIVE: no Q_h can be computed, yet that
+    is no CONFIG fault; the command returns to the driver at the rate limit and lets go."""
+    r, before = _handback_rig(models)
+    try:
+        for name in ("PERCEPTION_ObstacleCentre", "PERCEPTION_ObstacleShape"):
+            r.vehicle.values[name]["obstacle_valid"] = 0
+        outs = r.run(40)
+        assert all(o.mode is not Mode.FAULT and not o.faults & ~FaultFlags.HANDBACK for o in outs)
+        handing = [o for o in outs if o.faults & FaultFlags.HANDBACK]
+        assert handing and all(o.active and o.gamma == 0.0 for o in handing)
+        commands = np.array([before[-1].command_angle_rad] + [o.command_angle_rad for o in handing])
+        assert np.all(np.abs(np.diff(commands)) <= MAX_STEP + 1e-12)
+        assert outs[-1].mode is Mode.STANDBY and not outs[-1].active
+    finally:
+        r.close()
+
+
 def test_reachability_source_needs_no_policy(tmp_path: Path) -> None:
     m = load_models(om.write_default_models(tmp_path, with_policy=False), require_policy=False)
     r = Rig(m, config(models={"action_source": "reachability"}))
@@ -530,6 +570,18 @@ def test_even_a_broken_safety_layer_gives_an_inactive_command(rig: Rig, monkeypa
     out = rig.tick()
     assert out.mode is Mode.FAULT and not out.active and out.faults & FaultFlags.INTERNAL_ERROR
     assert rig.decoded("REACHSTEER_Command")[-1]["cmd_active"] == 0
+
+
+def test_a_tick_never_raises_even_when_the_monitor_itself_is_broken(rig: Rig, monkeypatch) -> None:
+    rig.run(RECOVERY + 2)
+
+    def broken(name):
+        raise RuntimeError("broken monitor")
+
+    monkeypatch.setattr(rig.ctl.monitor, "values", broken)
+    out = rig.ctl.update(1.0)
+    assert out.mode is Mode.FAULT and not out.active and out.faults & FaultFlags.INTERNAL_ERROR
+    assert out.command_angle_rad == 0.0
 
 
 # -- random traffic: the loop never raises, never leaves the envelope, sends only its IDs ----

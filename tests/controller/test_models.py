@@ -196,6 +196,21 @@ def test_qh_grid_keeps_its_rows_for_the_state(models_dir: Path) -> None:
     assert calls == [6, 1, 6, 6, 6]
 
 
+def test_qh_grid_keeps_nothing_for_a_batch_of_another_size(models_dir: Path) -> None:
+    """Rows 1.. of a one-angle batch are empty, as the kept rows are right after set_state:
+    that must not return the rows kept for the previous state."""
+    m = load_models(models_dir, require_policy=False)
+    inf, fresh = Inference(m, 6), Inference(m, 6)
+    rng = np.random.default_rng(5)
+    inf.set_state(rng.normal(size=len(VH_FEATURES)), 10.0)
+    inf.qh_grid(np.linspace(-0.2, 0.2, 6))
+    state = rng.normal(size=len(VH_FEATURES))
+    inf.set_state(state, 10.0)
+    fresh.set_state(state, 10.0)
+    got = inf.qh_grid(np.array([0.05]))
+    np.testing.assert_allclose(got, np.full(6, fresh.qh(0.05)), rtol=1e-6, atol=1e-7)  # one angle, broadcast
+
+
 def _counting(run, calls: list[int], rows: int):
     def wrapped():
         calls.append(rows)

@@ -11,6 +11,7 @@ by a rounding error. Scaling is applied only here; callers see SI values.
 from __future__ import annotations
 
 import functools
+import io
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -192,13 +193,16 @@ def _message_spec(message: DbcMessage, nodes: frozenset[str]) -> MessageSpec:
 
 
 @functools.lru_cache(maxsize=8)
-def _load_contract(path: str, mtime_ns: int, size: int) -> tuple[tuple[MessageSpec, ...], frozenset[str]]:
-    """The checked message specs and node names of a DBC file. Parsed once per file version
-    (path, modification time, size): a log replay builds a codec at every restart it finds,
-    and a parse costs about 10 ms. The specs are immutable, so codecs can share them."""
+def _load_contract(path: str, text: bytes) -> tuple[tuple[MessageSpec, ...], frozenset[str]]:
+    """The checked message specs and node names of a DBC file. Parsed once per content, not per
+    modification time and size (rsync -a, tar and cp -p keep the time; an edit may keep the
+    size): a log replay builds a codec at every restart it finds, and a parse costs about
+    10 ms, reading and comparing the file some microseconds. The specs are immutable, so
+    codecs can share them."""
+    string = io.TextIOWrapper(io.BytesIO(text), encoding="cp1252", errors="replace").read()  # as load_file opens a .dbc
     try:
-        db = cantools.database.load_file(path, database_format="dbc", strict=True)
-    except (OSError, cantools.database.UnsupportedDatabaseFormatError) as exc:
+        db = cantools.database.load_string(string, database_format="dbc", strict=True)
+    except cantools.database.UnsupportedDatabaseFormatError as exc:
         raise DbcContractError(f"{path}: {exc}") from exc
     nodes = frozenset(n.name for n in db.nodes)
     specs = tuple(_message_spec(m, nodes) for m in db.messages)
@@ -223,10 +227,10 @@ class CanCodec:
             dbc_path = default_dbc_path()
         self.dbc_path = Path(dbc_path)
         try:
-            st = self.dbc_path.stat()
+            text = self.dbc_path.read_bytes()
         except OSError as exc:
             raise DbcContractError(f"{self.dbc_path}: {exc}") from exc
-        specs, nodes = _load_contract(str(self.dbc_path.resolve()), st.st_mtime_ns, st.st_size)
+        specs, nodes = _load_contract(str(self.dbc_path), text)
         if node not in nodes:
             raise DbcContractError(f"node {node!r} is not defined in {self.dbc_path} (nodes: {sorted(nodes)})")
         self.node = node

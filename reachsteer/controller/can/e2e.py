@@ -68,7 +68,7 @@ _TABLE_NP = np.frombuffer(_TABLE, dtype=np.uint8)
 
 
 def frame_crc_many(start: int, frames: NDArray[np.uint8]) -> NDArray[np.uint8]:
-    """`frame_crc` of frames[N, 8] at once (log replay, log import)."""
+    """`frame_crc` of frames[N, 8] at once (the log replay's diff)."""
     crc = np.full(frames.shape[0], start, dtype=np.uint8)
     for k in range(1, 8):
         crc = _TABLE_NP[crc ^ frames[:, k]]

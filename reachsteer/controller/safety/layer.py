@@ -102,7 +102,8 @@ class SafetyLayer:
         (V_h with hysteresis). faults: what the service found this tick (inputs, models,
         deadline, bus). target_angle_rad: the blended u_f front-wheel angle while
         intervening, the driver's angle otherwise (what a hand-back returns to). q_h: Q_h
-        at the current state for a batch of angles (required when the shield is enabled).
+        at the current state for a batch of angles (required when the shield is enabled,
+        except during a hand-back: without it the shield is skipped there).
         """
         flags = int(faults)
         # Checked here too, whatever the service found: a NaN must never reach the shaper as a start.
@@ -126,7 +127,10 @@ class SafetyLayer:
                 self._shaper.reset(measured_angle_rad)
             if self._shield is not None and bound is not None:
                 if q_h is None:
-                    flags |= _CONFIG
+                    # A hand-back without Q_h (the obstacle is no longer described) has nothing to
+                    # check its return to the driver's angle against; an intervention must have it.
+                    if not self._modes.handing_back:
+                        flags |= _CONFIG
                 else:
                     result = self._shield.apply(target, bound, q_h)
                     if result.error:

@@ -324,3 +324,22 @@ def test_codecs_of_one_dbc_share_its_parse_but_not_their_counters(tmp_path):
     path.write_text("not a dbc")
     with pytest.raises(DbcContractError):
         CanCodec(path)
+
+
+def test_a_replaced_dbc_of_the_same_size_and_time_is_read_again(tmp_path):
+    """rsync -a, tar and cp -p keep the modification time: a new contract of the same length
+    installed that way must not be served from the parse of the old one."""
+    path = tmp_path / "contract.dbc"
+    shutil.copy(dbc_path(), path)
+    old = CanCodec(path)
+    text = path.read_text()
+    cycle = 'BA_ "GenMsgCycleTime" BO_ 160 10;'
+    assert cycle in text
+    new = tmp_path / "contract.dbc.new"
+    new.write_text(text.replace(cycle, 'BA_ "GenMsgCycleTime" BO_ 160 20;'))
+    st = path.stat()
+    os.utime(new, ns=(st.st_atime_ns, st.st_mtime_ns))
+    os.replace(new, path)
+    assert path.stat().st_size == st.st_size and path.stat().st_mtime_ns == st.st_mtime_ns
+    assert old.spec("REACHSTEER_Command").cycle_time_s == 0.01
+    assert CanCodec(path).spec("REACHSTEER_Command").cycle_time_s == 0.02
