@@ -138,6 +138,7 @@ class Controller:
         self._u_m_prev_rad: float | None = None
         self._obstacle: tuple[float, float, float, float, float] | None = None  # x, y, yaw, a, b
         self._obstacle_present = False
+        self._obstacle_id: int | None = None
         self._obstacle_consistent_s: float | None = None
         # How long the two obstacle frames may disagree: the monitor's timeout of the shape frame.
         self._obstacle_mismatch_limit_s = self.codec.spec(SHAPE).cycle_time_s * config.monitor.timeout_cycles
@@ -203,6 +204,9 @@ class Controller:
         if centre is None or shape is None:
             return 0  # already an input fault
         if centre["obstacle_id"] == shape["obstacle_id"] and centre["obstacle_valid"] == shape["obstacle_valid"]:
+            if centre["obstacle_id"] != self._obstacle_id:
+                self._obstacle_id = centre["obstacle_id"]
+                self._trigger.reset()  # another obstacle: its own V_h decides afresh whether to intervene
             self._obstacle_consistent_s = now_s
             self._obstacle_present = bool(centre["obstacle_valid"])
             self._obstacle = (
@@ -263,9 +267,10 @@ class Controller:
             armed=armed, intervene=intervene, faults=faults, measured_angle_rad=measured,
             vx_mps=vx, target_angle_rad=target, q_h=q_h,
         )
-        if s.mode is Mode.FAULT or not self._obstacle_present:
+        if s.mode in (Mode.FAULT, Mode.OFF) or not self._obstacle_present:
             # so does the intervention: after a gap it needs V_h above the threshold again; FAULT
-            # also covers what the safety layer found (shield, shaping, gate) and its recovery
+            # also covers what the safety layer found (shield, shaping, gate) and its recovery,
+            # OFF a disarmed controller (re-arming is a new engagement)
             self._trigger.reset()
         return TickOutput(  # gamma 0 while handing back: the machine adds no action of its own
             now_s, s.mode, s.active, s.command_angle_rad, gamma if s.active and intervene else 0.0,

@@ -300,6 +300,33 @@ def test_a_fault_of_the_safety_layer_also_resets_the_trigger(models) -> None:
         r.close()
 
 
+@pytest.mark.parametrize("event", ["disarm", "new_obstacle"])
+def test_a_new_engagement_needs_vh_above_the_threshold(models, event: str) -> None:
+    """Intervening with V_h inside the hysteresis band: disarming and re-arming, or another
+    obstacle (a new id), ends the intervention (by a hand-back while armed) instead of resuming it."""
+    r = make_rig(models)
+    try:
+        act = r.ctl.config.authority.vh_activation
+        _set_vh(r, act + 0.5)
+        r.run(RECOVERY + 5)
+        _set_vh(r, act - 0.5)
+        assert r.run(5)[-1].mode is Mode.ACTIVE  # inside the band: the intervention holds
+        if event == "disarm":
+            r.vehicle.values["OPERATOR_Arming"]["enable_request"] = 0
+            assert r.run(30)[-1].mode is Mode.OFF  # the arming frame's cycle is longer than a tick
+            r.vehicle.values["OPERATOR_Arming"]["enable_request"] = 1
+        else:
+            for name in ("PERCEPTION_ObstacleCentre", "PERCEPTION_ObstacleShape"):
+                r.vehicle.values[name]["obstacle_id"] = 8
+        outs = r.run(RECOVERY + 40)
+        assert not any(o.mode is Mode.ACTIVE and not o.faults & FaultFlags.HANDBACK for o in outs)
+        assert outs[-1].mode is Mode.STANDBY and not outs[-1].active and outs[-1].vh < act
+        _set_vh(r, act + 0.5)
+        assert r.run(2)[-1].mode is Mode.ACTIVE
+    finally:
+        r.close()
+
+
 def test_the_obstacle_vanishing_during_an_intervention_hands_back_without_a_fault(models) -> None:
     """Perception stops describing the obstacle while ACTIVE: no Q_h can be computed, yet that
     is no CONFIG fault; the command returns to the driver at the rate limit and lets go."""
