@@ -255,7 +255,9 @@ class Controller:
         if not faults & _REAL and self._obstacle_present:
             # No fault bit means every required input is valid, so none of these is None.
             vh, qh_d, caa, cai, gamma, u_m, faults = self._reachability(now_s, pose, motion, driver, measured, faults)
-            if not faults & _REAL:
+            if faults & _REAL:
+                self._u_m_prev_rad = None  # a failed tick is a gap for the policy's own history too
+            else:
                 intervene = self._trigger.intervening
                 if intervene:
                     target = float(blend(gamma, u_m, driver["delta_d_rad"]))

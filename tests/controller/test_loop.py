@@ -345,6 +345,35 @@ def test_the_obstacle_vanishing_during_an_intervention_hands_back_without_a_faul
         r.close()
 
 
+def test_a_failed_policy_call_restarts_its_history_from_the_measured_angle(models) -> None:
+    """The policy's input u_m_prev after a MODEL_ERROR tick is the measured angle (as after any
+    gap), not the action of the tick before the failure."""
+    r = make_rig(models)
+    try:
+        r.vehicle.values["SBW_Feedback"]["delta_f_actual_rad"] = -0.05
+        assert r.run(RECOVERY + 3)[-1].mode is Mode.ACTIVE
+        inf = r.ctl.inference
+        real = inf.policy
+        seen: list[float] = []
+
+        def broken(*args: float) -> float:
+            raise RuntimeError("onnxruntime failed")
+
+        inf.policy = broken  # type: ignore[method-assign]
+        assert r.tick().faults & FaultFlags.MODEL_ERROR
+
+        def recording(*args: float) -> float:
+            seen.append(args[-1])
+            return real(*args)
+
+        inf.policy = recording  # type: ignore[method-assign]
+        r.tick()
+        measured = r.ctl.monitor.values("SBW_Feedback")["delta_f_actual_rad"]
+        assert seen and seen[0] == measured
+    finally:
+        r.close()
+
+
 def test_reachability_source_needs_no_policy(tmp_path: Path) -> None:
     m = load_models(om.write_default_models(tmp_path, with_policy=False), require_policy=False)
     r = Rig(m, config(models={"action_source": "reachability"}))
