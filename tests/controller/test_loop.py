@@ -278,32 +278,12 @@ def test_after_a_fault_an_intervention_needs_vh_above_the_threshold_again(models
         r.close()
 
 
-def test_a_fault_of_the_safety_layer_also_resets_the_trigger(models) -> None:
-    """The shield's Q_h fails once (a MODEL_ERROR the safety layer finds, not the service): after
-    the recovery, V_h still inside the hysteresis band does not resume the intervention."""
-    r = make_rig(models)
-    try:
-        act = r.ctl.config.authority.vh_activation
-        _set_vh(r, act + 0.5)
-        r.run(RECOVERY + 5)
-        _set_vh(r, act - 0.5)
-        assert r.run(5)[-1].mode is Mode.ACTIVE
-        r.ctl.inference.qh_grid = lambda angles: np.full(len(angles), np.nan, dtype=np.float32)
-        out = r.tick()
-        assert out.mode is Mode.FAULT and out.faults & FaultFlags.MODEL_ERROR
-        del r.ctl.inference.qh_grid
-        outs = r.run(RECOVERY + 5)
-        assert outs[-1].vh < act and outs[-1].mode is Mode.STANDBY and not outs[-1].active
-        _set_vh(r, act + 0.5)
-        assert r.run(2)[-1].mode is Mode.ACTIVE
-    finally:
-        r.close()
-
-
-@pytest.mark.parametrize("event", ["disarm", "new_obstacle"])
+@pytest.mark.parametrize("event", ["safety_layer_fault", "disarm", "new_obstacle"])
 def test_a_new_engagement_needs_vh_above_the_threshold(models, event: str) -> None:
-    """Intervening with V_h inside the hysteresis band: disarming and re-arming, or another
-    obstacle (a new id), ends the intervention (by a hand-back while armed) instead of resuming it."""
+    """Intervening with V_h inside the hysteresis band, then: a fault the safety layer finds (the
+    shield's Q_h fails once, not the service), disarming and re-arming, or another obstacle (a new
+    id). Afterwards V_h still inside the band does not resume the intervention (armed and ACTIVE,
+    it ends through a hand-back); V_h above the threshold starts a new one."""
     r = make_rig(models)
     try:
         act = r.ctl.config.authority.vh_activation
@@ -311,7 +291,12 @@ def test_a_new_engagement_needs_vh_above_the_threshold(models, event: str) -> No
         r.run(RECOVERY + 5)
         _set_vh(r, act - 0.5)
         assert r.run(5)[-1].mode is Mode.ACTIVE  # inside the band: the intervention holds
-        if event == "disarm":
+        if event == "safety_layer_fault":
+            r.ctl.inference.qh_grid = lambda angles: np.full(len(angles), np.nan, dtype=np.float32)
+            out = r.tick()
+            assert out.mode is Mode.FAULT and out.faults & FaultFlags.MODEL_ERROR
+            del r.ctl.inference.qh_grid
+        elif event == "disarm":
             r.vehicle.values["OPERATOR_Arming"]["enable_request"] = 0
             assert r.run(30)[-1].mode is Mode.OFF  # the arming frame's cycle is longer than a tick
             r.vehicle.values["OPERATOR_Arming"]["enable_request"] = 1
