@@ -14,7 +14,7 @@ import statistics
 import time
 from typing import Callable
 
-from reachsteer.controller.can import CanCodec, InputMonitor
+from controller.can import CanCodec, InputMonitor
 
 NOMINAL = {
     "INS_Pose": {"x_m": 120.5, "y_m": -3.25},

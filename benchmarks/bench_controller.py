@@ -33,12 +33,12 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from reachsteer.controller.config import parse_config  # noqa: E402
-from reachsteer.controller.geometry import POLICY_FEATURES, QH_FEATURES, VH_FEATURES  # noqa: E402
-from reachsteer.controller.loop import Controller, MonotonicClock  # noqa: E402
-from reachsteer.controller.models import Inference, load_models  # noqa: E402
-from reachsteer.controller.rt import RealtimeConfig, apply_realtime, freeze_gc  # noqa: E402
-from reachsteer.controller.safety import Mode  # noqa: E402
+from controller.config import parse_config  # noqa: E402
+from controller.geometry import POLICY_FEATURES, QH_FEATURES, VH_FEATURES  # noqa: E402
+from controller.loop import Controller, MonotonicClock  # noqa: E402
+from controller.models import Inference, load_models  # noqa: E402
+from controller.rt import RealtimeConfig, apply_realtime, freeze_gc  # noqa: E402
+from controller.safety import Mode  # noqa: E402
 from tests.controller import onnx_models as om  # noqa: E402
 from tests.controller.vehicle import FakeClock, Vehicle  # noqa: E402
 

@@ -30,9 +30,9 @@ from pathlib import Path
 
 import numpy as np
 
-from reachsteer.training.reach.dataset import FIELDS
-from reachsteer.training.reach.generate import GenerateConfig, generate, generate_batch
-from reachsteer.training.sim.vehicle import VehicleParams, step
+from training.reach.dataset import FIELDS
+from training.reach.generate import GenerateConfig, generate, generate_batch
+from training.sim.vehicle import VehicleParams, step
 
 PAPER_SAMPLES = 31_000_000
 BYTES_PER_TRANSITION = sum(np.dtype(dt).itemsize * (w or 1) for dt, w in FIELDS.values())

@@ -20,8 +20,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from reachsteer.training.reach.dataset import ShardWriter
-from reachsteer.training.reach.learn import LearnConfig, build_networks, load_config, losses, to_tensors, train
+from training.reach.dataset import ShardWriter
+from training.reach.learn import LearnConfig, build_networks, load_config, losses, to_tensors, train
 
 
 def random_dataset(root: Path, n: int) -> Path:
@@ -62,7 +62,7 @@ def main() -> None:
     cfg = LearnConfig(**{**base.model_dump(), "steps": steps, "eval_every": steps, "checkpoint_every": steps})
     with tempfile.TemporaryDirectory() as tmp:
         ds = random_dataset(Path(tmp) / "ds", a.rows)
-        from reachsteer.training.reach.dataset import TransitionDataset
+        from training.reach.dataset import TransitionDataset
 
         rows = TransitionDataset(ds).gather(np.arange(cfg.batch_size * 2))
         loop, bare = [], []

@@ -36,14 +36,14 @@ from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from reachsteer.controller.config import ControllerConfig, parse_config  # noqa: E402
-from reachsteer.controller.geometry import POLICY_FEATURES, QH_FEATURES, VH_FEATURES  # noqa: E402
-from reachsteer.controller.loop import COMMAND, Controller  # noqa: E402
-from reachsteer.controller.models import Models, load_models  # noqa: E402
-from reachsteer.controller.recorder import BusRecorder  # noqa: E402
-from reachsteer.tools.replay import read_log, replay_log  # noqa: E402
-from reachsteer.tools.vsim.config import parse_sim_config  # noqa: E402
-from reachsteer.tools.vsim.rig import InProcessRig  # noqa: E402
+from controller.config import ControllerConfig, parse_config  # noqa: E402
+from controller.geometry import POLICY_FEATURES, QH_FEATURES, VH_FEATURES  # noqa: E402
+from controller.loop import COMMAND, Controller  # noqa: E402
+from controller.models import Models, load_models  # noqa: E402
+from controller.recorder import BusRecorder  # noqa: E402
+from tools.replay import read_log, replay_log  # noqa: E402
+from tools.vsim.config import parse_sim_config  # noqa: E402
+from tools.vsim.rig import InProcessRig  # noqa: E402
 from tests.controller import onnx_models as om  # noqa: E402
 from tests.tools import scenarios as sc  # noqa: E402
 

@@ -22,10 +22,10 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from reachsteer.controller.geometry import vh_features
-from reachsteer.training.sim.driver import DriverModel, DriverParams, Obstacle
-from reachsteer.training.sim.vehicle import VehicleParams, step
-from reachsteer.training.sim.vh_proxy import GeometricVh
+from controller.geometry import vh_features
+from training.sim.driver import DriverModel, DriverParams, Obstacle
+from training.sim.vehicle import VehicleParams, step
+from training.sim.vh_proxy import GeometricVh
 
 DT_S = 0.01
 BATCHES = (1, 100, 10_000)

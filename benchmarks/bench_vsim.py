@@ -34,14 +34,14 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from reachsteer.controller.geometry import POLICY_FEATURES, QH_FEATURES, VH_FEATURES  # noqa: E402
-from reachsteer.tools.vsim.config import parse_sim_config  # noqa: E402
-from reachsteer.tools.vsim.sim import VehicleSimulator  # noqa: E402
-from reachsteer.tools.vsim.trace import Trace  # noqa: E402
-from reachsteer.training.sim import vehicle  # noqa: E402
-from reachsteer.training.sim.driver import DriverModel  # noqa: E402
-from reachsteer.training.sim.scenario import ScenarioBatch  # noqa: E402
-from reachsteer.training.sim.vh_proxy import GeometricVh  # noqa: E402
+from controller.geometry import POLICY_FEATURES, QH_FEATURES, VH_FEATURES  # noqa: E402
+from tools.vsim.config import parse_sim_config  # noqa: E402
+from tools.vsim.sim import VehicleSimulator  # noqa: E402
+from tools.vsim.trace import Trace  # noqa: E402
+from training.sim import vehicle  # noqa: E402
+from training.sim.driver import DriverModel  # noqa: E402
+from training.sim.scenario import ScenarioBatch  # noqa: E402
+from training.sim.vh_proxy import GeometricVh  # noqa: E402
 from tests.controller import onnx_models as om  # noqa: E402
 from tests.tools import scenarios as sc  # noqa: E402
 
@@ -152,9 +152,9 @@ def _inside(work: Path, seconds: float, flood: bool, rt: bool) -> dict[str, Any]
     (work / "c.toml").write_text(_toml(controller))
     (work / "s.toml").write_text(_toml(sim))
     env = {**os.environ, "PYTHONPATH": str(REPO)}
-    ctl = subprocess.Popen([sys.executable, "-m", "reachsteer.cli", "run", "--config", str(work / "c.toml")],
+    ctl = subprocess.Popen([sys.executable, "-m", "tools.cli", "run", "--config", str(work / "c.toml")],
                            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, env=env, text=True)  # fmt: skip
-    out = subprocess.run([sys.executable, "-m", "reachsteer.cli", "sim", "--config", str(work / "s.toml"), "--quiet"],
+    out = subprocess.run([sys.executable, "-m", "tools.cli", "sim", "--config", str(work / "s.toml"), "--quiet"],
                          capture_output=True, env=env, text=True, timeout=seconds + 120)  # fmt: skip
     ctl.terminate()
     log, _ = ctl.communicate(timeout=30)

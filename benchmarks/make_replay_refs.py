@@ -25,13 +25,13 @@ from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from reachsteer.controller.config import parse_config  # noqa: E402
-from reachsteer.controller.loop import Controller  # noqa: E402
-from reachsteer.controller.models import load_models  # noqa: E402
-from reachsteer.controller.recorder import BusRecorder  # noqa: E402
-from reachsteer.tools.replay import replay_log  # noqa: E402
-from reachsteer.tools.vsim.config import parse_sim_config  # noqa: E402
-from reachsteer.tools.vsim.rig import InProcessRig  # noqa: E402
+from controller.config import parse_config  # noqa: E402
+from controller.loop import Controller  # noqa: E402
+from controller.models import load_models  # noqa: E402
+from controller.recorder import BusRecorder  # noqa: E402
+from tools.replay import replay_log  # noqa: E402
+from tools.vsim.config import parse_sim_config  # noqa: E402
+from tools.vsim.rig import InProcessRig  # noqa: E402
 from tests.controller import onnx_models as om  # noqa: E402
 from tests.tools import scenarios as sc  # noqa: E402
 

@@ -34,13 +34,13 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from reachsteer.controller.config import parse_config  # noqa: E402
-from reachsteer.controller.loop import Controller  # noqa: E402
-from reachsteer.controller.models import load_models  # noqa: E402
-from reachsteer.controller.safety import FaultFlags, Mode  # noqa: E402
-from reachsteer.resources import models_dir  # noqa: E402
-from reachsteer.tools.vsim.config import parse_sim_config  # noqa: E402
-from reachsteer.tools.vsim.rig import InProcessRig  # noqa: E402
+from controller.config import parse_config  # noqa: E402
+from controller.loop import Controller  # noqa: E402
+from controller.models import load_models  # noqa: E402
+from controller.safety import FaultFlags, Mode  # noqa: E402
+from controller.resources import models_dir  # noqa: E402
+from tools.vsim.config import parse_sim_config  # noqa: E402
+from tools.vsim.rig import InProcessRig  # noqa: E402
 
 SUDDEN = {"kind": "sudden_obstacle", "obstacle_a_m": 8.0, "obstacle_b_m": 5.0, "gap_m": 15.0, "v0_mps": 12.5,
           "pre_event_s": 2.0, "mu": 0.85}  # fmt: skip

@@ -17,9 +17,9 @@ import onnx
 from numpy.typing import ArrayLike
 from onnx import TensorProto, helper, numpy_helper
 
-from reachsteer.controller.geometry import POLICY_FEATURES, QH_FEATURES, VH_FEATURES
-from reachsteer.controller.manifest import Manifest, Training, network_entry, write_manifest
-from reachsteer.controller.models import FEATURES_METADATA_KEY
+from controller.geometry import POLICY_FEATURES, QH_FEATURES, VH_FEATURES
+from controller.manifest import Manifest, Training, network_entry, write_manifest
+from controller.models import FEATURES_METADATA_KEY
 
 N_STATE = len(VH_FEATURES)
 DELTA_COL = QH_FEATURES.index("delta_f_rad")

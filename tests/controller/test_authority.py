@@ -6,7 +6,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 from pydantic import ValidationError
 
-from reachsteer.controller.authority import AuthorityParams, InterventionTrigger, allocate, blend, caa, cai, gamma
+from controller.authority import AuthorityParams, InterventionTrigger, allocate, blend, caa, cai, gamma
 
 P = AuthorityParams()
 finite = st.floats(-1e6, 1e6, allow_nan=False)

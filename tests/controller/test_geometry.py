@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from reachsteer.controller.geometry import VH_FEATURES, QH_FEATURES, h_ellipse, to_obstacle_frame, vh_features
+from controller.geometry import VH_FEATURES, QH_FEATURES, h_ellipse, to_obstacle_frame, vh_features
 
 
 def test_h_sign_follows_definition_1():
@@ -55,7 +55,7 @@ def test_features_written_into_a_reused_buffer_equal_a_fresh_computation(out_dty
 
 
 def test_h_rate_matches_a_finite_difference():
-    from reachsteer.controller.geometry import h_ellipse_rate
+    from controller.geometry import h_ellipse_rate
 
     rng = np.random.default_rng(3)
     x, y = rng.normal(size=(2, 100)) * 10

@@ -13,12 +13,12 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from reachsteer.controller.can import e2e
-from reachsteer.controller.config import parse_config
-from reachsteer.controller.geometry import VH_FEATURES
-from reachsteer.controller.loop import Controller, REQUIRED_INPUTS
-from reachsteer.controller.models import load_models
-from reachsteer.controller.safety import FaultFlags, Mode
+from controller.can import e2e
+from controller.config import parse_config
+from controller.geometry import VH_FEATURES
+from controller.loop import Controller, REQUIRED_INPUTS
+from controller.models import load_models
+from controller.safety import FaultFlags, Mode
 from tests.controller import onnx_models as om
 from tests.controller.vehicle import FakeClock, Rig, Vehicle
 

@@ -9,9 +9,9 @@ import numpy as np
 import onnx
 import pytest
 
-from reachsteer.controller.geometry import POLICY_FEATURES, QH_FEATURES, VH_FEATURES
-from reachsteer.controller.manifest import MANIFEST_NAME, ManifestError, load_manifest
-from reachsteer.controller.models import Inference, load_models
+from controller.geometry import POLICY_FEATURES, QH_FEATURES, VH_FEATURES
+from controller.manifest import MANIFEST_NAME, ManifestError, load_manifest
+from controller.models import Inference, load_models
 from tests.controller import onnx_models as om
 
 
@@ -98,7 +98,7 @@ def test_hash_mismatch(models_dir: Path) -> None:
 
 
 def test_corrupt_file_with_matching_hash(models_dir: Path) -> None:
-    from reachsteer.controller.manifest import sha256_file
+    from controller.manifest import sha256_file
 
     (models_dir / "policy.onnx").write_bytes(b"not an onnx model")
     _edit_manifest(models_dir, lambda r: r["policy"].update(sha256=sha256_file(models_dir / "policy.onnx")))
@@ -128,7 +128,7 @@ def test_schema_error_names_the_field(models_dir: Path) -> None:
 
 
 def _replace_model(d: Path, role: str, model: onnx.ModelProto) -> None:
-    from reachsteer.controller.manifest import sha256_file
+    from controller.manifest import sha256_file
 
     onnx.save(model, d / f"{role}.onnx")
     _edit_manifest(d, lambda r: r[role].update(sha256=sha256_file(d / f"{role}.onnx")))

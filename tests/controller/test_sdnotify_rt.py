@@ -10,8 +10,8 @@ from pathlib import Path
 
 import pytest
 
-from reachsteer.controller.rt import RealtimeConfig, apply_realtime, freeze_gc
-from reachsteer.controller.sdnotify import SdNotifier
+from controller.rt import RealtimeConfig, apply_realtime, freeze_gc
+from controller.sdnotify import SdNotifier
 
 
 def _receiver(address: str | bytes) -> socket.socket:
@@ -108,7 +108,7 @@ def test_mlockall_is_applied_or_refused_with_a_reason() -> None:
     import sys
 
     code = (
-        "from reachsteer.controller.rt import RealtimeConfig, apply_realtime\n"
+        "from controller.rt import RealtimeConfig, apply_realtime\n"
         "(o,) = apply_realtime(RealtimeConfig(mlockall=True))\n"
         "print(o.applied, o.detail)\n"
     )

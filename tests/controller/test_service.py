@@ -16,13 +16,13 @@ from pathlib import Path
 import pytest
 import structlog
 
-from reachsteer import cli
-from reachsteer.controller.can.codec import CanCodec
-from reachsteer.controller.config import ConfigError, load_config, parse_config
-from reachsteer.controller.logs import EventLog, RateLimiter
-from reachsteer.controller.loop import REQUIRED_INPUTS
-from reachsteer.controller.models import load_models
-from reachsteer.controller.safety import Mode
+from tools import cli
+from controller.can.codec import CanCodec
+from controller.config import ConfigError, load_config, parse_config
+from controller.logs import EventLog, RateLimiter
+from controller.loop import REQUIRED_INPUTS
+from controller.models import load_models
+from controller.safety import Mode
 from tests.controller import onnx_models as om
 from tests.controller.vehicle import Rig
 
@@ -187,7 +187,7 @@ def test_faults_and_mode_changes_are_logged_rate_limited_without_per_tick_record
 
 _CHILD = r"""
 import json, sys, threading, can
-from reachsteer import cli
+from tools import cli
 channel, out = sys.argv[1], sys.argv[2]
 listener = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
 frames, done = [], threading.Event()
@@ -293,8 +293,8 @@ def test_the_systemd_unit_and_network_files() -> None:
 
 def test_config_and_manifest_errors_read_alike(tmp_path) -> None:
     """Both name the first bad field and count the rest the same way."""
-    from reachsteer.controller.config import ConfigError, parse_config
-    from reachsteer.controller.manifest import ManifestError, load_manifest
+    from controller.config import ConfigError, parse_config
+    from controller.manifest import ManifestError, load_manifest
 
     with pytest.raises(ConfigError) as c:
         parse_config({"loop": {"period_s": -1.0}, "logging": {"rate_limit_s": "x"}})

@@ -7,8 +7,8 @@ from collections.abc import Iterable
 
 import can
 
-from reachsteer.controller.can.codec import CanCodec
-from reachsteer.controller.loop import REQUIRED_INPUTS
+from controller.can.codec import CanCodec
+from controller.loop import REQUIRED_INPUTS
 
 # A car at 15 m/s, 10.5 m before the centre of an 8 x 5 m ellipse, 3.25 m right of its axis:
 # with the analytic fixture models V_h = -5.75 (above the -10 activation threshold).
@@ -70,7 +70,7 @@ class Rig:
     _channels = 0
 
     def __init__(self, models, config, *, warm: bool = True, logger=None) -> None:
-        from reachsteer.controller.loop import Controller
+        from controller.loop import Controller
 
         Rig._channels += 1
         channel = f"rig-{id(self)}-{Rig._channels}"

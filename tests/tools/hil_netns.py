@@ -38,7 +38,7 @@ def setup_network(transport: str) -> None:
 def _start(args: list[str], out: Path, name: str) -> subprocess.Popen[bytes]:
     env = {**os.environ, "PYTHONPATH": str(REPO)}
     return subprocess.Popen(
-        [sys.executable, "-m", "reachsteer.cli", *args],
+        [sys.executable, "-m", "tools.cli", *args],
         stdout=(out / f"{name}.out").open("wb"), stderr=(out / f"{name}.err").open("wb"), env=env, cwd=REPO,
     )  # fmt: skip
 

@@ -22,11 +22,11 @@ from typing import Any
 import numpy as np
 import pytest
 
-from reachsteer.controller.geometry import POLICY_FEATURES, VH_FEATURES
-from reachsteer.controller.manifest import load_manifest
-from reachsteer.controller.safety import INFORMATIONAL, FaultFlags, Mode
-from reachsteer.controller.safety.limits import SteerLimitsConfig
-from reachsteer.resources import share_dir
+from controller.geometry import POLICY_FEATURES, VH_FEATURES
+from controller.manifest import load_manifest
+from controller.safety import INFORMATIONAL, FaultFlags, Mode
+from controller.safety.limits import SteerLimitsConfig
+from controller.resources import share_dir
 from tests.controller import onnx_models as om
 
 # On a bench rig with its cores to itself, set REACHSTEER_HIL_STRICT_TIMING=1: a late tick then

@@ -11,12 +11,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from reachsteer import cli
-from reachsteer.controller.config import parse_config
-from reachsteer.controller.models import load_models
-from reachsteer.controller.safety import Mode
-from reachsteer.tools.replay import replay_log
-from reachsteer.tools.ticks import read_csv
+from tools import cli
+from controller.config import parse_config
+from controller.models import load_models
+from controller.safety import Mode
+from tools.replay import replay_log
+from tools.ticks import read_csv
 from tests.controller import onnx_models as om
 
 FAST_S = "3.0"  # the obstacle appears at 2 s
@@ -78,9 +78,9 @@ def test_the_recorded_run_replays_to_the_same_decisions(report: Path, models_dir
 
 
 def test_models_default_to_the_models_folder(models_dir: Path, tmp_path: Path, monkeypatch) -> None:
-    import reachsteer.resources
+    import controller.resources
 
-    monkeypatch.setattr(reachsteer.resources, "models_dir", lambda: models_dir)
+    monkeypatch.setattr(controller.resources, "models_dir", lambda: models_dir)
     out = tmp_path / "r"
     assert cli.main(["demo", "--out", str(out), "--duration", "2.5", "--quiet", "--no-record"]) == 0
     assert json.loads((out / "summary.json").read_text())["models"]["dir"] == str(models_dir)
@@ -88,12 +88,12 @@ def test_models_default_to_the_models_folder(models_dir: Path, tmp_path: Path, m
 
 
 def test_missing_models_fail_naming_the_manifest(tmp_path: Path, monkeypatch, capsys) -> None:
-    import reachsteer.resources
+    import controller.resources
 
     def absent() -> Path:
         raise FileNotFoundError("reachsteer resource folder 'models' not found")
 
-    monkeypatch.setattr(reachsteer.resources, "models_dir", absent)
+    monkeypatch.setattr(controller.resources, "models_dir", absent)
     assert cli.main(["demo", "--out", str(tmp_path / "r"), "--quiet"]) == 78
     assert "models/manifest.json" in capsys.readouterr().err
     empty = tmp_path / "models"

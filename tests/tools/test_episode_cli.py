@@ -2,10 +2,10 @@ import json
 
 import pytest
 
-from reachsteer import cli
-from reachsteer.training.sim.driver import DriverParams
-from reachsteer.training.sim.episode import run_episodes
-from reachsteer.training.sim.scenario import sudden_obstacle
+from tools import cli
+from training.sim.driver import DriverParams
+from training.sim.episode import run_episodes
+from training.sim.scenario import sudden_obstacle
 
 
 def test_episode_command_writes_png_and_json_matching_a_direct_run(tmp_path):

@@ -27,9 +27,9 @@ import can
 import numpy as np
 import pytest
 
-from reachsteer.controller.can import CanCodec
-from reachsteer.controller.safety import FaultFlags, Mode
-from reachsteer.tools.vsim.trace import Trace
+from controller.can import CanCodec
+from controller.safety import FaultFlags, Mode
+from tools.vsim.trace import Trace
 from tests.tools import scenarios as sc
 
 pytestmark = [pytest.mark.hil, pytest.mark.slow]
@@ -176,7 +176,7 @@ def _driver_alone(tmp_path: Path, raw: dict[str, Any]) -> dict[str, Any]:
     """The simulator process on its own, driver alone, as fast as it computes."""
     path = tmp_path / "alone.toml"
     path.write_text(_toml({**raw, "clock": "virtual", "bus": {"interface": "virtual", "channel": "alone"}}))
-    proc = subprocess.run([sys.executable, "-m", "reachsteer.cli", "sim", "--config", str(path), "--quiet"],
+    proc = subprocess.run([sys.executable, "-m", "tools.cli", "sim", "--config", str(path), "--quiet"],
                           cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO)}, capture_output=True, text=True,
                           timeout=120)  # fmt: skip
     assert proc.returncode == 0, proc.stderr

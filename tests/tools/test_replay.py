@@ -17,14 +17,14 @@ import can
 import numpy as np
 import pytest
 
-from reachsteer import cli
-from reachsteer.controller.can import CanCodec
-from reachsteer.controller.config import ControllerConfig, parse_config
-from reachsteer.controller.loop import COMMAND, STATUS, Controller, TickOutput
-from reachsteer.controller.models import Models, load_models
-from reachsteer.controller.safety import Mode
-from reachsteer.tools.replay import LogReplay, ReplayError, controller_factory, read_log, replay_log
-from reachsteer.tools.ticks import CSV_COLUMNS, TickTable, read_csv
+from tools import cli
+from controller.can import CanCodec
+from controller.config import ControllerConfig, parse_config
+from controller.loop import COMMAND, STATUS, Controller, TickOutput
+from controller.models import Models, load_models
+from controller.safety import Mode
+from tools.replay import LogReplay, ReplayError, controller_factory, read_log, replay_log
+from tools.ticks import CSV_COLUMNS, TickTable, read_csv
 from tests.controller import onnx_models as om
 from tests.controller.vehicle import Vehicle
 
@@ -255,7 +255,7 @@ def test_a_corrupted_logged_frame_is_a_mismatch(live, config, models, tmp_path: 
 def test_the_diff_checks_in_blocks_with_the_same_result(live, config, models, tmp_path: Path, monkeypatch) -> None:
     """Two altered commands and a corrupted status frame, checked in blocks of 7 frames (the
     frames of a tick never split): the same report, the same records in order, the same table."""
-    from reachsteer.tools.replay_diff import FrameDiff
+    from tools.replay_diff import FrameDiff
 
     _, outs, msgs = live
     k = next(i for i, o in enumerate(outs) if o.active) + 4

@@ -14,22 +14,22 @@ import can
 import numpy as np
 import pytest
 
-from reachsteer import cli
-from reachsteer.controller.can import CanCodec, InputMonitor, MonitorConfig, RxFault
-from reachsteer.controller.config import ConfigError, parse_config
-from reachsteer.controller.loop import REQUIRED_INPUTS, Controller
-from reachsteer.controller.models import load_models
-from reachsteer.controller.recorder import BusRecorder, RecorderError
-from reachsteer.controller.safety import FaultFlags, Mode
-from reachsteer.controller.safety.limits import SteerLimitsConfig
-from reachsteer.tools.vsim.actuator import ActuatorParams, SbwStatus, SteerByWire
-from reachsteer.tools.vsim.config import FloodConfig, SimConfig, load_sim_config, parse_sim_config
-from reachsteer.tools.vsim.faults import FaultInjector, Flood
-from reachsteer.tools.vsim.rig import InProcessRig
-from reachsteer.tools.vsim.sim import VehicleSimulator
-from reachsteer.tools.vsim.summary import machine_change
-from reachsteer.tools.vsim.trace import Trace
-from reachsteer.training.sim.episode import run_episodes
+from tools import cli
+from controller.can import CanCodec, InputMonitor, MonitorConfig, RxFault
+from controller.config import ConfigError, parse_config
+from controller.loop import REQUIRED_INPUTS, Controller
+from controller.models import load_models
+from controller.recorder import BusRecorder, RecorderError
+from controller.safety import FaultFlags, Mode
+from controller.safety.limits import SteerLimitsConfig
+from tools.vsim.actuator import ActuatorParams, SbwStatus, SteerByWire
+from tools.vsim.config import FloodConfig, SimConfig, load_sim_config, parse_sim_config
+from tools.vsim.faults import FaultInjector, Flood
+from tools.vsim.rig import InProcessRig
+from tools.vsim.sim import VehicleSimulator
+from tools.vsim.summary import machine_change
+from tools.vsim.trace import Trace
+from training.sim.episode import run_episodes
 from tests.tools import scenarios as sc
 
 CODEC = CanCodec()  # the controller's view
@@ -134,9 +134,9 @@ def test_the_obstacle_appears_at_the_event(listened_run: dict[str, Any]) -> None
 
 
 def test_a_dbc_message_without_a_signal_source_is_refused(tmp_path: Path) -> None:
-    from reachsteer.controller.can import DbcContractError
-    from reachsteer.resources import dbc_path
-    from reachsteer.tools.vsim.ecus import EcuSet
+    from controller.can import DbcContractError
+    from controller.resources import dbc_path
+    from tools.vsim.ecus import EcuSet
 
     text = dbc_path().read_text()
     extra = 'BO_ 336 INS_Extra: 8 INS_ESC\n SG_ crc : 0|8@1+ (1,0) [0|255] "" REACHSTEER\n' \
@@ -706,7 +706,7 @@ def test_the_controller_takes_an_exact_copy_of_its_last_frame_as_the_interfaces_
                                                                                    own_echo: bool) -> None:  # fmt: skip
     """udp_multicast delivers a sender's frames back to it: with loop.own_echo that copy is not
     another sender on our IDs, while anything else on our IDs still is."""
-    from reachsteer.tools.vsim.rig import RigClock
+    from tools.vsim.rig import RigClock
 
     cfg = parse_config({**sc.controller_raw(steady_models, {"interface": "virtual"}), "loop": {"own_echo": own_echo}})
     bus, mirror = can.Bus(interface="virtual", channel="echo"), can.Bus(interface="virtual", channel="echo")
@@ -730,7 +730,7 @@ def test_the_controller_takes_an_exact_copy_of_its_last_frame_as_the_interfaces_
 
 
 def test_the_trace_saves_loads_and_plots_as_an_episode(listened_run: dict[str, Any], tmp_path: Path) -> None:
-    from reachsteer.tools.plots import plot_episodes
+    from tools.plots import plot_episodes
 
     trace = listened_run["result"].trace
     back = Trace.load(trace.save(tmp_path / "run.npz"))

@@ -18,8 +18,8 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
-from reachsteer.controller.geometry import h_ellipse
-from reachsteer.training.reach.dataset import ShardWriter
+from controller.geometry import h_ellipse
+from training.reach.dataset import ShardWriter
 
 DT_S = 0.1
 VY_MAX_MPS = 2.0

@@ -10,14 +10,14 @@ import can
 import numpy as np
 import pytest
 
-from reachsteer.controller.can import CanCodec
-from reachsteer.controller.geometry import h_ellipse, wrap_angle
-from reachsteer.training.reach.canlog import LogImportConfig, import_logs, read_log, segments
-from reachsteer.training.reach.dataset import TransitionDataset
-from reachsteer.training.reach.generate import GenerateConfig, full_brake_torque_nm, simulate
-from reachsteer.training.reach.strategies import ScriptedDriver, sample_plan
-from reachsteer.training.reach.transitions import build_transitions
-from reachsteer.training.sim.vehicle import VehicleParams
+from controller.can import CanCodec
+from controller.geometry import h_ellipse, wrap_angle
+from training.reach.canlog import LogImportConfig, import_logs, read_log, segments
+from training.reach.dataset import TransitionDataset
+from training.reach.generate import GenerateConfig, full_brake_torque_nm, simulate
+from training.reach.strategies import ScriptedDriver, sample_plan
+from training.reach.transitions import build_transitions
+from training.sim.vehicle import VehicleParams
 
 DT = 0.01
 N_FINE = 450
@@ -179,7 +179,7 @@ def test_missing_log_and_bad_config_are_refused(tmp_path):
 def test_cli_from_log(tmp_path, episodes, capsys):
     import json
 
-    from reachsteer.cli import main
+    from tools.cli import main
 
     states, inputs = episodes
     logs = [tmp_path / "a.blf", tmp_path / "b.asc"]

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from reachsteer.training.reach.dataset import DatasetError, ShardWriter, TransitionDataset
+from training.reach.dataset import DatasetError, ShardWriter, TransitionDataset
 
 
 def _batch(rng, n):

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 from pydantic import ValidationError
 
-from reachsteer.training.sim import vehicle
-from reachsteer.training.sim.driver import (
+from training.sim import vehicle
+from training.sim.driver import (
     ROBUSTNESS_RANGES,
     DriverModel,
     DriverParams,
@@ -14,7 +14,7 @@ from reachsteer.training.sim.driver import (
     envelope_scale,
     tangent_preview,
 )
-from reachsteer.training.sim.vh_proxy import GeometricVh
+from training.sim.vh_proxy import GeometricVh
 
 DT = 0.01
 LIMITS = (-8000.0, 3000.0)

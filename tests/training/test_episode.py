@@ -1,10 +1,10 @@
 import numpy as np
 import pytest
 
-from reachsteer.controller.geometry import h_ellipse, to_obstacle_frame
-from reachsteer.training.sim.driver import DriverParams, Phase
-from reachsteer.training.sim.episode import Observation, run_episodes
-from reachsteer.training.sim.scenario import lead_braking, sudden_obstacle
+from controller.geometry import h_ellipse, to_obstacle_frame
+from training.sim.driver import DriverParams, Phase
+from training.sim.episode import Observation, run_episodes
+from training.sim.scenario import lead_braking, sudden_obstacle
 
 SEEDS = [0, 1, 2]
 MUS = [0.85, 0.9]  # nominal friction and the top of Table II's range (docs/driver.md: why not 0.75)

@@ -6,12 +6,12 @@ import pytest
 import torch
 from numpy.typing import NDArray
 
-from reachsteer.controller.geometry import FEATURE_UNITS, QH_FEATURES, VH_FEATURES
-from reachsteer.controller.manifest import load_manifest, sha256_file
-from reachsteer.controller.models import FEATURES_METADATA_KEY, load_models
-from reachsteer.training.reach import export
-from reachsteer.training.reach.dataset import TransitionDataset
-from reachsteer.training.reach.learn import LearnConfig, build_networks, train
+from controller.geometry import FEATURE_UNITS, QH_FEATURES, VH_FEATURES
+from controller.manifest import load_manifest, sha256_file
+from controller.models import FEATURES_METADATA_KEY, load_models
+from training.reach import export
+from training.reach.dataset import TransitionDataset
+from training.reach.learn import LearnConfig, build_networks, train
 
 from . import point_mass
 

@@ -5,9 +5,9 @@ import numpy as np
 import pytest
 from pydantic import ValidationError
 
-from reachsteer.training.reach.augment import mirror_batch, translate_states
-from reachsteer.training.reach.dataset import FIELDS, TransitionDataset
-from reachsteer.training.reach.generate import (
+from training.reach.augment import mirror_batch, translate_states
+from training.reach.dataset import FIELDS, TransitionDataset
+from training.reach.generate import (
     GenerateConfig,
     full_brake_torque_nm,
     generate,
@@ -15,9 +15,9 @@ from reachsteer.training.reach.generate import (
     sample_obstacles,
     simulate,
 )
-from reachsteer.training.reach.strategies import ScriptedDriver, sample_plan
-from reachsteer.training.reach.transitions import OUTCOMES, EpisodeRules, build_transitions
-from reachsteer.training.sim.vehicle import VehicleParams
+from training.reach.strategies import ScriptedDriver, sample_plan
+from training.reach.transitions import OUTCOMES, EpisodeRules, build_transitions
+from training.sim.vehicle import VehicleParams
 
 RULES = EpisodeRules()
 N = 10  # fine steps per decision
@@ -209,7 +209,7 @@ def test_bad_config_names_the_field(update, field):
 
 
 def test_cli_generate_info_and_errors(tmp_path, capsys):
-    from reachsteer.cli import main
+    from tools.cli import main
 
     cfg = tmp_path / "recipe.toml"
     cfg.write_text('horizon_s = 3.0\nbatch_size = 32\n[augment]\ntranslations = 1\n')
@@ -235,10 +235,10 @@ def test_driver_strategy_reproduces_the_episode_runner():
     driver, insight, perception distance and obstacle (the runner starts at the origin instead)."""
     import dataclasses
 
-    from reachsteer.training.reach.generate import EpisodeBatch, _mixed_policy
-    from reachsteer.training.sim.driver import DriverParams
-    from reachsteer.training.sim.episode import run_episodes
-    from reachsteer.training.sim.scenario import ScenarioParams
+    from training.reach.generate import EpisodeBatch, _mixed_policy
+    from training.sim.driver import DriverParams
+    from training.sim.episode import run_episodes
+    from training.sim.scenario import ScenarioParams
 
     fixed = {"t_m_s": 0.4, "t_n1_s": 0.2, "t_n2_s": 0.1, "k_lambda": 12.0, "l_s_m": 20.0, "sigma_rad": 0.0, "alpha_vd": 1.0}
     cfg = GenerateConfig(driver={"params": {k: (v, v) for k, v in fixed.items()}, "cai": (0.4, 0.4), "perception_gap_m": (15.0, 15.0)})
@@ -267,7 +267,7 @@ def test_driver_strategy_reproduces_the_episode_runner():
 
 
 def test_stopping_ended_episodes_early_changes_no_transition(monkeypatch):
-    from reachsteer.training.reach import transitions
+    from training.reach import transitions
 
     cfg = GenerateConfig(episodes=120, batch_size=120, seed=8)
     early, early_stats = generate_batch(cfg, 0)

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 from pydantic import ValidationError
 
-from reachsteer.training.reach.gridvi import ReducedModel, ValueGrid, value_iteration
-from reachsteer.training.reach.shapes import Ellipse, TShape
+from training.reach.gridvi import ReducedModel, ValueGrid, value_iteration
+from training.reach.shapes import Ellipse, TShape
 
 MODEL = ReducedModel(mu=0.85, wheelbase_m=2.8, max_steer_rad=0.6)
 

@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 import torch
 
-from reachsteer.training.reach import learn
-from reachsteer.training.reach.dataset import TransitionDataset
-from reachsteer.training.reach.learn import LearnConfig, ResumeError, expectile_loss, gamma_at, q_target, train
+from training.reach import learn
+from training.reach.dataset import TransitionDataset
+from training.reach.learn import LearnConfig, ResumeError, expectile_loss, gamma_at, q_target, train
 
 from . import point_mass
 
@@ -152,7 +152,7 @@ def test_config_errors_name_the_field(tmp_path):
 
 
 def test_cli_trains_and_exports(tmp_path):
-    from reachsteer.cli import main
+    from tools.cli import main
 
     point_mass.write_dataset(tmp_path / "ds", 3000, seed=2)
     (tmp_path / "cfg.json").write_text(json.dumps(TINY))

@@ -1,10 +1,10 @@
 import numpy as np
 import pytest
 
-from reachsteer.training.reach.oracle import FAMILIES, LibraryConfig, OracleConfig, RolloutOracle, inputs
-from reachsteer.training.reach.shapes import Ellipse, TShape
-from reachsteer.training.sim import vehicle
-from reachsteer.training.sim.vehicle import VehicleParams
+from training.reach.oracle import FAMILIES, LibraryConfig, OracleConfig, RolloutOracle, inputs
+from training.reach.shapes import Ellipse, TShape
+from training.sim import vehicle
+from training.sim.vehicle import VehicleParams
 
 PARAMS = VehicleParams()
 SMALL = OracleConfig(

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 from pydantic import ValidationError
 
-from reachsteer.training.sim.scenario import (
+from training.sim.scenario import (
     OBSTACLE_SIZES_M,
     ScenarioBatch,
     ScenarioParams,

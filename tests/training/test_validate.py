@@ -5,17 +5,17 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from reachsteer.controller.geometry import h_ellipse
-from reachsteer.training.reach.gridvi import ValueGrid
-from reachsteer.training.reach.oracle import LibraryConfig, OracleConfig
-from reachsteer.training.reach.validate import (
+from controller.geometry import h_ellipse
+from training.reach.gridvi import ValueGrid
+from training.reach.oracle import LibraryConfig, OracleConfig
+from training.reach.validate import (
     LearnedVh,
     ValidationConfig,
     boundary_p95_m,
     compare_sets,
     run_validation,
 )
-from reachsteer.training.reach.validate_report import METRICS_NAME, REPORT_NAME, summary, write_all
+from training.reach.validate_report import METRICS_NAME, REPORT_NAME, summary, write_all
 
 STEP = 0.05
 XS = np.arange(-10.0, 10.0 + STEP / 2, STEP)
@@ -130,9 +130,9 @@ def test_report_files(tiny_run, tmp_path: Path):
 
 
 def test_cli_is_registered_and_rejects_unknown_configs(capsys):
-    from reachsteer.cli import COMMANDS, main
+    from tools.cli import COMMANDS, main
 
-    assert COMMANDS["validate-reach"][0] == "reachsteer.training.reach.validate"
+    assert COMMANDS["validate-reach"][0] == "training.reach.validate"
     with pytest.raises(SystemExit):
         main(["validate-reach", "--config", "huge"])
     assert "invalid choice" in capsys.readouterr().err
@@ -141,8 +141,8 @@ def test_cli_is_registered_and_rejects_unknown_configs(capsys):
 def test_learned_vh_loads_from_a_models_folder_with_its_gamma(tmp_path: Path):
     import onnx
 
-    from reachsteer.controller.manifest import Manifest, Training, network_entry, write_manifest
-    from reachsteer.training.reach.validate import load_learned_vh
+    from controller.manifest import Manifest, Training, network_entry, write_manifest
+    from training.reach.validate import load_learned_vh
     from tests.controller.onnx_models import C_VH, W_VH, qh_quadratic, vh_linear
 
     config = {"learn": {"gamma_end": 0.995, "h_clip_min": -15.0}, "dataset": {"decision_dt_s": 0.1}}
@@ -171,7 +171,7 @@ CI_IOU_MIN = 0.65
 
 @pytest.mark.skipif(not (MODELS / "manifest.json").is_file(), reason="no trained V_h shipped in models/ yet")
 def test_shipped_vh_against_the_oracle_on_a_small_config():
-    from reachsteer.training.reach.validate import load_learned_vh
+    from training.reach.validate import load_learned_vh
 
     learned = load_learned_vh(MODELS)
     cfg = TINY.model_copy(update={"speeds_mps": (8.0, 12.5), "ellipses_m": ((8.0, 5.0), (6.5, 4.5)),

@@ -12,7 +12,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from reachsteer.training.sim.vehicle import VehicleParams, derivatives, step, wheel_states
+from training.sim.vehicle import VehicleParams, derivatives, step, wheel_states
 
 P = VehicleParams()
 G = P.gravity_mps2
@@ -384,7 +384,7 @@ def test_bad_params_name_the_field() -> None:
 def test_advance_nb_serves_other_numba_kernels() -> None:
     import numba
 
-    from reachsteer.training.sim.vehicle import WHEEL_ROWS, advance_nb, substeps
+    from training.sim.vehicle import WHEEL_ROWS, advance_nb, substeps
 
     @numba.njit
     def rollout(x0, u, mu, p, dt_s, n_sub, n_steps):  # noqa: ANN001, ANN202
@@ -404,7 +404,7 @@ def test_advance_nb_serves_other_numba_kernels() -> None:
 
 
 def test_tire_curve_slope_inverse_and_peak() -> None:
-    from reachsteer.training.sim.tire import mf_fraction_and_rising_slope, mf_inverse_rising, peak_z
+    from training.sim.tire import mf_fraction_and_rising_slope, mf_inverse_rising, peak_z
 
     def paper_curve(z: float, c: float, e: float) -> float:  # eqs 26-29 with B = 1, written out here
         phi = (1 - e) * z + e * math.atan(z)

@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
-from reachsteer.controller.geometry import VH_FEATURES, h_ellipse
-from reachsteer.training.sim.vh_proxy import GeometricVh, penetration
+from controller.geometry import VH_FEATURES, h_ellipse
+from training.sim.vh_proxy import GeometricVh, penetration
 
 A, B = 8.0, 5.0
 

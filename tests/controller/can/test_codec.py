@@ -8,8 +8,8 @@ import cantools
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from reachsteer.controller.can import e2e
-from reachsteer.controller.can import (
+from controller.can import e2e
+from controller.can import (
     CanCodec,
     CanFrameError,
     CrcError,
@@ -21,7 +21,7 @@ from reachsteer.controller.can import (
     SignalSetError,
     UnknownFrameError,
 )
-from reachsteer.resources import dbc_path
+from controller.resources import dbc_path
 from tests.controller.can.frames import NOMINAL, crc8_sae_j1850_bitwise
 
 DB = cantools.database.load_file(str(dbc_path()), strict=True)

@@ -8,8 +8,8 @@ from pathlib import Path
 import cantools
 import pytest
 
-from reachsteer.controller.can import CanCodec, DbcContractError
-from reachsteer.resources import dbc_path
+from controller.can import CanCodec, DbcContractError
+from controller.resources import dbc_path
 from tests.controller.can.frames import CONTROLLER_FRAMES, INPUTS
 
 # message -> (ID, sender, cycle ms, {signal: unit}) the issue asks for

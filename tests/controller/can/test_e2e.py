@@ -1,7 +1,7 @@
 import pytest
 from hypothesis import given, strategies as st
 
-from reachsteer.controller.can import CanCodec, e2e
+from controller.can import CanCodec, e2e
 from tests.controller.can.frames import crc8_sae_j1850_bitwise
 
 

@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given, settings, strategies as st
 from pydantic import ValidationError
 
-from reachsteer.controller.can import CanCodec, InputMonitor, MonitorConfig, RxFault, UnknownFrameError
+from controller.can import CanCodec, InputMonitor, MonitorConfig, RxFault, UnknownFrameError
 from tests.controller.can.frames import INPUTS, NOMINAL
 from tests.controller.can.test_codec import with_raw
 

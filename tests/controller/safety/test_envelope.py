@@ -14,7 +14,7 @@ from fractions import Fraction
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
-from reachsteer.controller.safety import CommandShaper, Envelope, SafetyGate, SteerLimits, SteerLimitsConfig
+from controller.safety import CommandShaper, Envelope, SafetyGate, SteerLimits, SteerLimitsConfig
 
 TOL = 1e-9  # the documented rounding allowance (rad, and relative for the lateral limit)
 BAND = 1e-12  # cases this close to a boundary are left out: float and exact may round apart there

@@ -10,7 +10,7 @@ import math
 import numpy as np
 import pytest
 
-from reachsteer.controller.safety import (
+from controller.safety import (
     Envelope,
     FaultFlags,
     Mode,

@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from reachsteer.controller.safety import (
+from controller.safety import (
     CommandShaper,
     Envelope,
     FaultFlags,

@@ -10,7 +10,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 from pydantic import ValidationError
 
-from reachsteer.controller.safety import (
+from controller.safety import (
     Envelope,
     SafetyConfig,
     SteerLimits,

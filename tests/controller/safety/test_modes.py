@@ -13,7 +13,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from reachsteer.controller.safety import (
+from controller.safety import (
     Envelope,
     FaultFlags,
     Mode,

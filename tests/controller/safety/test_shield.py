@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from numpy.typing import NDArray
 
-from reachsteer.controller.safety import CarsShield, ShieldParams
+from controller.safety import CarsShield, ShieldParams
 
 BOUND = 0.2  # rad: the envelope's angle bound at the current speed in these tests
 N = 41

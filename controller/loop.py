@@ -1,0 +1,506 @@
+"""The 100 Hz controller daemon (openpilot controlsd style): `update` computes one tick from
+the latest checked inputs, `publish` sends the controller's own frames, `run` keeps the
+fixed rate on absolute deadlines of an injected clock.
+
+One tick: drain the receive queue (`bus.recv(timeout=0)` until empty, in this thread) ->
+input monitor -> obstacle-frame features -> V_h -> intervention trigger (hysteresis) ->
+Q_h(x, u_d) -> CAA, CAI, gamma (eqs 8-10) -> machine action u_m (policy, or argmin of Q_h
+over the steering grid) -> blend (eq 11) -> safety layer (modes and hand-back, CARS shield,
+shaping from the measured angle, final gate) -> send.
+
+Nothing in a tick raises: an exception anywhere makes the command inactive with the
+INTERNAL_ERROR bit. `update` needs no bus, so a log replay drives `receive` and `update`
+with the log's timestamps and gets the same result as the car did.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from collections.abc import Callable
+from typing import Any, Protocol
+
+import can
+import numpy as np
+
+from controller.authority import AuthorityParams, InterventionTrigger, allocate, blend
+from controller.can.codec import CanCodec
+from controller.can.errors import RxFault
+from controller.can.monitor import InputMonitor
+from controller.config import ControllerConfig
+from controller.geometry import VH_FEATURES, vh_features
+from controller.logs import EventLog
+from controller.models import Inference, Models
+from controller.recorder import BusRecorder
+from controller.safety import INFORMATIONAL, CarsShield, FaultFlags, Mode, SafetyLayer, finite_or_zero
+
+POSE, MOTION, DRIVER, SBW = "INS_Pose", "INS_Motion", "DRIVER_Input", "SBW_Feedback"
+CENTRE, SHAPE, ARMING = "PERCEPTION_ObstacleCentre", "PERCEPTION_ObstacleShape", "OPERATOR_Arming"
+REQUIRED_INPUTS = (POSE, MOTION, DRIVER, SBW, CENTRE, SHAPE, ARMING)
+COMMAND, STATUS, AUTHORITY = "REACHSTEER_Command", "REACHSTEER_Status", "REACHSTEER_Authority"
+SBW_FOLLOWS = (1, 2)  # DRIVER (accepts commands) and COMMAND; INIT and FAULT cannot follow one
+_TIMEOUT_FAULTS = (RxFault.TIMEOUT, RxFault.NO_DATA)
+
+# The tick accumulates fault bits as plain ints: IntFlag arithmetic costs a microsecond an operation.
+_INPUT_TIMEOUT = int(FaultFlags.INPUT_TIMEOUT)
+_INPUT_INVALID = int(FaultFlags.INPUT_INVALID)
+_MODEL_ERROR = int(FaultFlags.MODEL_ERROR)
+_NONFINITE_OUTPUT = int(FaultFlags.NONFINITE_OUTPUT)
+_DEADLINE_OVERRUN = int(FaultFlags.DEADLINE_OVERRUN)
+_ACTUATOR_FAULT = int(FaultFlags.ACTUATOR_FAULT)
+_SEND_ERROR = int(FaultFlags.SEND_ERROR)
+_INTERNAL_ERROR = int(FaultFlags.INTERNAL_ERROR)
+_POLICY_FALLBACK = int(FaultFlags.POLICY_FALLBACK)
+_SHIELD_ACTIVE = int(FaultFlags.SHIELD_ACTIVE)
+_REAL = 0xFFFF & ~int(INFORMATIONAL)  # the bits that mean FAULT (as safety.faults.fault_bits)
+
+
+class Clock(Protocol):
+    def now(self) -> float: ...
+    def sleep_until(self, deadline_s: float) -> None: ...
+
+
+class MonotonicClock:
+    """CLOCK_MONOTONIC; Python's sleep uses clock_nanosleep, so a deadline is met to tens of us."""
+
+    def now(self) -> float:
+        return time.monotonic()
+
+    def sleep_until(self, deadline_s: float) -> None:
+        delay = deadline_s - time.monotonic()
+        if delay > 0.0:
+            time.sleep(delay)
+
+
+@dataclasses.dataclass(slots=True)  # not frozen: a frozen dataclass costs 3 us to build
+class TickOutput:
+    """Everything one tick decided; what `publish` sends and what a replay compares."""
+
+    t_s: float
+    mode: Mode
+    active: bool
+    command_angle_rad: float
+    gamma: float  # of the command: 0 when inactive
+    vh: float  # NaN when not computed this tick
+    qh_driver: float
+    caa: float
+    cai: float
+    u_m_rad: float
+    target_angle_rad: float
+    faults: FaultFlags
+
+
+class Controller:
+    def __init__(
+        self,
+        config: ControllerConfig,
+        models: Models,
+        bus: can.BusABC | None = None,
+        *,
+        clock: Clock | None = None,
+        logger: Any = None,
+        codec: CanCodec | None = None,
+        recorder: BusRecorder | None = None,
+    ) -> None:
+        self.config = config
+        self.bus = bus
+        self.recorder = recorder  # records every frame drained (at the tick's time) and sent
+        self.clock: Clock = clock or MonotonicClock()
+        self.period_s = config.loop.period_s
+        self.codec = codec or CanCodec(config.dbc)
+        self.monitor = InputMonitor(self.codec, config.monitor, REQUIRED_INPUTS)
+        self.safety = SafetyLayer.from_config(config.safety, self.period_s)
+        self._authority: AuthorityParams = config.authority
+        self._trigger = InterventionTrigger(config.authority)  # the one place the intervention decision lives
+        self._use_policy = config.models.action_source == "policy"
+        if self._use_policy and models.policy is None:
+            raise ValueError("models.action_source is 'policy' but no policy network is loaded")
+        # The reachability action and the policy fallback: the shield's grid argmin, own buffers.
+        self._argmin = CarsShield(config.safety.shield.build())
+        self.inference = Inference(models, self._argmin.batch_size)
+        if self.safety.shield_batch_size not in (None, self._argmin.batch_size):
+            raise ValueError("the shield and the action grid must have the same size")
+        self._check_command_range()
+        self.events = EventLog(logger if logger is not None else _NullLogger(), config.logging.rate_limit_s)
+
+        self.ticks = 0
+        self.overruns = 0
+        self.send_errors = 0
+        self.last_start_s = math.nan
+        self.last_deadline_s = math.nan
+        self.last_compute_s = 0.0
+        self.max_compute_s = 0.0
+        self.frames_drained = 0
+        self.echoes = 0
+        self._echo: dict[int, bytes] | None = {} if config.loop.own_echo else None  # id -> last frame sent
+        self._pending = 0  # fault bits found outside update (deadline, send): reported next tick
+        self._u_m_prev_rad: float | None = None
+        self._obstacle: tuple[float, float, float, float, float] | None = None  # x, y, yaw, a, b
+        self._obstacle_present = False
+        self._obstacle_id: int | None = None
+        self._obstacle_consistent_s: float | None = None
+        # How long the two obstacle frames may disagree: the monitor's timeout of the shape frame.
+        self._obstacle_mismatch_limit_s = self.codec.spec(SHAPE).cycle_time_s * config.monitor.timeout_cycles
+        self._state = np.empty(len(VH_FEATURES))  # this tick's V_h features, written in place
+        self._last_mode = Mode.OFF
+        self._last_faults = 0
+        self.last_output: TickOutput | None = None
+
+    def _check_command_range(self) -> None:
+        sig = self.codec.spec(COMMAND).signals["delta_f_cmd_rad"]
+        max_angle = self.config.safety.limits.max_angle_rad
+        if not (sig.minimum <= -max_angle and max_angle <= sig.maximum):
+            raise ValueError(
+                f"safety.limits.max_angle_rad ({max_angle}) exceeds the DBC range of "
+                f"{COMMAND}.delta_f_cmd_rad [{sig.minimum}, {sig.maximum}]"
+            )
+
+    # -- inputs ---------------------------------------------------------------------------
+
+    def receive(self, msg: can.Message, now_s: float) -> None:
+        """One received frame into the monitor (the replay entry point)."""
+        if self.monitor.rx(msg, now_s) is RxFault.TX_ID_CONFLICT:
+            self._pending |= _INPUT_INVALID
+            self.events.add("warning", "tx_id_conflict", now_s, frame_id=f"0x{msg.arbitration_id:X}")
+
+    def drain(self, now_s: float) -> int:
+        """Every frame waiting on the bus, up to the per-tick cap; never blocks."""
+        bus, n = self.bus, 0
+        if bus is None:
+            return 0
+        cap = self.config.loop.max_frames_per_tick
+        try:
+            while n < cap:
+                msg = bus.recv(timeout=0)
+                if msg is None:
+                    break
+                n += 1
+                if self._echo is not None and self._echo.get(msg.arbitration_id) == msg.data:
+                    self.echoes += 1
+                    continue
+                self.receive(msg, now_s)
+                if self.recorder is not None:
+                    self.recorder.record(msg, now_s, is_rx=True)
+            else:
+                self.events.add("warning", "drain_capped", now_s, frames=n)
+        except Exception as e:  # a failing bus shows up as input timeouts; say why once a while
+            self.events.add("error", "bus_receive_error", now_s, error=repr(e))
+        self.frames_drained += n
+        return n
+
+    def _input_faults(self) -> int:
+        flags = 0
+        for name in REQUIRED_INPUTS:
+            if not self.monitor.valid(name):
+                timed_out = self.monitor.fault(name) in _TIMEOUT_FAULTS
+                flags |= _INPUT_TIMEOUT if timed_out else _INPUT_INVALID
+        return flags
+
+    def _update_obstacle(self, now_s: float) -> int:
+        """Keep the last consistent description (both frames agree on id and validity); the two
+        frames of one update arrive apart, so a short disagreement is normal, a long one is not."""
+        centre, shape = self.monitor.values(CENTRE), self.monitor.values(SHAPE)
+        if centre is None or shape is None:
+            return 0  # already an input fault
+        if centre["obstacle_id"] == shape["obstacle_id"] and centre["obstacle_valid"] == shape["obstacle_valid"]:
+            if centre["obstacle_id"] != self._obstacle_id:
+                self._obstacle_id = centre["obstacle_id"]
+                self._trigger.reset()  # another obstacle: its own V_h decides afresh whether to intervene
+            self._obstacle_consistent_s = now_s
+            self._obstacle_present = bool(centre["obstacle_valid"])
+            self._obstacle = (
+                centre["obstacle_x_m"], centre["obstacle_y_m"], shape["obstacle_yaw_rad"],
+                shape["obstacle_a_m"], shape["obstacle_b_m"],
+            )
+            return 0
+        if self._obstacle_consistent_s is None or now_s - self._obstacle_consistent_s > self._obstacle_mismatch_limit_s:
+            return _INPUT_INVALID
+        return 0
+
+    # -- one tick -------------------------------------------------------------------------
+
+    def update(self, now_s: float) -> TickOutput:
+        """Compute this tick from the inputs received so far. Never raises."""
+        try:
+            out = self._update(now_s)
+        except Exception as e:
+            self.events.add("error", "tick_exception", now_s, error=repr(e))
+            out = self._fail_safe(now_s)
+        self._record(out)
+        return out
+
+    def _update(self, now_s: float) -> TickOutput:
+        self.monitor.tick(now_s)
+        faults = self._pending | self._input_faults()
+        self._pending = 0
+        faults |= self._update_obstacle(now_s)
+
+        sbw = self.monitor.values(SBW)
+        measured = sbw["delta_f_actual_rad"] if sbw is not None else math.nan
+        if sbw is not None and sbw["sbw_status"] not in SBW_FOLLOWS:
+            faults |= _ACTUATOR_FAULT
+        motion, pose, driver = self.monitor.values(MOTION), self.monitor.values(POSE), self.monitor.values(DRIVER)
+        arming = self.monitor.values(ARMING)
+        armed = bool(arming is not None and arming["enable_request"])
+        vx = motion["vx_mps"] if motion is not None else math.nan
+
+        nan = math.nan
+        vh = qh_d = caa = cai = gamma = u_m = nan
+        # Without intervention the target is the driver's own angle, which a hand-back returns
+        # to (a NaN target is a fault).
+        target = driver["delta_d_rad"] if driver is not None else finite_or_zero(measured)
+        intervene = False
+        q_h = None
+        if not faults & _REAL and self._obstacle_present:
+            # No fault bit means every required input is valid, so none of these is None.
+            vh, qh_d, caa, cai, gamma, u_m, faults = self._reachability(now_s, pose, motion, driver, measured, faults)
+            if faults & _REAL:
+                self._u_m_prev_rad = None  # a failed tick is a gap for the policy's own history too
+            else:
+                intervene = self._trigger.intervening
+                if intervene:
+                    target = float(blend(gamma, u_m, driver["delta_d_rad"]))
+                q_h = self.inference.qh_grid
+        else:
+            self._u_m_prev_rad = None  # the machine action's history restarts after a gap
+
+        s = self.safety.update(
+            armed=armed, intervene=intervene, faults=faults, measured_angle_rad=measured,
+            vx_mps=vx, target_angle_rad=target, q_h=q_h,
+        )
+        if s.mode in (Mode.FAULT, Mode.OFF) or not self._obstacle_present:
+            # so does the intervention: after a gap it needs V_h above the threshold again; FAULT
+            # also covers what the safety layer found (shield, shaping, gate) and its recovery,
+            # OFF a disarmed controller (re-arming is a new engagement)
+            self._trigger.reset()
+        return TickOutput(  # gamma 0 while handing back: the machine adds no action of its own
+            now_s, s.mode, s.active, s.command_angle_rad, gamma if s.active and intervene else 0.0,
+            vh, qh_d, caa, cai, u_m, s.target_angle_rad, s.faults,
+        )
+
+    def _reachability(self, now_s: float, pose: Any, motion: Any, driver: Any, measured: float, faults: int):
+        """V_h, Q_h(x, u_d), CAA, CAI, gamma and u_m for a described obstacle and valid inputs;
+        steps the intervention trigger with this tick's V_h.
+
+        The reachability action (argmin of Q_h over the steering grid) is computed only while
+        the trigger says intervene (u_m is NaN otherwise); its batch also holds Q_h(x, u_d)
+        when u_d lies inside the envelope, and the shield later reuses its grid rows (the
+        Inference keeps them for this tick's state). The policy runs every tick: it needs
+        its own previous action.
+        """
+        ox, oy, oyaw, a, b = self._obstacle  # type: ignore[misc]
+        vx = motion["vx_mps"]
+        x = (pose["x_m"], pose["y_m"], motion["yaw_rad"], vx, motion["vy_mps"], motion["yaw_rate_radps"])
+        state = vh_features(x, (ox, oy), oyaw, a, b, out=self._state)
+        delta_d, torque_d = driver["delta_d_rad"], driver["torque_d_nm"]
+        inf = self.inference
+        nan = math.nan
+        bound = self.safety.envelope.angle_bound_rad(vx)  # None: too fast for any command
+        best = None
+        try:
+            inf.set_state(state, torque_d)
+            vh = inf.vh()
+            intervening = self._trigger.update(vh)
+            if not self._use_policy and bound is not None and intervening:
+                best = self._argmin.least_unsafe(delta_d, bound, inf.qh_grid)
+                if best.error:
+                    return vh, nan, nan, nan, nan, nan, faults | _MODEL_ERROR
+            # row 0 of the argmin's batch is u_d clipped into the envelope
+            inside = best is not None and -bound <= delta_d <= bound  # type: ignore[operator]
+            qh_d = best.q_target if inside else inf.qh(delta_d)  # type: ignore[union-attr]
+        except Exception as e:
+            self.events.add("error", "model_error", now_s, error=repr(e))
+            return nan, nan, nan, nan, nan, nan, faults | _MODEL_ERROR
+        if not (math.isfinite(vh) and math.isfinite(qh_d)):
+            return vh, qh_d, nan, nan, nan, nan, faults | _NONFINITE_OUTPUT
+        caa_a, cai_a, gamma_a = allocate(vh, qh_d, self._authority, intervening)
+        caa, cai, gamma = float(caa_a), float(cai_a), float(gamma_a)
+        if not self._use_policy:
+            u_m = best.target_rad if best is not None else delta_d if intervening else nan
+            return vh, qh_d, caa, cai, gamma, u_m, faults
+        u_prev = self._u_m_prev_rad if self._u_m_prev_rad is not None else measured
+        try:
+            u_m = inf.policy(vh, caa, cai, gamma, delta_d, torque_d, u_prev)
+        except Exception as e:
+            self.events.add("error", "model_error", now_s, error=repr(e))
+            return vh, qh_d, caa, cai, gamma, nan, faults | _MODEL_ERROR
+        if not math.isfinite(u_m):
+            faults |= _POLICY_FALLBACK
+            if bound is None:
+                u_m = delta_d  # the safety layer keeps the command inactive at this speed
+            else:
+                best = self._argmin.least_unsafe(delta_d, bound, inf.qh_grid)
+                if best.error:
+                    return vh, qh_d, caa, cai, gamma, nan, faults | _MODEL_ERROR
+                u_m = best.target_rad
+        self._u_m_prev_rad = u_m
+        return vh, qh_d, caa, cai, gamma, u_m, faults
+
+    def _fail_safe(self, now_s: float) -> TickOutput:
+        """After an unexpected exception: FAULT through the safety layer, else by hand."""
+        try:
+            measured = finite_or_zero(self._measured_angle_rad())
+        except Exception:  # the exception may have come from the monitor itself
+            measured = 0.0
+        faults = FaultFlags.INTERNAL_ERROR
+        mode = Mode.FAULT
+        self._trigger.reset()
+        try:
+            s = self.safety.update(
+                armed=False, intervene=False, faults=faults, measured_angle_rad=measured,
+                vx_mps=math.nan, target_angle_rad=math.nan, q_h=None,
+            )
+            mode, faults = s.mode, s.faults | faults
+        except Exception as e:
+            self.events.add("error", "tick_exception", now_s, key="fail_safe_exception", error=repr(e))
+        nan = math.nan
+        return TickOutput(now_s, mode, False, measured, 0.0, nan, nan, nan, nan, nan, nan, faults)
+
+    def _record(self, out: TickOutput) -> None:
+        self.ticks += 1
+        self.last_output = out
+        faults = int(out.faults)
+        real = faults & _REAL
+        if out.mode is not self._last_mode:
+            self.events.add("info", "mode_change", out.t_s, key=f"mode:{out.mode.name}",
+                            **{"from": self._last_mode.name, "to": out.mode.name, "faults": _names(out.faults)})
+        if real & ~self._last_faults:
+            self.events.add("warning", "fault", out.t_s, key=f"fault:{real}",
+                            faults=_names(FaultFlags(real)), inputs=self._input_report())
+        if faults & _POLICY_FALLBACK:
+            self.events.add("warning", "policy_fallback", out.t_s)
+        self._last_mode, self._last_faults = out.mode, faults
+
+    def _input_report(self) -> dict[str, str]:
+        report = {}
+        for name in REQUIRED_INPUTS:
+            st = self.monitor.status(name)
+            if not st.valid:
+                report[name] = f"{st.fault.name}" + (f" (last reject: {st.last_reject_detail})" if st.last_reject_detail else "")
+        return report
+
+    # -- output ---------------------------------------------------------------------------
+
+    def frames(self, out: TickOutput) -> list[can.Message]:
+        """Command, status and authority frames of a tick; the command first."""
+        enc = self.codec.encode
+        frames = [self._command_frame(out)]
+        try:
+            frames.append(enc(STATUS, {
+                "mode": int(out.mode),
+                "shield_active": 1 if out.faults & _SHIELD_ACTIVE else 0,
+                "fault_bits": int(out.faults) & 0xFFFF,
+                "compute_time_s": self.last_compute_s,
+                "overrun_count": min(self.overruns, 0xFFFF),
+            }, saturate=True))
+            frames.append(enc(AUTHORITY, {
+                "v_h": finite_or_zero(out.vh), "q_h_driver": finite_or_zero(out.qh_driver),
+                "caa": finite_or_zero(out.caa), "cai": finite_or_zero(out.cai),
+            }, saturate=True))
+        except Exception as e:  # telemetry only; the command frame is already built
+            self.events.add("error", "status_encode_error", out.t_s, error=repr(e))
+        return frames
+
+    def _command_frame(self, out: TickOutput) -> can.Message:
+        try:
+            return self.codec.encode(COMMAND, {
+                "delta_f_cmd_rad": out.command_angle_rad, "cmd_active": int(out.active), "gamma": out.gamma,
+            })
+        except Exception as e:  # cannot happen inside the envelope; if it does, let go
+            self._pending |= _INTERNAL_ERROR
+            self.events.add("error", "command_encode_error", out.t_s, error=repr(e))
+            return self.inactive_command()
+
+    def inactive_command(self) -> can.Message:
+        angle = finite_or_zero(self._measured_angle_rad())
+        return self.codec.encode(COMMAND, {"delta_f_cmd_rad": angle, "cmd_active": 0, "gamma": 0.0})
+
+    def _measured_angle_rad(self) -> float:
+        """The steer-by-wire's last valid measured angle; NaN before any."""
+        sbw = self.monitor.values(SBW)
+        return sbw["delta_f_actual_rad"] if sbw is not None else math.nan
+
+    def publish(self, out: TickOutput) -> None:
+        """Send this tick's frames; a failing send is SEND_ERROR on the next tick, never a raise."""
+        if self.bus is None:
+            return
+        for msg in self.frames(out):
+            try:
+                self.bus.send(msg)
+            except Exception as e:
+                self.send_errors += 1
+                self._pending |= _SEND_ERROR
+                self.events.add("error", "send_error", out.t_s, error=repr(e))
+                continue
+            if self._echo is not None:
+                self._echo[msg.arbitration_id] = bytes(msg.data)
+            if self.recorder is not None:
+                self.recorder.record(msg, out.t_s, is_rx=False)
+
+    def step(self) -> TickOutput:
+        """drain -> update -> publish at the clock's now; measures the compute time."""
+        t0 = self.clock.now()
+        self.last_start_s = t0
+        self.drain(t0)
+        out = self.update(t0)
+        self.publish(out)
+        dt = self.clock.now() - t0
+        self.last_compute_s = dt
+        if dt > self.max_compute_s:
+            self.max_compute_s = dt
+        return out
+
+    # -- fixed rate -----------------------------------------------------------------------
+
+    def run(self, should_stop: Callable[[], bool], on_slack: Callable[[], None] | None = None) -> None:
+        """Tick on the absolute deadlines t0 + k*period until should_stop(); then send the final
+        inactive command. A tick finishing after the next deadline is an overrun: counted,
+        DEADLINE_OVERRUN on the next tick, and the missed deadlines are skipped, not caught up."""
+        clock, period = self.clock, self.period_s
+        t0 = clock.now()
+        k = 0
+        try:
+            while not should_stop():
+                deadline = t0 + k * period
+                self.last_deadline_s = deadline
+                clock.sleep_until(deadline)
+                self.step()
+                done = clock.now()
+                if done > deadline + period:
+                    self.overruns += 1
+                    self._pending |= _DEADLINE_OVERRUN
+                    self.events.add("warning", "deadline_overrun", done, late_s=done - deadline - period)
+                    k = math.floor((done - t0) / period) + 1
+                else:
+                    k += 1
+                self.events.flush()  # after the frames are out: stdout may be slow
+                if on_slack is not None:
+                    on_slack()
+        finally:
+            self.stop()
+
+    def stop(self) -> None:
+        """Final inactive command (and status) so the steer-by-wire follows the driver now."""
+        if self.bus is None:
+            return
+        try:
+            msg = self.inactive_command()
+            self.bus.send(msg)
+            if self.recorder is not None:
+                self.recorder.record(msg, self.clock.now(), is_rx=False)
+        except Exception as e:
+            self.events.add("error", "final_command_send_error", self.clock.now(), error=repr(e))
+        self.events.flush()
+
+
+def _names(flags: FaultFlags) -> list[str]:
+    named = [f.name for f in FaultFlags if f & flags]
+    unnamed = int(flags) & ~sum(int(f) for f in FaultFlags)
+    return named + [f"bit{i}" for i in range(16) if unnamed >> i & 1]
+
+
+class _NullLogger:
+    def __getattr__(self, name: str) -> Callable[..., None]:
+        return lambda *a, **k: None
+

@@ -1,0 +1,218 @@
+"""The three ONNX networks (V_h, Q_h, policy), checked against the manifest and run
+with pre-allocated buffers so a tick allocates nothing.
+
+Every network takes one float32 tensor [N, n_features] in its role's feature order
+(`manifest.CONTRACTS`) and returns [N, 1]. Any mismatch between a file and the manifest
+raises `ManifestError` naming the file and the field: the service refuses to start.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import onnxruntime as ort
+from numpy.typing import NDArray
+
+from controller.manifest import (
+    CONTRACTS,
+    MANIFEST_NAME,
+    ROLES,
+    Manifest,
+    ManifestError,
+    NetworkEntry,
+    Role,
+    load_manifest,
+    sha256_file,
+)
+
+# Optional ONNX metadata key the export writes: the JSON list of input feature names.
+FEATURES_METADATA_KEY = "reachsteer.features"
+_PROBE_ROWS = 3
+
+
+def session_options() -> ort.SessionOptions:
+    """One thread, sequential: the loop owns its core, and a thread pool would only add jitter."""
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = 1
+    so.inter_op_num_threads = 1
+    so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    so.log_severity_level = 3
+    return so
+
+
+def _is_dynamic(dim: object) -> bool:
+    return not isinstance(dim, int) or dim <= 0
+
+
+class Batch:
+    """Fixed-size input/output buffers bound to a session: write `x` in place, call `run()`."""
+
+    def __init__(self, session: ort.InferenceSession, input_name: str, output_name: str, rows: int, n_features: int):
+        self._session = session
+        self.x: NDArray[np.float32] = np.zeros((rows, n_features), dtype=np.float32)
+        self._y2 = np.zeros((rows, 1), dtype=np.float32)
+        self.y: NDArray[np.float32] = self._y2[:, 0]
+        self._io = session.io_binding()
+        self._io.bind_cpu_input(input_name, self.x)
+        self._io.bind_output(output_name, "cpu", 0, np.float32, self._y2.shape, self._y2.ctypes.data)
+
+    def run(self) -> NDArray[np.float32]:
+        self._session.run_with_iobinding(self._io)
+        return self.y
+
+
+class Network:
+    """One checked ONNX network of a given role."""
+
+    def __init__(self, role: Role, path: Path, entry: NetworkEntry):
+        self.role = role
+        self.path = path
+        self.entry = entry
+        self.features = CONTRACTS[role].features
+        self.sha256 = entry.sha256
+        if not path.is_file():
+            raise ManifestError(path, f"{role}.file", "missing")
+        digest = sha256_file(path)
+        if digest != entry.sha256:
+            raise ManifestError(path, f"{role}.sha256", f"manifest says {entry.sha256}, file has {digest}")
+        try:
+            self.session = ort.InferenceSession(str(path), session_options(), providers=["CPUExecutionProvider"])
+        except Exception as e:  # onnxruntime raises several unrelated types for a bad file
+            raise ManifestError(path, f"{role}.file", f"onnxruntime cannot load it: {e}") from None
+        self._check_signature()
+        self._probe()
+
+    def _check_signature(self) -> None:
+        role, path, n = self.role, self.path, len(self.features)
+        inputs, outputs = self.session.get_inputs(), self.session.get_outputs()
+        if len(inputs) != 1:
+            raise ManifestError(path, f"{role}.input_name", f"the model has {len(inputs)} inputs, expected 1")
+        i = inputs[0]
+        if i.name != self.entry.input_name:
+            raise ManifestError(path, f"{role}.input_name", f"manifest says {self.entry.input_name!r}, model has {i.name!r}")
+        if i.type != "tensor(float)":
+            raise ManifestError(path, f"{role}.input_name", f"input type is {i.type}, expected tensor(float)")
+        if len(i.shape) != 2 or not _is_dynamic(i.shape[0]) or i.shape[1] != n:
+            raise ManifestError(path, f"{role}.inputs", f"input shape is {i.shape}, expected [N, {n}] with N dynamic")
+        if len(outputs) != 1:
+            raise ManifestError(path, f"{role}.output.name", f"the model has {len(outputs)} outputs, expected 1")
+        o = outputs[0]
+        if o.name != self.entry.output.name:
+            raise ManifestError(path, f"{role}.output.name", f"manifest says {self.entry.output.name!r}, model has {o.name!r}")
+        if o.type != "tensor(float)":
+            raise ManifestError(path, f"{role}.output.name", f"output type is {o.type}, expected tensor(float)")
+        meta = self.session.get_modelmeta().custom_metadata_map
+        if FEATURES_METADATA_KEY in meta:
+            try:
+                names = tuple(json.loads(meta[FEATURES_METADATA_KEY]))
+            except (json.JSONDecodeError, TypeError):
+                raise ManifestError(path, f"{role}.inputs", f"metadata {FEATURES_METADATA_KEY} is not a JSON list") from None
+            if names != self.features:
+                raise ManifestError(path, f"{role}.inputs", f"the model was exported for features {list(names)}, "
+                                    f"the runtime feeds {list(self.features)}")
+
+    def _probe(self) -> None:
+        # Static shapes can be symbolic; one run settles what the model really returns.
+        x = np.zeros((_PROBE_ROWS, len(self.features)), dtype=np.float32)
+        try:
+            (y,) = self.session.run(None, {self.entry.input_name: x})
+        except Exception as e:
+            raise ManifestError(self.path, f"{self.role}.file", f"a probe inference failed: {e}") from None
+        if np.shape(y) != (_PROBE_ROWS, 1):
+            raise ManifestError(self.path, f"{self.role}.output.name",
+                                f"returns shape {list(np.shape(y))} for {_PROBE_ROWS} rows, expected [{_PROBE_ROWS}, 1]")
+
+    def batch(self, rows: int) -> Batch:
+        return Batch(self.session, self.entry.input_name, self.entry.output.name, rows, len(self.features))
+
+
+@dataclass(frozen=True)
+class Models:
+    directory: Path
+    manifest: Manifest
+    vh: Network
+    qh: Network
+    policy: Network | None
+
+    def hashes(self) -> dict[str, str]:
+        return {n.role: n.sha256 for n in (self.vh, self.qh, self.policy) if n is not None}
+
+
+def load_models(models_dir: str | Path, require_policy: bool) -> Models:
+    """Load and check every network the manifest lists; the policy must be listed if required."""
+    models_dir = Path(models_dir)
+    manifest_path = models_dir / MANIFEST_NAME
+    manifest = load_manifest(manifest_path)
+    if require_policy and manifest.policy is None:
+        raise ManifestError(manifest_path, "policy", "missing, but the configured action source is the policy")
+    nets: dict[str, Network | None] = {}
+    for role in ROLES:
+        entry = manifest.entry(role)
+        nets[role] = None if entry is None else Network(role, models_dir / entry.file, entry)
+    return Models(models_dir, manifest, nets["vh"], nets["qh"], nets["policy"])  # type: ignore[arg-type]
+
+
+_N_STATE = len(CONTRACTS["vh"].features)
+_QH_DELTA = CONTRACTS["qh"].features.index("delta_f_rad")
+_QH_TORQUE = CONTRACTS["qh"].features.index("torque_nm")
+
+
+class Inference:
+    """Per-tick network calls on pre-allocated buffers: set the state once, then ask.
+
+    `qh_grid` is the `QhBatch` of the safety package's shield: Q_h at the current state and
+    driver torque for a batch of `grid_rows` front-wheel angles. It keeps the rows after the
+    first for the current state: a second batch at the same state whose rows 1.. are the same
+    angles (the action grid and then the shield's, one tick) costs one single-row call.
+    """
+
+    def __init__(self, models: Models, grid_rows: int) -> None:
+        self._vh = models.vh.batch(1)
+        self._qh_one = models.qh.batch(1)
+        self._qh_grid = models.qh.batch(grid_rows)
+        self._policy = models.policy.batch(1) if models.policy is not None else None
+        self.grid_rows = grid_rows
+        self._kept_angles = b""  # rows 1.. of the last batch at this state, as bytes (cheapest to compare)
+        self._kept_q = np.zeros(grid_rows, dtype=np.float32)
+
+    def set_state(self, state: NDArray[np.float64], torque_nm: float) -> None:
+        """state: the V_h features (VH_FEATURES order) of this tick; torque: the driver's."""
+        self._kept_angles = b""
+        self._vh.x[0] = state
+        for b in (self._qh_one, self._qh_grid):
+            b.x[:, :_N_STATE] = state
+            b.x[:, _QH_TORQUE] = torque_nm
+        if self._policy is not None:
+            self._policy.x[0, :_N_STATE] = state
+
+    def vh(self) -> float:
+        return float(self._vh.run()[0])
+
+    def qh(self, delta_f_rad: float) -> float:
+        self._qh_one.x[0, _QH_DELTA] = delta_f_rad
+        return float(self._qh_one.run()[0])
+
+    def qh_grid(self, delta_f_rad: NDArray[np.float64]) -> NDArray[np.float32]:
+        kept = self._kept_q
+        angles = delta_f_rad[1:].tobytes()
+        if angles == self._kept_angles and len(delta_f_rad) == self.grid_rows:  # b"": also a 1-angle batch
+            kept[0] = self.qh(float(delta_f_rad[0]))
+            return kept
+        self._qh_grid.x[:, _QH_DELTA] = delta_f_rad
+        q = self._qh_grid.run()
+        kept[:] = q
+        self._kept_angles = angles
+        return q
+
+    def policy(self, vh: float, caa: float, cai: float, gamma: float,
+               delta_d_rad: float, torque_d_nm: float, u_m_prev_rad: float) -> float:
+        """u_m of the policy (eq 31 state); the buffer's first columns hold this tick's state."""
+        if self._policy is None:
+            raise RuntimeError("no policy network loaded")
+        row = self._policy.x[0]
+        row[_N_STATE:] = (vh, caa, cai, gamma, delta_d_rad, torque_d_nm, u_m_prev_rad)
+        return float(self._policy.run()[0])

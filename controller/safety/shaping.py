@@ -1,0 +1,48 @@
+"""Command shaping: from the measured front-wheel angle toward the target, inside the envelope.
+
+The shaper's own command starts from the measured angle (steer-by-wire feedback), so
+there is no jump at start, at re-arming or after a restart, and then moves at most one
+rate step per tick toward the target, never outside the speed-dependent angle bound.
+"""
+
+from __future__ import annotations
+
+import math
+
+from controller.safety.limits import Envelope
+
+
+class CommandShaper:
+    def __init__(self, envelope: Envelope) -> None:
+        self._envelope = envelope
+        self._last_rad: float | None = None
+
+    @property
+    def last_rad(self) -> float | None:
+        """The last shaped command (or the measured angle after a reset); None when unknown."""
+        return self._last_rad
+
+    def reset(self, measured_angle_rad: float) -> None:
+        """Start over from the measured angle; a non-finite measurement leaves no starting point."""
+        self._last_rad = float(measured_angle_rad) if math.isfinite(measured_angle_rad) else None
+
+    def step(self, target_angle_rad: float, vx_mps: float) -> float | None:
+        """The next command, or None when no admissible command exists.
+
+        None: no starting point, speed NaN or above the envelope, or the bound has moved
+        more than one rate step away from the last command (the envelope and the rate
+        interval do not meet). A non-finite target holds the last command.
+        """
+        last = self._last_rad
+        bound = self._envelope.angle_bound_rad(vx_mps)
+        if last is None or bound is None:
+            return None
+        step = self._envelope.max_step_rad
+        lo = max(last - step, -bound)
+        hi = min(last + step, bound)
+        if lo > hi:
+            return None
+        target = target_angle_rad if math.isfinite(target_angle_rad) else last
+        command = min(max(float(target), lo), hi)
+        self._last_rad = command
+        return command

@@ -1,0 +1,262 @@
+"""Rollout oracle: is a state avoidable by any manoeuvre of a rich library, in the full simulator?
+
+Ground truth for the learned V_h that does not come from any network: from the state, every
+manoeuvre of the library is simulated with the full vehicle model (`training.sim.vehicle`,
+10 ms steps), and the state is avoidable if at least one keeps h < 0 until the vehicle has
+passed the obstacle (its CG beyond the obstacle's largest x) or has come to a stop. A
+manoeuvre that has done neither by the horizon does not count as an escape.
+
+This is a lower bound on avoidability: the library is finite, with every manoeuvre starting
+now, so it may miss a cleverer escape (a later onset, a modulated steer, a braking pulse),
+and a state it calls unavoidable may be avoidable. A state it calls avoidable is avoidable in
+this vehicle model, and `OracleResult.witness` names the manoeuvre that proves it.
+
+Library (per initial speed vx0; amplitudes relative to the friction-limited kinematic angle
+delta_mu = atan(L mu g / vx0^2), so that every speed gets useful ones, plus fractions of the
+rack end stop up to the physical maximum; front-wheel rates up to 1.5 rad/s, the fastest the
+driver model's arms manage, since the vehicle model itself has no rate limit; braking up to
+1.3 x the torque at the ABS limit, and the ABS caps each wheel there):
+  coast        no input
+  brake        torque ramps to k * T_abs (T_abs: torque at the ABS limit), several k and rise times
+  steer        left/right ramp to A at rate r and hold, several A and r
+  counter      steer to A, hold, counter-steer to -A for as long, return to 0 (several hold times)
+  brake_steer  steer and brake together (several A, r and brake levels)
+  brake_then   brake hard for t_b, then release and steer
+  steer_then   steer for t_s, then brake hard while holding the steer
+
+Batching: the vehicle model is invariant under translation and rotation of the ground frame
+(X, Y and yaw enter only the pose integration), so each distinct body state (vx, vy, r) is
+simulated once per manoeuvre from the origin, all of them in one vehicle call per step, and
+every state's trajectory is that canonical one moved to its pose. tests/training/test_oracle.py
+checks this against direct simulation.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from pydantic import BaseModel, ConfigDict, Field
+
+from training.reach.shapes import Obstacle
+
+FAMILIES: tuple[str, ...] = ("coast", "brake", "steer", "counter", "brake_steer", "brake_then", "steer_then")
+
+
+class LibraryConfig(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    amplitude_multiples: tuple[float, ...] = Field(
+        (0.5, 0.75, 1.0, 1.5, 2.0, 3.0), description="steer amplitudes as multiples of delta_mu(vx0)"
+    )
+    amplitude_end_stop_fractions: tuple[float, ...] = Field(
+        (0.5, 1.0), description="further steer amplitudes as fractions of the rack end stop"
+    )
+    steer_rates_radps: tuple[float, ...] = Field((0.4, 0.8, 1.5), description="front-wheel steering rates")
+    counter_hold_s: tuple[float, ...] = (0.3, 0.6, 1.0)
+    brake_levels: tuple[float, ...] = Field((0.5, 0.8, 1.0, 1.3), description="fractions of T_abs")
+    brake_rise_s: tuple[float, ...] = (0.1, 0.3)
+    brake_steer_levels: tuple[float, ...] = (0.3, 0.6, 1.0)
+    brake_then_s: tuple[float, ...] = (0.3, 0.6, 1.0)
+    steer_then_s: tuple[float, ...] = (0.4, 0.8)
+
+
+class OracleConfig(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    dt_s: float = Field(0.01, gt=0.0, le=0.05, description="simulation step")
+    horizon_s: float = Field(8.0, gt=0.0, description="longest rollout; must cover a full stop")
+    stop_speed_mps: float = Field(0.05, gt=0.0, description="below this the vehicle counts as stopped")
+    max_batch_elements: int = Field(8_000_000, gt=0, description="states x manoeuvres x steps per h chunk")
+    library: LibraryConfig = LibraryConfig()
+
+
+@dataclass(frozen=True)
+class Manoeuvre:
+    """Piecewise-constant targets followed under rate limits, starting now.
+
+    steer: ((t_s, delta_rad), ...) and torque: ((t_s, torque_nm), ...): target from t_s on.
+    """
+
+    family: str
+    name: str
+    steer: tuple[tuple[float, float], ...]
+    steer_rate_radps: float
+    torque: tuple[tuple[float, float], ...]
+    torque_rate_nmps: float
+
+
+def library(params: Any, vx0_mps: float, mu: float, config: LibraryConfig) -> list[Manoeuvre]:
+    """The manoeuvre library for an initial speed; the same structure (and length) for every speed."""
+    wheelbase = params.wheelbase_m
+    d_max = params.max_steer_rad
+    v = max(abs(vx0_mps), 1.0)
+    d_mu = math.atan(wheelbase * mu * params.gravity_mps2 / v**2)
+    amps = [min(k * d_mu, d_max) for k in config.amplitude_multiples]
+    amps += [f * d_max for f in config.amplitude_end_stop_fractions]
+    t_abs = min(
+        params.abs_force_fraction * mu * params.mass_kg * params.gravity_mps2 * params.wheel_radius_m,
+        params.max_brake_torque_nm,
+    )
+    fast_rise = t_abs / min(config.brake_rise_s)
+    fast_rate = max(config.steer_rates_radps)
+    out = [Manoeuvre("coast", "coast", ((0.0, 0.0),), 1.0, ((0.0, 0.0),), 1.0)]
+    for k in config.brake_levels:
+        for rise in config.brake_rise_s:
+            tq = -min(k * t_abs, params.max_brake_torque_nm)
+            out.append(Manoeuvre("brake", f"brake {k:g}Tabs rise {rise:g}s", ((0.0, 0.0),), 1.0, ((0.0, tq),), abs(tq) / rise))
+    for side in (1.0, -1.0):
+        tag = "L" if side > 0 else "R"
+        for a in amps:
+            for rate in config.steer_rates_radps:
+                out.append(
+                    Manoeuvre("steer", f"steer {tag} {a:.3f}rad @{rate:g}", ((0.0, side * a),), rate, ((0.0, 0.0),), 1.0)
+                )
+        for a in amps:
+            for hold in config.counter_hold_s:
+                steer = ((0.0, side * a), (hold, -side * a), (2.0 * hold, 0.0))
+                out.append(
+                    Manoeuvre("counter", f"counter {tag} {a:.3f}rad hold {hold:g}s", steer, fast_rate, ((0.0, 0.0),), 1.0)
+                )
+        for a in amps:
+            for k in config.brake_steer_levels:
+                out.append(
+                    Manoeuvre(
+                        "brake_steer", f"brake {k:g} + steer {tag} {a:.3f}rad", ((0.0, side * a),), fast_rate,
+                        ((0.0, -k * t_abs),), fast_rise,
+                    )
+                )
+        for a in amps:
+            for tb in config.brake_then_s:
+                out.append(
+                    Manoeuvre(
+                        "brake_then", f"brake {tb:g}s then steer {tag} {a:.3f}rad", ((0.0, 0.0), (tb, side * a)),
+                        fast_rate, ((0.0, -t_abs), (tb, 0.0)), fast_rise,
+                    )
+                )
+            for ts in config.steer_then_s:
+                out.append(
+                    Manoeuvre(
+                        "steer_then", f"steer {tag} {a:.3f}rad then brake at {ts:g}s", ((0.0, side * a),), fast_rate,
+                        ((0.0, 0.0), (ts, -t_abs)), fast_rise,
+                    )
+                )
+    return out
+
+
+def inputs(manoeuvres: list[Manoeuvre], dt_s: float, n_steps: int) -> NDArray[np.float64]:
+    """u[M, n_steps, 2]: each manoeuvre's targets followed from u = 0 under its rate limits."""
+    t = dt_s * np.arange(n_steps)
+    m = len(manoeuvres)
+    target = np.zeros((m, n_steps, 2))
+    rate = np.empty((m, 2))
+    for i, man in enumerate(manoeuvres):
+        for j, segments in enumerate((man.steer, man.torque)):
+            for t0, value in segments:
+                target[i, t >= t0 - 1e-12, j] = value
+        rate[i] = (man.steer_rate_radps, man.torque_rate_nmps)
+    u = np.empty((m, n_steps, 2))
+    cur = np.zeros((m, 2))
+    for k in range(n_steps):
+        cur = cur + np.clip(target[:, k] - cur, -rate * dt_s, rate * dt_s)
+        u[:, k] = cur
+    return u
+
+
+@dataclass(frozen=True)
+class OracleResult:
+    avoidable: NDArray[np.bool_]  # [N]
+    witness: NDArray[np.int64]  # [N] library index of a successful manoeuvre (first found), -1 if none
+    families: tuple[str, ...]  # family of each library index (the structure is the same at every speed)
+
+
+class RolloutOracle:
+    """Avoidability of obstacle-frame states [x_rel, y_rel, yaw_rel, vx, vy, r] by the manoeuvre library."""
+
+    def __init__(self, obstacle: Obstacle, params: Any, mu: float | None = None, config: OracleConfig | None = None):
+        from training.sim import vehicle
+
+        self._vehicle = vehicle
+        self.obstacle = obstacle
+        self.params = params
+        self.mu = float(params.friction_nominal if mu is None else mu)
+        if not (math.isfinite(self.mu) and self.mu > 0.0):
+            raise ValueError(f"mu must be finite and > 0, got {mu!r}")
+        self.config = config or OracleConfig()
+        self.n_steps = int(round(self.config.horizon_s / self.config.dt_s))
+
+    def library(self, vx0_mps: float) -> list[Manoeuvre]:
+        return library(self.params, vx0_mps, self.mu, self.config.library)
+
+    def canonical(self, body_states: ArrayLike) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
+        """Rollouts from the origin for body states [K, 3] = (vx, vy, r) under every manoeuvre.
+
+        Returns CG positions [K, M, n_steps + 1, 2] (from X = Y = yaw = 0) and stopped-at-the-end flags [K, M].
+        """
+        body = np.asarray(body_states, dtype=np.float64).reshape(-1, 3)
+        u = np.stack([inputs(self.library(float(b[0])), self.config.dt_s, self.n_steps) for b in body])  # [K, M, T, 2]
+        k, m = u.shape[:2]
+        x = np.zeros((k, m, 6))
+        x[..., 3:6] = body[:, None, :]
+        pos = np.zeros((k, m, self.n_steps + 1, 2))
+        for step in range(self.n_steps):  # one vehicle call per step for all states x manoeuvres
+            x = self._vehicle.step(x, u[:, :, step], self.params, self.config.dt_s, mu=self.mu)
+            pos[:, :, step + 1] = x[..., :2]
+        stopped = np.hypot(x[..., 3], x[..., 4]) < self.config.stop_speed_mps
+        return pos, stopped
+
+    def evaluate(self, states: ArrayLike, progress: bool = False) -> OracleResult:
+        s = np.asarray(states, dtype=np.float64)
+        if s.ndim != 2 or s.shape[1] != 6:
+            raise ValueError(f"states must be [N, 6] = [x_rel, y_rel, yaw_rel, vx, vy, r], got shape {s.shape}")
+        if not np.isfinite(s).all():
+            raise ValueError("states contain non-finite values")
+        avoidable = np.zeros(len(s), dtype=bool)
+        witness = np.full(len(s), -1, dtype=np.int64)
+        body, group = np.unique(s[:, 3:6], axis=0, return_inverse=True)
+        group = group.reshape(-1)
+        lib = self.library(float(body[0, 0])) if len(body) else self.library(10.0)
+        # distinct body states share rollout batches; positions cost K * M * (T + 1) * 16 bytes
+        k_chunk = max(1, self.config.max_batch_elements // (len(lib) * (self.n_steps + 1)))
+        from tqdm import tqdm
+
+        with tqdm(total=len(body), desc="oracle rollouts", disable=not progress, leave=False) as bar:
+            for k0 in range(0, len(body), k_chunk):
+                pos, stopped = self.canonical(body[k0 : k0 + k_chunk])
+                for j in range(len(pos)):
+                    idx = np.flatnonzero(group == k0 + j)
+                    avoidable[idx], witness[idx] = self._check(s[idx, :3], pos[j], stopped[j])
+                    bar.update(1)
+        return OracleResult(avoidable=avoidable, witness=witness, families=tuple(m.family for m in lib))
+
+    def _check(
+        self, poses: NDArray[np.float64], pos: NDArray[np.float64], stopped: NDArray[np.bool_]
+    ) -> tuple[NDArray[np.bool_], NDArray[np.int64]]:
+        """Poses [P, 3] against canonical positions [M, T+1, 2]; manoeuvres in chunks, found escapes drop out."""
+        n_pose, (m, t1, _) = len(poses), pos.shape
+        ok = np.zeros(n_pose, dtype=bool)
+        wit = np.full(n_pose, -1, dtype=np.int64)
+        open_ = np.flatnonzero(self.obstacle.h(poses[:, 0], poses[:, 1]) < 0.0)  # inside: unavoidable
+        x_pass = self.obstacle.x_max_m
+        m_chunk = max(1, min(m, self.config.max_batch_elements // (512 * t1)))
+        for m0 in range(0, m, m_chunk):
+            if len(open_) == 0:
+                break
+            sl = slice(m0, min(m, m0 + m_chunk))
+            for p0 in range(0, len(open_), 512):
+                sel = open_[p0 : p0 + 512]
+                c = np.cos(poses[sel, 2])[:, None, None]
+                sn = np.sin(poses[sel, 2])[:, None, None]
+                px = poses[sel, 0][:, None, None] + c * pos[None, sl, :, 0] - sn * pos[None, sl, :, 1]
+                py = poses[sel, 1][:, None, None] + sn * pos[None, sl, :, 0] + c * pos[None, sl, :, 1]
+                passed = np.logical_or.accumulate(px > x_pass, axis=-1)
+                h = np.where(passed, -np.inf, self.obstacle.h(px, py))
+                success = (h.max(axis=-1) < 0.0) & (passed[..., -1] | stopped[None, sl])  # [P, m_chunk]
+                hit = success.any(axis=1)
+                ok[sel[hit]] = True
+                wit[sel[hit]] = m0 + np.argmax(success[hit], axis=1)
+            open_ = open_[~ok[open_]]
+        return ok, wit
