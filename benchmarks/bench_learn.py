@@ -21,7 +21,8 @@ import numpy as np
 import torch
 
 from training.reach.dataset import ShardWriter
-from training.reach.learn import LearnConfig, build_networks, load_config, losses, to_tensors, train
+from training.reach.learn import LearnConfig, build_networks, losses, to_tensors, train
+from training.reach.learn_cli import load_config
 
 
 def random_dataset(root: Path, n: int) -> Path:

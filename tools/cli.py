@@ -17,9 +17,9 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "episode": ("tools.episode_cli", "run one driver-only scenario episode, write a PNG and JSON summary"),
     "sim": ("tools.vsim.cli", "simulated car on a CAN bus: ECUs, driver model, steer-by-wire, faults, recording"),
     "dataset": ("training.reach.command", "build reachability transition datasets (simulation, CAN logs)"),
-    "train-reach": ("training.reach.learn", "learn V_h and Q_h (eqs 3-7) from a transition dataset, export ONNX"),
+    "train-reach": ("training.reach.learn_cli", "learn V_h and Q_h (eqs 3-7) from a transition dataset, export ONNX"),
     "validate-reach": (
-        "training.reach.validate",
+        "training.reach.validate_cli",
         "validate the learned V_h against a rollout oracle and grid value iteration; write the report",
     ),
     "replay": ("tools.replay_cli", "run the controller offline on a recorded bus log and diff its outputs"),

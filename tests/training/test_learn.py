@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from training.reach import learn
+from training.reach import learn, learn_cli
 from training.reach.dataset import TransitionDataset
 from training.reach.learn import LearnConfig, ResumeError, expectile_loss, gamma_at, q_target, train
 
@@ -145,10 +145,10 @@ def test_config_errors_name_the_field(tmp_path):
     path = tmp_path / "c.json"
     path.write_text(json.dumps({"gamma_end": 1.5}))
     with pytest.raises(ValueError, match="gamma_end"):
-        learn.load_config(path, seed=None, steps=None)
+        learn_cli.load_config(path, seed=None, steps=None)
     path.write_text(json.dumps({"eval_every": 75, "block_steps": 50}))
     with pytest.raises(ValueError, match="eval_every"):
-        learn.load_config(path, seed=None, steps=None)
+        learn_cli.load_config(path, seed=None, steps=None)
 
 
 def test_cli_trains_and_exports(tmp_path):

@@ -132,7 +132,7 @@ def test_report_files(tiny_run, tmp_path: Path):
 def test_cli_is_registered_and_rejects_unknown_configs(capsys):
     from tools.cli import COMMANDS, main
 
-    assert COMMANDS["validate-reach"][0] == "training.reach.validate"
+    assert COMMANDS["validate-reach"][0] == "training.reach.validate_cli"
     with pytest.raises(SystemExit):
         main(["validate-reach", "--config", "huge"])
     assert "invalid choice" in capsys.readouterr().err

@@ -42,7 +42,7 @@ from tools.vsim.actuator import COMMAND, ActuatorParams, SteerByWire
 from tools.vsim.config import SimConfig
 from tools.vsim.ecus import EcuSet, World
 from tools.vsim.faults import FaultInjector, Flood
-from tools.vsim.summary import summarise
+from tools.vsim.summary import RunStats, summarise
 from tools.vsim.trace import Trace
 from training.sim import vehicle
 from training.sim.driver import DriverModel, VhFn
@@ -367,7 +367,9 @@ class VehicleSimulator:
     def result(self) -> SimResult:
         trace = self.trace.filled()
         t_end = float(trace.t_s[-1]) if trace.steps else 0.0
-        summary = summarise(self, trace, self.meter.outcome(t_end).summary(0))
+        stats = RunStats(self.config, self.period_s, tuple(self.faults.summary()), tuple(self.lateness_s),
+                         dict(self.counts), dict(self.command_faults), dict(self.saturated))
+        summary = summarise(stats, trace, self.meter.outcome(t_end).summary(0))
         return SimResult(summary, trace)
 
     def close(self) -> None:

@@ -3,16 +3,30 @@
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING, Any
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
 from controller.safety.faults import FaultFlags
 from controller.safety.modes import Mode
+from tools.vsim.config import SimConfig
 from tools.vsim.trace import Trace
 
-if TYPE_CHECKING:
-    from tools.vsim.sim import VehicleSimulator
+
+@dataclass(frozen=True)
+class RunStats:
+    """What the summary needs of a finished run besides its trace: the simulator's counters, taken
+    once at the end (the summary reads these, never the simulator itself)."""
+
+    config: SimConfig
+    period_s: float
+    faults: tuple[Mapping[str, object], ...]  # FaultInjector.summary(): each fault and its frames hit
+    lateness_s: tuple[float, ...]  # each paced step's wall-clock lateness
+    counts: Mapping[str, int]  # frames_sent, frames_received, commands_received, ...
+    command_faults: Mapping[str, int]  # the steer-by-wire's command rejections by reason
+    saturated: Mapping[str, int]  # encoded signals clipped to their DBC range, by name
 
 
 def _num(v: float | np.floating | None) -> float | None:
@@ -62,26 +76,26 @@ def machine_change(tr: Trace, after: np.ndarray) -> dict[str, float | None]:
             "mnsad_after_event": _num(ratio)}  # fmt: skip
 
 
-def summarise(sim: VehicleSimulator, tr: Trace, outcome: dict[str, Any]) -> dict[str, Any]:
-    cfg = sim.config
+def summarise(stats: RunStats, tr: Trace, outcome: dict[str, Any]) -> dict[str, Any]:
+    cfg = stats.config
     n = tr.steps
     t = tr.t_s
     following = tr.following
     t_event = outcome.get("t_event_s")
     after = t >= t_event if t_event is not None else np.zeros(n, dtype=bool)
-    rate = np.diff(tr.delta_actual_rad) / sim.period_s if n > 1 else np.zeros(0)
+    rate = np.diff(tr.delta_actual_rad) / stats.period_s if n > 1 else np.zeros(0)
     seen = tr.ctrl_mode >= 0
     bits = 0
     for b in np.unique(tr.ctrl_fault_bits[seen]) if seen.any() else []:
         bits |= int(b)
     mode_share = {m.name: float(np.mean(tr.ctrl_mode == m.value)) if n else 0.0 for m in Mode}
     mode_share["unknown"] = float(np.mean(~seen)) if n else 0.0
-    faults = sim.faults.summary()
+    faults: list[dict[str, Any]] = [dict(f) for f in stats.faults]
     for f in faults:
         start = float(f["start_s"])
         f["controller_fault_after_s"] = _first_after(t, tr.ctrl_mode == Mode.FAULT, start)
         f["command_released_after_s"] = _first_after(t, ~following, start)
-    lateness = np.asarray(sim.lateness_s)
+    lateness = np.asarray(stats.lateness_s)
     return {
         "scenario": cfg.scenario.model_dump(),
         "driver": {"cai": cfg.cai, **cfg.driver.model_dump()},
@@ -107,25 +121,25 @@ def summarise(sim: VehicleSimulator, tr: Trace, outcome: dict[str, Any]) -> dict
             "fault_bits_seen": [f.name for f in FaultFlags if f.value and bits & f.value],
             "overrun_count_max": int(tr.ctrl_overruns.max()) if seen.any() else None,
             "compute_time_max_s": _max_abs(tr.ctrl_compute_time_s),
-            "commands_received": sim.counts["commands_received"],
-            "command_rejections": dict(sim.command_faults),
+            "commands_received": stats.counts.get("commands_received", 0),
+            "command_rejections": dict(stats.command_faults),
         },
         "faults": faults,
-        "flood": None if cfg.flood is None else {"rate_hz": cfg.flood.rate_hz, "frames_sent": sim.counts["flood_sent"]},
+        "flood": None if cfg.flood is None else {"rate_hz": cfg.flood.rate_hz, "frames_sent": stats.counts.get("flood_sent", 0)},
         "bus": {
-            "frames_sent": sim.counts["frames_sent"],
-            "frames_received": sim.counts["frames_received"],
-            "send_errors": sim.counts["send_errors"],
-            "receive_errors": sim.counts["receive_errors"],
-            "saturated_signals": dict(sim.saturated),
+            "frames_sent": stats.counts.get("frames_sent", 0),
+            "frames_received": stats.counts.get("frames_received", 0),
+            "send_errors": stats.counts.get("send_errors", 0),
+            "receive_errors": stats.counts.get("receive_errors", 0),
+            "saturated_signals": dict(stats.saturated),
         },
         "timing": {
             "ticks": n,
-            "period_s": sim.period_s,
+            "period_s": stats.period_s,
             "step_time": _quantiles_us(tr.step_time_s),
-            "late_ticks": int(np.sum(lateness > sim.period_s)) if lateness.size else 0,
+            "late_ticks": int(np.sum(lateness > stats.period_s)) if lateness.size else 0,
             "lateness_max_ms": float(lateness.max() * 1e3) if lateness.size else None,
-            "lockstep_timeouts": sim.counts["lockstep_timeouts"],
+            "lockstep_timeouts": stats.counts.get("lockstep_timeouts", 0),
         },
     }
 

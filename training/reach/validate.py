@@ -1,4 +1,5 @@
-"""`reachsteer validate-reach`: the learned V_h against independent ground truths, with a report.
+"""The learned V_h against independent ground truths (`reachsteer validate-reach`, in validate_cli.py;
+the report in validate_report.py).
 
 References (none of them uses the learned networks):
 - oracle      the rollout oracle (`oracle.py`): full vehicle model, manoeuvre library; a lower
@@ -21,7 +22,6 @@ same code evaluates the ONNX network, a grid value or a test double. Unsafe mean
 
 from __future__ import annotations
 
-import argparse
 import math
 import time
 from collections.abc import Callable
@@ -478,41 +478,3 @@ def _count(lib: list[Any]) -> dict[str, int]:
     for m in lib:
         out[m.family] = out.get(m.family, 0) + 1
     return out
-
-
-# ----------------------------------------------------------------------------------------------
-# CLI
-# ----------------------------------------------------------------------------------------------
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--models", type=Path, default=Path("models"),
-                        help="folder with manifest.json and the V_h network (skipped with a note if it has none)")
-    parser.add_argument("--out", type=Path, default=Path("docs"), help="folder for the report, metrics and PNGs")
-    parser.add_argument("--config", choices=sorted(PRESETS), default="full", help="resolution and library size")
-    parser.add_argument("--no-learned", action="store_true", help="compare only the references")
-    parser.add_argument("--quiet", action="store_true", help="no progress bars")
-
-
-def main(args: argparse.Namespace) -> int:
-    import structlog
-
-    log = structlog.get_logger("reachsteer.validate_reach")
-    config = PRESETS[args.config]
-    learned: LearnedVh | None = None
-    manifest = Path(args.models) / "manifest.json"
-    if not args.no_learned:
-        if manifest.is_file():
-            learned = load_learned_vh(args.models)
-        else:
-            log.warning("no_learned_model", manifest=str(manifest), note="only the references are compared")
-    from training.sim.vehicle import VehicleParams
-
-    params = VehicleParams()
-    out_dir = Path(args.out)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    val = run_validation(config, learned, params=params, progress=not args.quiet)
-    from training.reach.validate_report import write_all
-
-    report = write_all(val, out_dir)
-    log.info("report", path=str(report))
-    print(report)
-    return 0
