@@ -2,7 +2,8 @@
 
 Each subcommand lives in the module that owns it and is imported only when chosen,
 so `reachsteer run` on the vehicle never imports plotting, numba or torch.
-A command module provides `add_arguments(parser)` and `main(args) -> int`.
+A command module provides `add_arguments(parser)` and `main(args) -> int`. A command whose
+optional extra is not installed says so in one line (exit status 2), not with a traceback.
 """
 
 from __future__ import annotations
@@ -10,6 +11,10 @@ from __future__ import annotations
 import argparse
 import importlib
 import sys
+
+from tools.extras import missing_extra, needs_extra
+
+EX_MISSING_EXTRA = 2
 
 # name -> (module, one-line help). Order is the order shown in --help.
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -45,12 +50,20 @@ def _build_parser(argv: list[str]) -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
-    parser = _build_parser(argv)
-    args = parser.parse_args(argv)
-    if getattr(args, "_module", None) is None:
-        parser.print_help()
-        return 2
-    return int(args._module.main(args) or 0)
+    try:
+        parser = _build_parser(argv)
+        args = parser.parse_args(argv)
+        if getattr(args, "_module", None) is None:
+            parser.print_help()
+            return 2
+        return int(args._module.main(args) or 0)
+    except ModuleNotFoundError as e:
+        extra = missing_extra(e)
+        if extra is None:
+            raise
+        command = next((a for a in argv if not a.startswith("-")), "")
+        print(f"reachsteer {command}: {needs_extra(extra)} ({e.name} is not installed)", file=sys.stderr)
+        return EX_MISSING_EXTRA
 
 
 if __name__ == "__main__":

@@ -28,12 +28,16 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from tqdm import tqdm
 
 from controller.config import ControllerConfig
 from controller.loop import Controller
 from controller.models import Models
+from controller.recorder import BusRecorder
 from controller.safety.faults import fault_bits
 from tools.ticks import TickTable, fault_names
+from tools.vsim.config import SimConfig, parse_sim_config
+from tools.vsim.rig import InProcessRig  # the simulator: needs the [sim] extra (numba)
 
 DEFAULT_DURATION_S = 8.0  # 2 s cruise, then the paper's 6 s after the obstacle appears
 # The controller needs recovery_ticks (1 s) of healthy inputs after its start before it may act.
@@ -54,9 +58,7 @@ class DemoRun:
     collision_xy_m: tuple[float, float] | None
 
 
-def sim_config(armed: bool, duration_s: float, seed: int) -> Any:
-    from tools.vsim.config import parse_sim_config
-
+def sim_config(armed: bool, duration_s: float, seed: int) -> SimConfig:
     return parse_sim_config({
         "scenario": SCENARIO, "cai": DRIVER_CAI, "driver": DRIVER, "duration_s": duration_s, "seed": seed,
         "arming": {"enabled": armed}, "stop_on_collision": True,
@@ -65,11 +67,6 @@ def sim_config(armed: bool, duration_s: float, seed: int) -> Any:
 
 def run_one(key: str, label: str, armed: bool, config: ControllerConfig, models: Models, *, duration_s: float,
             seed: int, record_path: Path | None, progress: bool) -> DemoRun:  # fmt: skip
-    from tqdm import tqdm
-
-    from controller.recorder import BusRecorder
-    from tools.vsim.rig import InProcessRig
-
     cfg = sim_config(armed, duration_s, seed)
 
     def make(bus: Any, clock: Any) -> Controller:

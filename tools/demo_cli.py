@@ -26,6 +26,7 @@ def main(args: argparse.Namespace) -> int:
     import time
 
     from tools.controller_setup import SetupError, load_controller
+    from tools.demo import run_demo, summary_table  # first: a missing extra is the only line printed
 
     if not 2.0 < args.duration <= 60.0:
         print(f"reachsteer demo: --duration must be in (2, 60] s (the obstacle appears at 2 s), got {args.duration}",
@@ -36,8 +37,6 @@ def main(args: argparse.Namespace) -> int:
     except SetupError as e:
         print(f"reachsteer demo: {e}", file=sys.stderr)
         return EX_CONFIG
-    from tools.demo import run_demo, summary_table
-
     out = args.out if args.out is not None else Path.cwd() / time.strftime("reachsteer-demo-%Y%m%d-%H%M%S")
     if not args.quiet:
         print(f"reachsteer demo: writing the report to {out}", file=sys.stderr)

@@ -79,6 +79,7 @@ def main(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from tools.controller_setup import SetupError, load_controller
+    from tools.extras import missing_extra, needs_extra
     from tools.replay import ReplayError, replay_log
     from tools.replay_plots import Run, network_vh, write_run_plots
 
@@ -117,8 +118,13 @@ def main(args: argparse.Namespace) -> int:
             transmit.shutdown()
     result.write(out_dir)
     if not args.no_plots and len(result.table):
-        write_run_plots([Run.from_table("replay", result.table)], out_dir, network_vh(models.vh),
-                        config.authority.vh_activation, title=f"replay of {args.log.name}")  # fmt: skip
+        try:
+            write_run_plots([Run.from_table("replay", result.table)], out_dir, network_vh(models.vh),
+                            config.authority.vh_activation, title=f"replay of {args.log.name}")  # fmt: skip
+        except ModuleNotFoundError as e:  # the vehicle computer's runtime install: no matplotlib
+            if (extra := missing_extra(e)) is None:
+                raise
+            print(f"reachsteer replay: plots skipped: {needs_extra(extra)}", file=sys.stderr)
     s, diff = result.summary, result.diff
     if not args.quiet:
         speed = s["speed_x_realtime"]
