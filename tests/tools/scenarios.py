@@ -117,18 +117,51 @@ def controller_raw(models_dir: Path, bus: dict[str, Any]) -> dict[str, Any]:
 # -- checks shared by the in-process and the process runs ------------------------------------
 
 
+class TickFailure(AssertionError):
+    """A check that failed at a tick: `t_s` is the simulated time of the first failing one (the
+    HIL tests hold it against the host stalls measured around it)."""
+
+    def __init__(self, message: str, t_s: float) -> None:
+        super().__init__(f"{message} (first at t = {t_s:.2f} s)")
+        self.t_s = t_s
+
+
+def assert_every_tick(ok: np.ndarray, trace: Any, message: str) -> None:
+    """`ok` holds at every tick, else a TickFailure at the first tick where it does not."""
+    bad = np.flatnonzero(~np.asarray(ok, dtype=bool))
+    if bad.size:
+        raise TickFailure(message, float(trace.t_s[bad[0]]))
+
+
 _OVERRUN = int(FaultFlags.DEADLINE_OVERRUN)
 _REAL = 0xFFFF & ~int(INFORMATIONAL)
 
 
-def late_tick_ticks(trace: Any, slack_ticks: int) -> np.ndarray:
+_STALL_BITS = int(FaultFlags.DEADLINE_OVERRUN | FaultFlags.INPUT_TIMEOUT)  # all a host stall can cause
+_TIMEOUT = int(FaultFlags.INPUT_TIMEOUT)
+
+
+def late_tick_ticks(trace: Any, slack_ticks: int, stalled: np.ndarray | None = None) -> np.ndarray:
     """The ticks a late controller tick alone explains: FAULT whose status names DEADLINE_OVERRUN
     as its only real fault bit (the status carries the bits latched since FAULT was entered, so
     the recovery ticks count, and any other fault during them does not), the silence just
     before (status not valid: the late tick itself, seen from the simulator), and `slack_ticks`
-    either side (status and command a tick apart, the axle's hand-back)."""
+    either side (status and command a tick apart, the axle's hand-back).
+
+    `stalled` (the process tests: per tick, a host stall was measured just before it): also a
+    FAULT whose real bits are DEADLINE_OVERRUN and INPUT_TIMEOUT alone, where INPUT_TIMEOUT first
+    shows at a stalled tick: the controller woke from the stall to inputs that had gone stale
+    while nothing ran (the simulator's frames included), which it rightly calls timed out."""
     real = trace.ctrl_fault_bits & _REAL
-    late = (trace.ctrl_mode == Mode.FAULT) & (real == _OVERRUN)
+    fault = trace.ctrl_mode == Mode.FAULT
+    late = fault & (real == _OVERRUN)
+    if stalled is not None:
+        starts = np.flatnonzero(fault & ~np.r_[False, fault[:-1]])
+        ends = np.flatnonzero(fault & ~np.r_[fault[1:], False]) + 1
+        for a, b in zip(starts, ends):
+            timeouts = np.flatnonzero(real[a:b] & _TIMEOUT)
+            if not np.any(real[a:b] & ~_STALL_BITS) and timeouts.size and stalled[a + timeouts[0]]:
+                late[a:b] = True
     for k in np.flatnonzero(late[1:] & ~late[:-1]) + 1:  # each episode's first tick
         j = k - 1
         while j >= 0 and trace.ctrl_mode[j] < 0:
@@ -141,41 +174,45 @@ def late_tick_ticks(trace: Any, slack_ticks: int) -> np.ndarray:
     return out
 
 
-def assert_no_fault_but_late_ticks(trace: Any, after_s: float, allow_late_ticks: bool) -> np.ndarray:
-    """No FAULT after `after_s`, except (with allow_late_ticks) one a late tick alone explains.
-    Returns the ticks to leave out of the functional checks (empty without allow_late_ticks)."""
-    late = late_tick_ticks(trace, 0) if allow_late_ticks else np.zeros(trace.steps, dtype=bool)
+def assert_no_fault_but_late_ticks(trace: Any, after_s: float, allow_late_ticks: bool,
+                                   stalled: np.ndarray | None = None) -> np.ndarray:  # fmt: skip
+    """No FAULT after `after_s`, except (with allow_late_ticks) one a late tick or a measured host
+    stall alone explains (late_tick_ticks). Returns the ticks to leave out of the functional
+    checks (empty without allow_late_ticks)."""
+    late = late_tick_ticks(trace, 0, stalled) if allow_late_ticks else np.zeros(trace.steps, dtype=bool)
     fault = (trace.ctrl_mode == Mode.FAULT) & (trace.t_s > after_s)
     bad = np.flatnonzero(fault & ~late)
-    assert bad.size == 0, (f"FAULT at t = {trace.t_s[bad[0]]:.2f} s with fault bits "
-                           f"{FaultFlags(int(trace.ctrl_fault_bits[bad[0]]) & 0xFFFF)!r}")  # fmt: skip
-    excused = late_tick_ticks(trace, 2) if allow_late_ticks else late
+    if bad.size:
+        raise TickFailure(f"FAULT with fault bits {FaultFlags(int(trace.ctrl_fault_bits[bad[0]]) & 0xFFFF)!r}",
+                          float(trace.t_s[bad[0]]))  # fmt: skip
+    excused = late_tick_ticks(trace, 2, stalled) if allow_late_ticks else late
     if excused.any():
-        print(f"  {int(np.sum(late))} ticks in FAULT after a late tick (DEADLINE_OVERRUN only); "
+        print(f"  {int(np.sum(late))} ticks in FAULT after a late tick or a host stall; "
               f"{int(np.sum(excused))} ticks left out of the functional checks")  # fmt: skip
     return excused
 
 
 def assert_healthy_intervention(summary: dict[str, Any], trace: Any, slack_ticks: int = 0,
-                                allow_late_ticks: bool = False) -> None:  # fmt: skip
+                                allow_late_ticks: bool = False, stalled: np.ndarray | None = None) -> None:  # fmt: skip
     """The controller became ACTIVE after the event, the axle followed its commands (and only
     them), nothing faulted after start-up, every command stayed in the envelope. The status and
     the command of one controller tick arrive together; `slack_ticks` allows for a status frame
     that came a tick apart from its command (separate processes; there the envelope is checked
     on every recorded command frame instead: a tick may have seen two). `allow_late_ticks`
     (separate processes on a shared machine): a FAULT that a late tick alone explains, and its
-    recovery, is no failure; any other fault is."""
+    recovery, is no failure, nor (with `stalled`) one a measured host stall explains; any other
+    fault is."""
     c = summary["controller"]
     assert c["seen"] and c["engagement_share_after_event"] > 0.0
     healthy = trace.t_s > 0.5
-    assert_no_fault_but_late_ticks(trace, 0.5, allow_late_ticks)
+    assert_no_fault_but_late_ticks(trace, 0.5, allow_late_ticks, stalled)
     active = trace.ctrl_mode == Mode.ACTIVE
     near = active.copy()
     for s in range(1, slack_ticks + 1):
         near[s:] |= active[:-s]
         near[:-s] |= active[s:]
     following = trace.following & healthy
-    assert np.all(near[following]), "the axle followed a command the controller did not call ACTIVE"
+    assert_every_tick(near | ~following, trace, "the axle followed a command the controller did not call ACTIVE")
     if slack_ticks == 0:
         assert np.array_equal(following[healthy], active[healthy])
         assert_in_envelope(trace)

@@ -10,6 +10,22 @@ Timing is reported, not asserted: on shared CI cores a tick may start late even 
 and the controller then rightly enters FAULT (DEADLINE_OVERRUN) and recovers. The checks
 tolerate exactly that (`scenarios.late_tick_ticks`) and fail on any other fault or a wrong
 command; REACHSTEER_HIL_STRICT_TIMING=1 (a bench rig) also fails on any overrun.
+
+Host stalls. A VM like this one freezes whole for 30-400 ms now and then; the controller then
+wakes to inputs that are rightly stale (INPUT_TIMEOUT), which no check may excuse as such. So
+each run has a witness on every CPU (stall_watch.py: SCHED_FIFO above the controller, waking
+every 2 ms): a gap in its wake-ups is a stretch in which the host ran nothing of ours. A
+scenario whose checks fail is run again (at most `ATTEMPTS` runs in all) only when a witness saw
+a stall of at least `STALL_EXPLAINS_S` that explains the failure: for a check that fails at a
+tick, a stall from `STALL_WINDOW_BEFORE_S` before that tick to `STALL_WINDOW_AFTER_S` after it
+(wall clock: the simulator records each tick's); for a check over the whole run (a collision, a
+frame count), a stall that put the controller out of the loop: into a FAULT that the stall
+alone explains. And such a FAULT is itself no failure, as a late tick's is not: one whose
+fault bits are DEADLINE_OVERRUN and INPUT_TIMEOUT alone, where the timeout first shows right
+after a measured stall (the controller woke to inputs that went stale while nothing ran). Every check is unchanged; a failure without such a stall fails at once, and one
+that keeps coming back fails after the last attempt (a defect does not go away with the
+stall: test_a_controller_defect_fails_despite_the_stall_logic). Each re-run is reported as a
+HostStallRerun warning, with the stall.
 """
 
 from __future__ import annotations
@@ -17,10 +33,15 @@ from __future__ import annotations
 import functools
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
+import warnings
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Any
 
 import can
@@ -38,6 +59,33 @@ REPO = Path(__file__).resolve().parents[2]
 CODEC = CanCodec()
 GROUP = "239.74.163.2"  # administratively scoped; routed only to the namespace's own lo
 INPUT_IDS = sorted(CODEC.spec(n).frame_id for n in CODEC.rx_names)
+
+ATTEMPTS = 3
+# The shortest stall that explains a failure: two controller periods. Shorter ones are only a
+# late tick (excused already, DEADLINE_OVERRUN alone); an input times out after 5 cycles (50 ms).
+STALL_EXPLAINS_S = 0.020
+# A stall explains a failing tick from this long before it: the input timeout (50 ms), FAULT's
+# recovery (RECOVERY_TICKS = 0.2 s) and the status a tick or two behind, with margin.
+STALL_WINDOW_BEFORE_S = 0.3
+STALL_WINDOW_AFTER_S = 0.05  # the simulator stamps a tick before the controller's status of it arrives
+# An input timeout shows in the status at most this long after the stall that caused it: the
+# controller's first tick after the stall, a tick for its status to reach the simulator, margin.
+STALL_TIMEOUT_WINDOW_S = 0.1
+
+
+class HostStallRerun(UserWarning):
+    """A HIL scenario ran again because a measured host stall explains its failure."""
+
+
+@dataclass(frozen=True)
+class Stall:
+    cpu: int
+    from_s: float  # CLOCK_MONOTONIC
+    to_s: float
+
+    @property
+    def length_s(self) -> float:
+        return self.to_s - self.from_s
 
 
 @functools.cache
@@ -110,8 +158,13 @@ def _toml(d: dict[str, Any], prefix: str = "") -> str:
 
 def run_hil(tmp_path: Path, transport: str, sim_raw: dict[str, Any], models_dir: Path, *,
             controller_extra: dict[str, Any] | None = None, restart: dict[str, float] | None = None,
+            freeze: dict[str, float] | None = None, record: bool = False,
             timeout_s: float = 60.0) -> dict[str, Any]:  # fmt: skip
+    """One run of the scenario; `record`: the controller records the bus to out/controller.asc."""
+    tmp_path.mkdir(parents=True, exist_ok=True)
     out = tmp_path / "out"
+    if record:
+        controller_extra = {**(controller_extra or {}), "record": {"path": str(out / "controller.asc")}}
     # as deployed (deploy/controller.toml): SCHED_FIFO 80 and mlockall, so other processes on these 2 cores cannot delay a tick
     controller_cfg = {**sc.controller_raw(models_dir, _bus(transport)), "realtime": {"sched_fifo_priority": 80, "mlockall": True},
                       **(controller_extra or {})}  # fmt: skip
@@ -122,7 +175,8 @@ def run_hil(tmp_path: Path, transport: str, sim_raw: dict[str, Any], models_dir:
     (tmp_path / "controller.toml").write_text(_toml(controller_cfg))
     (tmp_path / "sim.toml").write_text(_toml(sim_cfg))
     plan = {"transport": transport, "controller_config": str(tmp_path / "controller.toml"),
-            "sim_config": str(tmp_path / "sim.toml"), "out_dir": str(out), "timeout_s": timeout_s, "restart": restart}  # fmt: skip
+            "sim_config": str(tmp_path / "sim.toml"), "out_dir": str(out), "timeout_s": timeout_s, "restart": restart,
+            "freeze": freeze}  # fmt: skip
     (tmp_path / "plan.json").write_text(json.dumps(plan))
     proc = subprocess.run(["unshare", "-n", sys.executable, "-m", "tests.tools.hil_netns", str(tmp_path / "plan.json")],
                           cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO)}, capture_output=True, text=True,
@@ -134,8 +188,84 @@ def run_hil(tmp_path: Path, transport: str, sim_raw: dict[str, Any], models_dir:
     assert all(c["rc"] == 0 for c in result["controllers"]), logs  # SIGTERM: a clean stop
     summary = json.loads((out / "sim.out").read_text())
     controllers = [_records(out / f"controller{i}.out") for i in range(len(result["controllers"]))]
-    return {"summary": summary, "trace": Trace.load(out / "trace.npz"), "controllers": controllers, "out": out,
-            "result": result}  # fmt: skip
+    assert result["witnesses"] and all(w["realtime"] for w in result["witnesses"]), logs
+    stalls = sorted((Stall(w["cpu"], a, b) for w in result["witnesses"] for a, b in w["stalls"]), key=lambda x: x.from_s)
+    trace = Trace.load(out / "trace.npz")
+    return {"summary": summary, "trace": trace, "controllers": controllers, "out": out, "result": result,
+            "stalls": stalls, "stalled": stalled_ticks(trace, stalls)}  # fmt: skip
+
+
+def stalled_ticks(trace: Trace, stalls: list[Stall]) -> np.ndarray:
+    """Per tick: a host stall of at least STALL_EXPLAINS_S ended at most STALL_TIMEOUT_WINDOW_S
+    before the simulator's tick (or overlaps it): an input timeout that first shows there is the
+    stall's (scenarios.late_tick_ticks)."""
+    out = np.zeros(trace.steps, dtype=bool)
+    for s in stalls:
+        if s.length_s >= STALL_EXPLAINS_S:
+            out |= (s.to_s >= trace.wall_s - STALL_TIMEOUT_WINDOW_S) & (s.from_s <= trace.wall_s + STALL_WINDOW_AFTER_S)
+    return out
+
+
+def explaining_stall(error: AssertionError, run: dict[str, Any]) -> Stall | None:
+    """The longest measured host stall that explains the failure (module docstring), or None."""
+    stalls = [s for s in run["stalls"] if s.length_s >= STALL_EXPLAINS_S]
+    if isinstance(error, sc.TickFailure):
+        trace = run["trace"]
+        k = min(int(np.searchsorted(trace.t_s, error.t_s - 1e-9)), trace.steps - 1)
+        wall = float(trace.wall_s[k])
+        stalls = [s for s in stalls if s.to_s >= wall - STALL_WINDOW_BEFORE_S and s.from_s <= wall + STALL_WINDOW_AFTER_S]
+    else:  # a stall that put the controller out of the loop: a FAULT it alone (or a late tick) explains
+        trace = run["trace"]
+        wall = trace.wall_s[sc.late_tick_ticks(trace, 0, run["stalled"]) & run["stalled"]]
+        stalls = [s for s in stalls
+                  if np.any((s.to_s >= wall - STALL_TIMEOUT_WINDOW_S) & (s.from_s <= wall + STALL_WINDOW_AFTER_S))]  # fmt: skip
+    return max(stalls, key=lambda s: s.length_s, default=None)
+
+
+def stall_report(run: dict[str, Any]) -> str:
+    """The host stalls of a run, and the simulator's late ticks (>= STALL_EXPLAINS_S beyond a
+    period between two ticks: a stall, or a controller that answered late or not at all)."""
+    trace, stalls = run["trace"], run["stalls"]
+    t0 = float(trace.wall_s[0]) if trace.steps else 0.0
+    gaps = np.diff(trace.wall_s) - 0.01
+    late = gaps[gaps >= STALL_EXPLAINS_S]
+    big = [s for s in stalls if s.length_s >= STALL_EXPLAINS_S]
+    longest = max(stalls, key=lambda s: s.length_s, default=None)
+    text = f"host stalls >= 5 ms: {len(stalls)}, >= {STALL_EXPLAINS_S * 1e3:.0f} ms: {len(big)}"
+    if longest is not None:
+        text += f", longest {longest.length_s * 1e3:.0f} ms on cpu {longest.cpu} at {longest.from_s - t0:+.2f} s"
+    text += f"; simulator ticks late by >= {STALL_EXPLAINS_S * 1e3:.0f} ms: {late.size}"
+    return text + (f" (longest {late.max() * 1e3:.0f} ms)" if late.size else "")
+
+
+def run_scenario(tmp_path: Path, name: str, check: Callable[[dict[str, Any]], None], *args: Any,
+                 first_attempt: dict[str, Any] | None = None, **kwargs: Any) -> dict[str, Any]:  # fmt: skip
+    """run_hil(...) and `check` the run; again (up to ATTEMPTS runs) only while a measured host
+    stall explains the failure. Returns the run that passed, the failed ones before it in its
+    "earlier". `first_attempt`: run_hil arguments for the first run only (the tests of this
+    logic freeze the rig in it)."""
+    earlier: list[dict[str, Any]] = []
+    for attempt in range(1, ATTEMPTS + 1):
+        extra = first_attempt if attempt == 1 and first_attempt is not None else {}
+        run = run_hil(tmp_path / f"attempt{attempt}", *args, **kwargs, **extra)
+        run["attempt"] = attempt
+        print(f"{name}, attempt {attempt}: {stall_report(run)}")
+        try:
+            check(run)
+            run["earlier"] = earlier
+            return run
+        except AssertionError as e:
+            stall = explaining_stall(e, run)
+            if stall is None:
+                raise
+            t0 = float(run["trace"].wall_s[0])
+            why = (f"{name}, attempt {attempt} of {ATTEMPTS}: {str(e).splitlines()[0]}; explained by a host stall of "
+                   f"{stall.length_s * 1e3:.0f} ms on cpu {stall.cpu} at {stall.from_s - t0:+.2f} s")  # fmt: skip
+            if attempt == ATTEMPTS:
+                raise AssertionError(f"{why}, and it failed in every attempt") from e
+            warnings.warn(HostStallRerun(f"{why}: run again"), stacklevel=2)
+            earlier.append(run)
+    raise AssertionError("unreachable")
 
 
 def _bus_log(out: Path) -> list[tuple[str, dict[str, float], bool]]:
@@ -207,35 +337,40 @@ def test_high_insight_driver_alone_avoids(tmp_path: Path) -> None:
 
 
 def test_low_insight_driver_with_shared_control(tmp_path: Path, transport: str, scenario_models: Path) -> None:
-    rec = tmp_path / "controller.asc"
-    run = run_hil(tmp_path, transport, sc.SCENARIO_A, scenario_models, controller_extra={"record": {"path": str(rec)}})
-    summary, trace = run["summary"], run["trace"]
-    _timing(f"(a) on {transport}", run, lockstep_timeouts_max=2)
-    sc.assert_healthy_intervention(summary, trace, slack_ticks=1, allow_late_ticks=not sc.STRICT_TIMING)
-    sc.assert_commands_in_envelope(_commands(run["out"]))
-    stop = run["controllers"][0]["stop"]
-    assert stop["ticks"] >= trace.steps and stop["send_errors"] == 0
-    # the controller's own recording: one command per tick, the inputs the simulator sent
-    frames = list(can.LogReader(rec))
-    commands = [m for m in frames if m.arbitration_id == CODEC.spec("REACHSTEER_Command").frame_id]
-    assert len(commands) == stop["ticks"] + 1  # + the final inactive command
-    assert {m.arbitration_id for m in frames if m.is_rx} == set(INPUT_IDS)
-    if sc.real_models_dir() is not None:  # needs the trained V_h/Q_h: the fixture cannot avoid the obstacle
-        assert summary["outcome"]["collided"] is False
+    def check(run: dict[str, Any]) -> None:
+        summary, trace = run["summary"], run["trace"]
+        _timing(f"(a) on {transport}", run, lockstep_timeouts_max=2)
+        sc.assert_healthy_intervention(summary, trace, slack_ticks=1, allow_late_ticks=not sc.STRICT_TIMING,
+                                       stalled=run["stalled"])  # fmt: skip
+        sc.assert_commands_in_envelope(_commands(run["out"]))
+        stop = run["controllers"][0]["stop"]
+        assert stop["ticks"] >= trace.steps and stop["send_errors"] == 0
+        # the controller's own recording: one command per tick, the inputs the simulator sent
+        frames = list(can.LogReader(run["out"] / "controller.asc"))
+        commands = [m for m in frames if m.arbitration_id == CODEC.spec("REACHSTEER_Command").frame_id]
+        assert len(commands) == stop["ticks"] + 1  # + the final inactive command
+        assert {m.arbitration_id for m in frames if m.is_rx} == set(INPUT_IDS)
+        if sc.real_models_dir() is not None:  # needs the trained V_h/Q_h: the fixture cannot avoid the obstacle
+            assert summary["outcome"]["collided"] is False
+
+    run_scenario(tmp_path, f"(a) on {transport}", check, transport, sc.SCENARIO_A, scenario_models, record=True)
 
 
 def test_high_insight_driver_with_shared_control(tmp_path: Path, transport: str, scenario_models: Path) -> None:
-    run = run_hil(tmp_path, transport, sc.SCENARIO_B, scenario_models)
-    summary = run["summary"]
-    _timing(f"(b) on {transport}", run)
-    print(f"(b) on {transport}: M.N.S.A.D. {summary['steering']['mnsad_after_event']:.3f}, mean gamma while "
-          f"following {summary['controller']['gamma_mean_while_following']:.3f}")  # fmt: skip
-    sc.assert_healthy_intervention(summary, run["trace"], slack_ticks=1, allow_late_ticks=not sc.STRICT_TIMING)
-    sc.assert_commands_in_envelope(_commands(run["out"]))
-    if sc.real_models_dir() is not None:  # needs the trained V_h/Q_h
-        assert summary["outcome"]["collided"] is False
-        assert summary["steering"]["mnsad_after_event"] < sc.MNSAD_SMALL_MAX  # the machine's change stays small
-        assert summary["controller"]["gamma_mean_while_following"] < 0.3
+    def check(run: dict[str, Any]) -> None:
+        summary = run["summary"]
+        _timing(f"(b) on {transport}", run)
+        print(f"(b) on {transport}: M.N.S.A.D. {summary['steering']['mnsad_after_event']:.3f}, mean gamma while "
+              f"following {summary['controller']['gamma_mean_while_following']:.3f}")  # fmt: skip
+        sc.assert_healthy_intervention(summary, run["trace"], slack_ticks=1, allow_late_ticks=not sc.STRICT_TIMING,
+                                       stalled=run["stalled"])  # fmt: skip
+        sc.assert_commands_in_envelope(_commands(run["out"]))
+        if sc.real_models_dir() is not None:  # needs the trained V_h/Q_h
+            assert summary["outcome"]["collided"] is False
+            assert summary["steering"]["mnsad_after_event"] < sc.MNSAD_SMALL_MAX  # the machine's change stays small
+            assert summary["controller"]["gamma_mean_while_following"] < 0.3
+
+    run_scenario(tmp_path, f"(b) on {transport}", check, transport, sc.SCENARIO_B, scenario_models)
 
 
 # -- (c) each injected fault, one after the other in one run ---------------------------------------
@@ -257,25 +392,33 @@ def test_each_injected_fault_releases_the_command_within_its_timeout(tmp_path: P
                                                                       steady_models: Path) -> None:  # fmt: skip
     faults = _fault_schedule()
     end = faults[-1]["start_s"] + faults[-1]["duration_s"] + 0.3
-    run = run_hil(tmp_path, transport, {**sc.STEADY, "duration_s": end, "faults": faults}, steady_models)
-    trace = run["trace"]
-    _timing(f"(c) on {transport}", run)
-    late = sc.late_tick_ticks(trace, 2) if not sc.STRICT_TIMING else np.zeros(trace.steps, dtype=bool)
-    if late.any():
-        print(f"  {int(np.sum(late))} ticks around a late tick's FAULT left out of 'intervening before the fault'")
-    for f in run["summary"]["faults"]:
-        before = (trace.t_s > f["start_s"] - 0.2) & (trace.t_s < f["start_s"])
-        assert np.all(trace.following[before & ~late]), f"not intervening before {f}"
-        timeout = 5 * CODEC.spec(f["message"]).cycle_time_s
-        assert f["frames_hit"] > 0  # frames, or ticks for the actuator
-        assert f["command_released_after_s"] is not None and f["command_released_after_s"] <= timeout + 0.05, f
-        # the controller names this fault (not a late tick's FAULT) within the timeout, and lets go at once
-        bits = _ACTUATOR if f["kind"] == "actuator" else _INPUT
-        named = np.flatnonzero((trace.ctrl_mode == Mode.FAULT) & ((trace.ctrl_fault_bits & bits) != 0)
-                               & (trace.t_s >= f["start_s"] - 1e-9))  # fmt: skip
-        assert named.size and trace.t_s[named[0]] - f["start_s"] <= timeout + 0.05, f
-        assert not trace.following[named[0] + 1], f  # its command of that tick is inactive
-    assert set(run["summary"]["controller"]["fault_bits_seen"]) >= {"INPUT_TIMEOUT", "INPUT_INVALID", "ACTUATOR_FAULT"}
+
+    def check(run: dict[str, Any]) -> None:
+        trace = run["trace"]
+        _timing(f"(c) on {transport}", run)
+        late = sc.late_tick_ticks(trace, 2, run["stalled"]) if not sc.STRICT_TIMING else np.zeros(trace.steps, dtype=bool)
+        if late.any():
+            print(f"  {int(np.sum(late))} ticks around a late tick's or a stall's FAULT left out of 'intervening before the fault'")
+        for f in run["summary"]["faults"]:
+            before = (trace.t_s > f["start_s"] - 0.2) & (trace.t_s < f["start_s"])
+            sc.assert_every_tick(trace.following | ~(before & ~late), trace, f"not intervening before {f}")
+            timeout = 5 * CODEC.spec(f["message"]).cycle_time_s
+            assert f["frames_hit"] > 0  # frames, or ticks for the actuator
+            released = f["command_released_after_s"]
+            if released is None or released > timeout + 0.05:
+                raise sc.TickFailure(f"command not released within {timeout} s + 1 tick of {f}", f["start_s"])
+            # the controller names this fault (not a late tick's FAULT) within the timeout, and lets go at once
+            bits = _ACTUATOR if f["kind"] == "actuator" else _INPUT
+            named = np.flatnonzero((trace.ctrl_mode == Mode.FAULT) & ((trace.ctrl_fault_bits & bits) != 0)
+                                   & (trace.t_s >= f["start_s"] - 1e-9))  # fmt: skip
+            if not (named.size and trace.t_s[named[0]] - f["start_s"] <= timeout + 0.05):
+                raise sc.TickFailure(f"the controller did not name {f} within its timeout", f["start_s"])
+            if trace.following[named[0] + 1]:  # its command of that tick is inactive
+                raise sc.TickFailure(f"a command followed in the tick the controller named {f}", float(trace.t_s[named[0] + 1]))
+        assert set(run["summary"]["controller"]["fault_bits_seen"]) >= {"INPUT_TIMEOUT", "INPUT_INVALID", "ACTUATOR_FAULT"}
+
+    run_scenario(tmp_path, f"(c) on {transport}", check, transport, {**sc.STEADY, "duration_s": end, "faults": faults},
+                 steady_models)  # fmt: skip
 
 
 # -- (d) restart -------------------------------------------------------------------------------------
@@ -283,60 +426,193 @@ def test_each_injected_fault_releases_the_command_within_its_timeout(tmp_path: P
 
 def test_a_controller_restart_mid_run_does_not_jump_the_command(tmp_path: Path, transport: str,
                                                                  steady_models: Path) -> None:  # fmt: skip
-    run = run_hil(tmp_path, transport, {**sc.STEADY, "duration_s": 5.0}, steady_models,
-                  restart={"stop_after_s": 1.5, "down_s": 0.3})  # fmt: skip
-    trace = run["trace"]
-    _timing(f"(d) on {transport}", run)
-    assert len(run["controllers"]) == 2 and "stop" in run["controllers"][0] and "start" in run["controllers"][1]
-    following = trace.following
-    # the restart: the longest stretch without a valid controller status (a late tick's is a few ticks)
-    silent = np.concatenate([[False], (trace.ctrl_mode < 0) & (trace.t_s > 0.5), [False]]).astype(np.int8)
-    starts, ends = np.flatnonzero(np.diff(silent) == 1), np.flatnonzero(np.diff(silent) == -1)
-    assert starts.size >= 1, "the controller's status never went silent"
-    down = starts[np.argmax(ends - starts)]
-    gaps = np.flatnonzero(following[:-1] & ~following[1:])  # last tick of each intervention
-    gaps = gaps[gaps < down]
-    assert gaps.size >= 1, "the controller never let go"
-    resumed = np.flatnonzero(~following[:-1] & following[1:]) + 1
-    resumed = resumed[resumed > down]
-    assert resumed.size >= 1, "the restarted controller never took over again"
-    k = resumed[0]
-    # the axle followed the driver while no controller ran: from the final inactive command on
-    assert not np.any(following[gaps[-1] + 1 : k])
-    # on the bus: the restarted controller's first active command starts from the angle the axle
-    # reported last, and every command moves no faster than the envelope
-    log = _bus_log(run["out"])
-    sc.assert_commands_in_envelope([v for name, v, _ in log if name == "REACHSTEER_Command"])
-    measured, was_active, engagements = None, False, []
-    for name, v, _ in log:
-        if name == "SBW_Feedback":
-            measured = v["delta_f_actual_rad"]
-        elif name == "REACHSTEER_Command":
-            if v["cmd_active"] and not was_active and measured is not None:
-                engagements.append(v["delta_f_cmd_rad"] - measured)
-            was_active = bool(v["cmd_active"])
-    assert len(engagements) >= 2  # the first controller's, and the restarted one's
-    assert np.all(np.abs(engagements) <= sc.MAX_STEP_RAD), engagements
-    assert run["summary"]["timing"]["lockstep_timeouts"] >= 10  # the simulator went on without a controller
+    def check(run: dict[str, Any]) -> None:
+        trace = run["trace"]
+        _timing(f"(d) on {transport}", run)
+        assert len(run["controllers"]) == 2 and "stop" in run["controllers"][0] and "start" in run["controllers"][1]
+        following = trace.following
+        # the restart: the longest stretch without a valid controller status (a late tick's is a few ticks)
+        silent = np.concatenate([[False], (trace.ctrl_mode < 0) & (trace.t_s > 0.5), [False]]).astype(np.int8)
+        starts, ends = np.flatnonzero(np.diff(silent) == 1), np.flatnonzero(np.diff(silent) == -1)
+        assert starts.size >= 1, "the controller's status never went silent"
+        down = starts[np.argmax(ends - starts)]
+        gaps = np.flatnonzero(following[:-1] & ~following[1:])  # last tick of each intervention
+        gaps = gaps[gaps < down]
+        assert gaps.size >= 1, "the controller never let go"
+        resumed = np.flatnonzero(~following[:-1] & following[1:]) + 1
+        resumed = resumed[resumed > down]
+        assert resumed.size >= 1, "the restarted controller never took over again"
+        k = resumed[0]
+        # the axle followed the driver while no controller ran: from the final inactive command on
+        assert not np.any(following[gaps[-1] + 1 : k])
+        # on the bus: the restarted controller's first active command starts from the angle the axle
+        # reported last, and every command moves no faster than the envelope
+        log = _bus_log(run["out"])
+        sc.assert_commands_in_envelope([v for name, v, _ in log if name == "REACHSTEER_Command"])
+        measured, was_active, engagements = None, False, []
+        for name, v, _ in log:
+            if name == "SBW_Feedback":
+                measured = v["delta_f_actual_rad"]
+            elif name == "REACHSTEER_Command":
+                if v["cmd_active"] and not was_active and measured is not None:
+                    engagements.append(v["delta_f_cmd_rad"] - measured)
+                was_active = bool(v["cmd_active"])
+        assert len(engagements) >= 2  # the first controller's, and the restarted one's
+        assert np.all(np.abs(engagements) <= sc.MAX_STEP_RAD), engagements
+        assert run["summary"]["timing"]["lockstep_timeouts"] >= 10  # the simulator went on without a controller
+
+    run_scenario(tmp_path, f"(d) on {transport}", check, transport, {**sc.STEADY, "duration_s": 5.0}, steady_models,
+                 restart={"stop_after_s": 1.5, "down_s": 0.3})  # fmt: skip
 
 
 # -- (e) flood ---------------------------------------------------------------------------------------
 
 
 def test_under_the_frame_flood_the_loop_keeps_up(tmp_path: Path, transport: str, steady_models: Path) -> None:
-    run = run_hil(tmp_path, transport, {**sc.STEADY, "flood": {"rate_hz": 5000.0}}, steady_models)
-    summary, trace = run["summary"], run["trace"]
-    stop = run["controllers"][0]["stop"]
-    sent = summary["flood"]["frames_sent"]
-    wall_s = trace.steps * 0.01  # lock-step: the run lasted about its simulated time
-    assert sent >= 0.9 * 5000 * wall_s
-    # the controller drained the flood with everything else, and never needed more than its deadline
-    assert stop["frames_received"] >= 0.9 * (sent + summary["bus"]["frames_sent"])
-    print(f"(e) on {transport}: {sent} foreign frames, {stop['frames_received']} frames received by the controller")
-    _timing(f"(e) on {transport}", run)
-    # no input ever timed out or was invalid: the flood never crowded out a frame the controller needs
-    seen = (trace.ctrl_mode >= 0) & (trace.t_s > 0.5)
-    assert not np.any(trace.ctrl_fault_bits[seen] & _INPUT), sorted(set(trace.ctrl_fault_bits[seen].tolist()))
-    # and it kept commanding, except while a late tick's DEADLINE_OVERRUN held it in FAULT
-    late = sc.assert_no_fault_but_late_ticks(trace, 0.5, allow_late_ticks=not sc.STRICT_TIMING)
-    assert np.all(trace.following[(trace.t_s > 1.0) & ~late])
+    def check(run: dict[str, Any]) -> None:
+        summary, trace = run["summary"], run["trace"]
+        stop = run["controllers"][0]["stop"]
+        sent = summary["flood"]["frames_sent"]
+        wall_s = trace.steps * 0.01  # lock-step: the run lasted about its simulated time
+        assert sent >= 0.9 * 5000 * wall_s
+        # the controller drained the flood with everything else, and never needed more than its deadline
+        assert stop["frames_received"] >= 0.9 * (sent + summary["bus"]["frames_sent"])
+        print(f"(e) on {transport}: {sent} foreign frames, {stop['frames_received']} frames received by the controller")
+        _timing(f"(e) on {transport}", run)
+        # no input ever timed out or was invalid (but where a measured host stall left the inputs stale):
+        # the flood never crowded out a frame the controller needs
+        stale = sc.late_tick_ticks(trace, 0, run["stalled"]) & ~sc.late_tick_ticks(trace, 0)
+        seen = (trace.ctrl_mode >= 0) & (trace.t_s > 0.5) & ~stale
+        sc.assert_every_tick(~seen | ((trace.ctrl_fault_bits & _INPUT) == 0), trace,
+                             f"an input fault under the flood (bits seen {sorted(set(trace.ctrl_fault_bits[seen].tolist()))})")  # fmt: skip
+        # and it kept commanding, except while a late tick's DEADLINE_OVERRUN or a stall held it in FAULT
+        late = sc.assert_no_fault_but_late_ticks(trace, 0.5, allow_late_ticks=not sc.STRICT_TIMING, stalled=run["stalled"])
+        sc.assert_every_tick(trace.following | ~((trace.t_s > 1.0) & ~late), trace, "not commanding under the flood")
+
+    run_scenario(tmp_path, f"(e) on {transport}", check, transport, {**sc.STEADY, "flood": {"rate_hz": 5000.0}},
+                 steady_models)  # fmt: skip
+
+
+# -- the stall logic itself --------------------------------------------------------------------------
+
+
+def _steady_check(run: dict[str, Any]) -> None:
+    """The steady intervention: no FAULT but a late tick's after 0.5 s, commanding from 1.2 s on."""
+    trace = run["trace"]
+    late = sc.assert_no_fault_but_late_ticks(trace, 0.5, allow_late_ticks=not sc.STRICT_TIMING, stalled=run["stalled"])
+    sc.assert_every_tick(trace.following | ~((trace.t_s > 1.2) & ~late), trace, "not commanding the steady intervention")
+
+
+FREEZE = {"after_s": 2.0, "for_s": 0.3}  # the whole rig, as the VM's own stalls (30-400 ms) freeze it
+
+
+def test_a_frozen_rig_is_measured_and_only_its_own_faults_are_excused(tmp_path: Path, transport: str,
+                                                                      steady_models: Path) -> None:  # fmt: skip
+    """Freeze controller, simulator and witnesses together in the first run: the witnesses
+    measure the freeze, the controller wakes to stale inputs and rightly reports INPUT_TIMEOUT,
+    and that FAULT, which fails the check without the stall, is the stall's."""
+    run = run_scenario(tmp_path, f"steady, frozen on {transport}", _steady_check, transport, sc.STEADY, steady_models,
+                       first_attempt={"freeze": FREEZE})  # fmt: skip
+    frozen = (run["earlier"] + [run])[0]
+    trace, t_frozen = frozen["trace"], frozen["result"]["frozen_at"]
+    for cpu in {s.cpu for s in frozen["stalls"]} | {w["cpu"] for w in frozen["result"]["witnesses"]}:
+        assert any(s.cpu == cpu and s.length_s >= 0.25 and abs(s.from_s - t_frozen) < 0.05 for s in frozen["stalls"])
+    after = np.flatnonzero(trace.wall_s >= t_frozen + FREEZE["for_s"])[:10]
+    timed_out = after[(trace.ctrl_mode[after] == Mode.FAULT) & ((trace.ctrl_fault_bits[after] & _INPUT) != 0)]
+    assert timed_out.size and np.all(frozen["stalled"][timed_out[0]])
+    with pytest.raises(sc.TickFailure, match="INPUT_TIMEOUT"):  # the same check, blind to the stall
+        sc.assert_no_fault_but_late_ticks(trace, 0.5, allow_late_ticks=True)
+
+
+def test_a_controller_defect_fails_despite_the_stall_logic(tmp_path: Path, transport: str, steady_models: Path) -> None:
+    """A controller whose activation threshold is broken (V_h = -5 never reaches 0: it never
+    intervenes) fails, although every run has a long measured stall (a freeze) in it."""
+    broken = {"authority": {"vh_activation": 0.0}}
+    with warnings.catch_warnings(record=True) as reruns, pytest.raises(AssertionError, match="not commanding the steady"):
+        warnings.simplefilter("always", HostStallRerun)
+        run_scenario(tmp_path, f"steady, broken threshold on {transport}", _steady_check, transport, sc.STEADY,
+                     steady_models, controller_extra=broken, freeze=FREEZE)  # fmt: skip
+    first = json.loads((tmp_path / "attempt1" / "out" / "result.json").read_text())
+    assert max(b - a for w in first["witnesses"] for a, b in w["stalls"]) >= 0.25  # the freeze was measured
+    # and (0.8 s after the failing tick) explained nothing: only a natural stall just before it may have
+    # had the run repeated (reported)
+    named = [int(m) for w in reruns for m in re.findall(r"host stall of (\d+) ms", str(w.message))]
+    assert all(ms < 250 for ms in named), [str(w.message) for w in reruns]
+
+
+def _fake_trace(n: int = 300, timeout_at_s: float | None = None) -> SimpleNamespace:
+    """A steady run, ACTIVE throughout; with `timeout_at_s` an INPUT_TIMEOUT FAULT of 0.2 s there."""
+    t_s = np.arange(n) * 0.01
+    mode = np.full(n, int(Mode.ACTIVE), dtype=np.int8)
+    bits = np.zeros(n, dtype=np.int32)
+    if timeout_at_s is not None:
+        fault = (t_s >= timeout_at_s - 1e-9) & (t_s < timeout_at_s + 0.2)
+        mode[fault], bits[fault] = int(Mode.FAULT), int(FaultFlags.INPUT_TIMEOUT)
+    return SimpleNamespace(t_s=t_s, wall_s=100.0 + t_s, steps=n, ctrl_mode=mode, ctrl_fault_bits=bits)
+
+
+def test_a_run_is_repeated_only_while_a_stall_explains_its_failure(monkeypatch: pytest.MonkeyPatch,
+                                                                   tmp_path: Path) -> None:  # fmt: skip
+    """run_scenario's loop, with made-up runs: (stall, passes) per attempt."""
+    stall = Stall(0, 101.0, 101.1)
+
+    def scenario(plan: list[tuple[Stall | None, bool]]) -> tuple[Callable[..., dict[str, Any]], Callable[..., None]]:
+        runs = iter(plan)
+
+        def fake_run_hil(*_: Any, **__: Any) -> dict[str, Any]:
+            s, ok = next(runs)
+            return {**_fake_run([s] if s else []), "ok": ok}
+
+        def check(run: dict[str, Any]) -> None:
+            if not run["ok"]:
+                raise sc.TickFailure("FAULT", 1.2)
+
+        return fake_run_hil, check
+
+    fake, check = scenario([(stall, False), (None, True)])
+    monkeypatch.setattr(sys.modules[__name__], "run_hil", fake)
+    with pytest.warns(HostStallRerun, match="host stall of 100 ms"):
+        assert run_scenario(tmp_path, "s", check)["earlier"][0]["ok"] is False
+    fake, check = scenario([(None, False)])  # no stall: a defect, at once
+    monkeypatch.setattr(sys.modules[__name__], "run_hil", fake)
+    with pytest.raises(sc.TickFailure):
+        run_scenario(tmp_path, "s", check)
+    fake, check = scenario([(stall, False)] * ATTEMPTS)  # a stall every time: still a failure, in the end
+    monkeypatch.setattr(sys.modules[__name__], "run_hil", fake)
+    with pytest.warns(HostStallRerun), pytest.raises(AssertionError, match="failed in every attempt"):
+        run_scenario(tmp_path, "s", check)
+
+
+def _fake_run(stalls: list[Stall], timeout_at_s: float | None = None) -> dict[str, Any]:
+    trace = _fake_trace(timeout_at_s=timeout_at_s)
+    return {"trace": trace, "stalls": stalls, "stalled": stalled_ticks(trace, stalls)}
+
+
+@pytest.mark.parametrize(
+    ("stall", "error", "timeout_at_s", "explains"),
+    [
+        (Stall(0, 101.0, 101.2), sc.TickFailure("FAULT", 1.1), None, True),  # just before the failing tick
+        (Stall(1, 101.12, 101.15), sc.TickFailure("FAULT", 1.1), None, True),  # just after: its status lags
+        (Stall(0, 100.0, 100.3), sc.TickFailure("FAULT", 1.1), None, False),  # long before it
+        (Stall(0, 101.5, 101.9), sc.TickFailure("FAULT", 1.1), None, False),  # after it
+        (Stall(0, 101.0, 101.01), sc.TickFailure("FAULT", 1.1), None, False),  # too short: a late tick's
+        # a check over the whole run: a stall that put the controller into a FAULT it alone explains
+        (Stall(0, 101.95, 102.0), AssertionError("collided"), 2.01, True),
+        (Stall(0, 101.95, 102.0), AssertionError("collided"), None, False),  # no FAULT: it disturbed nothing
+        (Stall(0, 101.5, 101.55), AssertionError("collided"), 2.01, False),  # a FAULT, but not the stall's
+        (Stall(0, 101.99, 102.0), AssertionError("collided"), 2.01, False),  # too short
+    ],
+)  # fmt: skip
+def test_which_stall_explains_which_failure(stall: Stall, error: AssertionError, timeout_at_s: float | None,
+                                            explains: bool) -> None:  # fmt: skip
+    assert (explaining_stall(error, _fake_run([stall], timeout_at_s)) == stall) is explains
+
+
+def test_only_a_timeout_right_after_a_measured_stall_is_excused() -> None:
+    for stall, excused in [(Stall(0, 101.95, 102.0), True), (Stall(0, 101.5, 101.55), False), (None, False)]:
+        run = _fake_run([stall] if stall else [], timeout_at_s=2.01)
+        fault = run["trace"].ctrl_mode == Mode.FAULT
+        assert bool(np.all(sc.late_tick_ticks(run["trace"], 0, run["stalled"])[fault])) is excused
+    trace = _fake_trace(timeout_at_s=2.01)
+    trace.ctrl_fault_bits[trace.ctrl_mode == Mode.FAULT] |= int(FaultFlags.INPUT_INVALID)  # a fault no stall makes
+    assert not sc.late_tick_ticks(trace, 0, stalled_ticks(trace, [Stall(0, 101.95, 102.0)])).any()

@@ -157,6 +157,7 @@ class VehicleSimulator:
             raise ValueError(f"step({now_s!r}): the next tick is at t = {self.now_s:.6f} s (period {self.period_s} s)")
         t0 = time.perf_counter()
         k = self._k
+        self.trace.wall_s[k] = self._wall()
         self._drain()
         if k > 0:
             before = self.sbw.angle_rad

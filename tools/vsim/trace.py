@@ -39,6 +39,7 @@ class Trace:
     obstacle_xy_m: F64  # (T, 2)
     obstacle_visible: NDArray[np.bool_]
     step_time_s: F64  # the simulator's own compute time per tick
+    wall_s: F64  # the wall clock (the simulator's, CLOCK_MONOTONIC by default) when the tick began
     obstacle_a_m: float
     obstacle_b_m: float
     steps: int = 0
@@ -58,7 +59,7 @@ class Trace:
             t_s=f(), x=f(6), u_d=f(2), delta_actual_rad=f(), delta_cmd_rad=f(), gamma_cmd=f(), following=b(),
             sbw_status=i(np.int8), armed=b(), ctrl_mode=i(np.int8), ctrl_fault_bits=i(np.int32),
             ctrl_overruns=i(np.int32), ctrl_compute_time_s=f(), ctrl_v_h=f(), ctrl_caa=f(), ctrl_cai=f(), h=f(),
-            vh_driver=f(), phase=i(np.int8), obstacle_xy_m=f(2), obstacle_visible=b(), step_time_s=f(),
+            vh_driver=f(), phase=i(np.int8), obstacle_xy_m=f(2), obstacle_visible=b(), step_time_s=f(), wall_s=f(),
             obstacle_a_m=obstacle_a_m, obstacle_b_m=obstacle_b_m,
         )  # fmt: skip
 
