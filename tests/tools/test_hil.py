@@ -60,7 +60,10 @@ CODEC = CanCodec()
 GROUP = "239.74.163.2"  # administratively scoped; routed only to the namespace's own lo
 INPUT_IDS = sorted(CODEC.spec(n).frame_id for n in CODEC.rx_names)
 
-ATTEMPTS = 3
+# Runs of a scenario at most. A stall puts the controller out of the loop for its recovery (0.2 s);
+# at the event of (a) that alone can end in a collision: with load average ~10 on this VM, 2 runs
+# of 3 of (a) did so (docs/vsim.md). A defect fails at the first run no stall explains.
+ATTEMPTS = 5
 # The shortest stall that explains a failure: two controller periods. Shorter ones are only a
 # late tick (excused already, DEADLINE_OVERRUN alone); an input times out after 5 cycles (50 ms).
 STALL_EXPLAINS_S = 0.020
