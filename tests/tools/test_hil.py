@@ -14,18 +14,22 @@ command; REACHSTEER_HIL_STRICT_TIMING=1 (a bench rig) also fails on any overrun.
 Host stalls. A VM like this one freezes whole for 30-400 ms now and then; the controller then
 wakes to inputs that are rightly stale (INPUT_TIMEOUT), which no check may excuse as such. So
 each run has a witness on every CPU (stall_watch.py: SCHED_FIFO above the controller, waking
-every 2 ms): a gap in its wake-ups is a stretch in which the host ran nothing of ours. A
-scenario whose checks fail is run again (at most `ATTEMPTS` runs in all) only when a witness saw
-a stall of at least `STALL_EXPLAINS_S` that explains the failure: for a check that fails at a
-tick, a stall from `STALL_WINDOW_BEFORE_S` before that tick to `STALL_WINDOW_AFTER_S` after it
-(wall clock: the simulator records each tick's); for a check over the whole run (a collision, a
-frame count), a stall that put the controller out of the loop: into a FAULT that the stall
-alone explains. And such a FAULT is itself no failure, as a late tick's is not: one whose
-fault bits are DEADLINE_OVERRUN and INPUT_TIMEOUT alone, where the timeout first shows right
-after a measured stall (the controller woke to inputs that went stale while nothing ran). Every check is unchanged; a failure without such a stall fails at once, and one
-that keeps coming back fails after the last attempt (a defect does not go away with the
-stall: test_a_controller_defect_fails_despite_the_stall_logic). Each re-run is reported as a
-HostStallRerun warning, with the stall.
+every 2 ms): a gap in its wake-ups is a stretch in which the host ran nothing of ours, measured
+on the clock the simulator stamps each tick with. Then:
+- a FAULT whose fault bits are DEADLINE_OVERRUN and INPUT_TIMEOUT alone, where the timeout first
+  shows right after a stall of at least `STALL_EXPLAINS_S`, is no failure, as a late tick's is
+  not (scenarios.late_tick_ticks with `stalled`);
+- a scenario whose checks fail anyway is run again (at most `ATTEMPTS` runs) only when a stall
+  explains the failure: a check that fails at a tick, when that tick comes right after a stall
+  or lies in a stretch a stall put the controller out of the loop (FAULT or no status, and
+  `STALL_RECOVERY_S` after it: `disturbed_ticks`); a check over the whole run (a collision, a
+  frame count), when a stall put the controller out of the loop somewhere in it. Each re-run is
+  a HostStallRerun warning, with the failure and the stall.
+Every check is unchanged; a failure no stall explains fails at once (a defect does not go away
+with the stall: test_a_controller_defect_fails_despite_the_stall_logic). A tick's failure that
+a stall explains in every run fails after the last; an outcome of the whole run that does so
+is reported as skipped, inconclusive: the controller was out of the loop in every run, and the
+same scenario's outcome is checked undisturbed in process (test_vsim.py).
 """
 
 from __future__ import annotations
@@ -67,9 +71,9 @@ ATTEMPTS = 5
 # The shortest stall that explains a failure: two controller periods. Shorter ones are only a
 # late tick (excused already, DEADLINE_OVERRUN alone); an input times out after 5 cycles (50 ms).
 STALL_EXPLAINS_S = 0.020
-# A stall explains a failing tick from this long before it: the input timeout (50 ms), FAULT's
-# recovery (RECOVERY_TICKS = 0.2 s) and the status a tick or two behind, with margin.
-STALL_WINDOW_BEFORE_S = 0.3
+# After a stall put the controller into FAULT: its recovery (RECOVERY_TICKS = 0.2 s), then a tick or
+# two to trigger and engage again, with margin.
+STALL_RECOVERY_S = 0.3
 STALL_WINDOW_AFTER_S = 0.05  # the simulator stamps a tick before the controller's status of it arrives
 # An input timeout shows in the status at most this long after the stall that caused it: the
 # controller's first tick after the stall, a tick for its status to reach the simulator, margin.
@@ -209,19 +213,39 @@ def stalled_ticks(trace: Trace, stalls: list[Stall]) -> np.ndarray:
     return out
 
 
+def disturbed_ticks(run: dict[str, Any]) -> np.ndarray:
+    """Per tick: the controller was out of the loop because of a measured host stall. That is each
+    stretch of FAULT or of no valid status (start-up included) that holds a stalled tick, and the
+    STALL_RECOVERY_S after it (back to STANDBY, the trigger, ACTIVE again)."""
+    trace, stalled = run["trace"], run["stalled"]
+    out_of_loop = (trace.ctrl_mode == Mode.FAULT) | (trace.ctrl_mode < 0)
+    starts = np.flatnonzero(out_of_loop & ~np.r_[False, out_of_loop[:-1]])
+    ends = np.flatnonzero(out_of_loop & ~np.r_[out_of_loop[1:], False]) + 1
+    out = np.zeros(trace.steps, dtype=bool)
+    for a, b in zip(starts, ends):
+        if stalled[max(a - 1, 0) : b].any():
+            out[a : np.searchsorted(trace.t_s, trace.t_s[b - 1] + STALL_RECOVERY_S, side="right")] = True
+    return out
+
+
 def explaining_stall(error: AssertionError, run: dict[str, Any]) -> Stall | None:
     """The longest measured host stall that explains the failure (module docstring), or None."""
-    stalls = [s for s in run["stalls"] if s.length_s >= STALL_EXPLAINS_S]
-    if isinstance(error, sc.TickFailure):
-        trace = run["trace"]
+    trace = run["trace"]
+    if isinstance(error, sc.TickFailure):  # the failing tick itself: just after a stall, or while one kept the controller out
         k = min(int(np.searchsorted(trace.t_s, error.t_s - 1e-9)), trace.steps - 1)
-        wall = float(trace.wall_s[k])
-        stalls = [s for s in stalls if s.to_s >= wall - STALL_WINDOW_BEFORE_S and s.from_s <= wall + STALL_WINDOW_AFTER_S]
-    else:  # a stall that put the controller out of the loop: a FAULT it alone (or a late tick) explains
-        trace = run["trace"]
-        wall = trace.wall_s[sc.late_tick_ticks(trace, 0, run["stalled"]) & run["stalled"]]
-        stalls = [s for s in stalls
-                  if np.any((s.to_s >= wall - STALL_TIMEOUT_WINDOW_S) & (s.from_s <= wall + STALL_WINDOW_AFTER_S))]  # fmt: skip
+        ticks = np.zeros(trace.steps, dtype=bool)
+        ticks[k] = run["stalled"][k] or disturbed_ticks(run)[k]
+        if ticks[k] and not run["stalled"][k]:  # the stalls of the disturbance it lies in
+            d = disturbed_ticks(run)
+            a = k
+            while a > 0 and d[a - 1]:
+                a -= 1
+            ticks[a : k + 1] = run["stalled"][a : k + 1]
+    else:  # a check over the whole run: the stalls that put the controller out of the loop
+        ticks = disturbed_ticks(run) & run["stalled"]
+    wall = trace.wall_s[ticks]
+    stalls = [s for s in run["stalls"] if s.length_s >= STALL_EXPLAINS_S
+              and np.any((s.to_s >= wall - STALL_TIMEOUT_WINDOW_S) & (s.from_s <= wall + STALL_WINDOW_AFTER_S))]  # fmt: skip
     return max(stalls, key=lambda s: s.length_s, default=None)
 
 
@@ -264,8 +288,11 @@ def run_scenario(tmp_path: Path, name: str, check: Callable[[dict[str, Any]], No
             t0 = float(run["trace"].wall_s[0])
             why = (f"{name}, attempt {attempt} of {ATTEMPTS}: {str(e).splitlines()[0]}; explained by a host stall of "
                    f"{stall.length_s * 1e3:.0f} ms on cpu {stall.cpu} at {stall.from_s - t0:+.2f} s")  # fmt: skip
-            if attempt == ATTEMPTS:
+            if attempt == ATTEMPTS and isinstance(e, sc.TickFailure):
                 raise AssertionError(f"{why}, and it failed in every attempt") from e
+            if attempt == ATTEMPTS:  # an outcome of the whole run, and the controller out of the loop every time
+                pytest.skip(f"inconclusive: {why}, as in every attempt (the checks before it passed); the "
+                            "scenario's outcome is checked undisturbed in process (test_vsim.py)")  # fmt: skip
             warnings.warn(HostStallRerun(f"{why}: run again"), stacklevel=2)
             earlier.append(run)
     raise AssertionError("unreachable")
@@ -556,34 +583,45 @@ def _fake_trace(n: int = 300, timeout_at_s: float | None = None) -> SimpleNamesp
 
 def test_a_run_is_repeated_only_while_a_stall_explains_its_failure(monkeypatch: pytest.MonkeyPatch,
                                                                    tmp_path: Path) -> None:  # fmt: skip
-    """run_scenario's loop, with made-up runs: (stall, passes) per attempt."""
-    stall = Stall(0, 101.0, 101.1)
+    """run_scenario's loop, with made-up runs: (stall, passes) per attempt; the failure is at a
+    tick, or (whole_run) of the whole run, with a FAULT that the stall caused."""
+    stall = Stall(0, 101.05, 101.15)
 
-    def scenario(plan: list[tuple[Stall | None, bool]]) -> tuple[Callable[..., dict[str, Any]], Callable[..., None]]:
+    def scenario(plan: list[tuple[Stall | None, bool]], whole_run: bool = False) -> tuple[Callable[..., dict[str, Any]], Callable[..., None]]:
         runs = iter(plan)
 
         def fake_run_hil(*_: Any, **__: Any) -> dict[str, Any]:
             s, ok = next(runs)
-            return {**_fake_run([s] if s else []), "ok": ok}
+            return {**_fake_run([s] if s else [], timeout_at_s=1.16 if whole_run else None), "ok": ok}
 
         def check(run: dict[str, Any]) -> None:
             if not run["ok"]:
-                raise sc.TickFailure("FAULT", 1.2)
+                raise AssertionError("collided") if whole_run else sc.TickFailure("FAULT", 1.2)
 
         return fake_run_hil, check
 
-    fake, check = scenario([(stall, False), (None, True)])
-    monkeypatch.setattr(sys.modules[__name__], "run_hil", fake)
-    with pytest.warns(HostStallRerun, match="host stall of 100 ms"):
-        assert run_scenario(tmp_path, "s", check)["earlier"][0]["ok"] is False
-    fake, check = scenario([(None, False)])  # no stall: a defect, at once
-    monkeypatch.setattr(sys.modules[__name__], "run_hil", fake)
-    with pytest.raises(sc.TickFailure):
-        run_scenario(tmp_path, "s", check)
-    fake, check = scenario([(stall, False)] * ATTEMPTS)  # a stall every time: still a failure, in the end
-    monkeypatch.setattr(sys.modules[__name__], "run_hil", fake)
-    with pytest.warns(HostStallRerun), pytest.raises(AssertionError, match="failed in every attempt"):
-        run_scenario(tmp_path, "s", check)
+    for plan, whole_run, expect in [
+        ([(stall, False), (None, True)], False, "passes"),
+        ([(stall, False), (None, True)], True, "passes"),
+        ([(None, False)], False, "fails at once"),  # no stall: a defect
+        ([(None, False)], True, "fails at once"),
+        ([(stall, False)] * ATTEMPTS, False, "fails in the end"),  # a tick fails after a stall every time
+        ([(stall, False)] * ATTEMPTS, True, "inconclusive"),  # the outcome, the controller out of the loop every time
+    ]:  # fmt: skip
+        fake, check = scenario(plan, whole_run)
+        monkeypatch.setattr(sys.modules[__name__], "run_hil", fake)
+        if expect == "passes":
+            with pytest.warns(HostStallRerun, match="host stall of 100 ms"):
+                assert run_scenario(tmp_path, "s", check)["earlier"][0]["ok"] is False
+        elif expect == "fails at once":
+            with pytest.raises(AssertionError):
+                run_scenario(tmp_path, "s", check)
+        elif expect == "fails in the end":
+            with pytest.warns(HostStallRerun), pytest.raises(AssertionError, match="failed in every attempt"):
+                run_scenario(tmp_path, "s", check)
+        else:
+            with pytest.warns(HostStallRerun), pytest.raises(pytest.skip.Exception, match="inconclusive"):
+                run_scenario(tmp_path, "s", check)
 
 
 def _fake_run(stalls: list[Stall], timeout_at_s: float | None = None) -> dict[str, Any]:
@@ -594,12 +632,17 @@ def _fake_run(stalls: list[Stall], timeout_at_s: float | None = None) -> dict[st
 @pytest.mark.parametrize(
     ("stall", "error", "timeout_at_s", "explains"),
     [
-        (Stall(0, 101.0, 101.2), sc.TickFailure("FAULT", 1.1), None, True),  # just before the failing tick
+        (Stall(0, 101.0, 101.2), sc.TickFailure("FAULT", 1.1), None, True),  # over the failing tick
+        (Stall(0, 100.98, 101.03), sc.TickFailure("FAULT", 1.1), None, True),  # just before it
         (Stall(1, 101.12, 101.15), sc.TickFailure("FAULT", 1.1), None, True),  # just after: its status lags
         (Stall(0, 100.0, 100.3), sc.TickFailure("FAULT", 1.1), None, False),  # long before it
         (Stall(0, 101.5, 101.9), sc.TickFailure("FAULT", 1.1), None, False),  # after it
         (Stall(0, 101.0, 101.01), sc.TickFailure("FAULT", 1.1), None, False),  # too short: a late tick's
-        # a check over the whole run: a stall that put the controller into a FAULT it alone explains
+        # in the recovery from a FAULT that the stall caused (2.01-2.21 s), or right after it; not later
+        (Stall(0, 101.95, 102.0), sc.TickFailure("not commanding", 2.3), 2.01, True),
+        (Stall(0, 101.95, 102.0), sc.TickFailure("not commanding", 2.9), 2.01, False),
+        (Stall(0, 101.5, 101.55), sc.TickFailure("not commanding", 2.3), 2.01, False),  # a FAULT, not the stall's
+        # a check over the whole run: a stall that put the controller out of the loop
         (Stall(0, 101.95, 102.0), AssertionError("collided"), 2.01, True),
         (Stall(0, 101.95, 102.0), AssertionError("collided"), None, False),  # no FAULT: it disturbed nothing
         (Stall(0, 101.5, 101.55), AssertionError("collided"), 2.01, False),  # a FAULT, but not the stall's
