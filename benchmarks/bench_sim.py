@@ -134,7 +134,8 @@ def driver_section(repeats: int) -> list[Row]:
         def closed_loop() -> np.ndarray:
             return step(x, driver.step(x, obstacle, perceived, cai).u_d, params, DT_S, mu)
 
-        features = vh_features(x, obstacle.xy_m, obstacle.yaw_rad, obstacle.a_m, obstacle.b_m)
+        features = vh_features(x, obstacle.xy_m, obstacle.yaw_rad, obstacle.a_m, obstacle.b_m, obstacle_vx_mps=0.0,
+                               friction_mu=mu)
         base = baseline(batch, repeats)
         for case, fn in (("driver+vehicle", closed_loop), ("V_h proxy", lambda: proxy(features))):
             rows.append(row("driver", case, batch, median_call(fn, repeats), base))

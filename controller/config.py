@@ -14,6 +14,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from controller.authority import AuthorityParams
 from controller.can.monitor import MonitorConfig
+from controller.geometry import NOMINAL_FRICTION_MU
 from controller.rt import RealtimeConfig
 from controller.safety.config import SafetyConfig
 from controller.validation import first_error
@@ -73,6 +74,11 @@ class ModelsConfig(_Section):
         "policy",
         description="machine action u_m: the RL policy, or the argmin of Q_h over the steering grid "
         "(needs no policy; also the fallback when the policy's output is not finite)",
+    )
+    nominal_friction_mu: float = Field(
+        NOMINAL_FRICTION_MU, gt=0.0, le=1.5,
+        description="friction input of the networks while no estimator sends one (ESC_Friction absent or "
+        "friction_valid = 0); 0.85, the middle of the data's 0.7-0.95 and the scenarios' default",
     )
 
 

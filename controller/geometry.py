@@ -11,9 +11,9 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-# Inputs of the V_h network, in order. The vehicle pose is expressed in the obstacle
-# frame (origin at the ellipse centre, x along its major axis); velocities are body frame.
-VH_FEATURES: tuple[str, ...] = (
+# The vehicle pose in the obstacle frame (origin at the ellipse centre, x along its major
+# axis); velocities body frame; the ellipse's semi-axes. The inputs of the first networks.
+POSE_FEATURES: tuple[str, ...] = (
     "x_rel_m",
     "y_rel_m",
     "yaw_rel_rad",
@@ -23,11 +23,22 @@ VH_FEATURES: tuple[str, ...] = (
     "obstacle_a_m",
     "obstacle_b_m",
 )
+# Everything the runtime can supply about the state, in the order of its state vector
+# (`state_features`): the pose features, the obstacle's velocity over the ground expressed in
+# the obstacle frame (x along its major axis; a lead car driving ahead has obstacle_vx > 0)
+# and the tyre-road friction coefficient in use (estimate, or the configured nominal value).
+STATE_FEATURES: tuple[str, ...] = POSE_FEATURES + ("obstacle_vx_mps", "obstacle_vy_mps", "friction_mu")
+# Inputs of the V_h network, in order (what training produces). The obstacle's lateral velocity
+# is on the CAN contract but not a network input: the data's obstacles move along their major
+# axis only (lead cars), so the networks have never seen it vary.
+VH_FEATURES: tuple[str, ...] = POSE_FEATURES + ("obstacle_vx_mps", "friction_mu")
 # Q_h takes the state features followed by the action u = [delta_f, total wheel torque].
-QH_FEATURES: tuple[str, ...] = VH_FEATURES + ("delta_f_rad", "torque_nm")
+ACTION_FEATURES: tuple[str, ...] = ("delta_f_rad", "torque_nm")
+QH_FEATURES: tuple[str, ...] = VH_FEATURES + ACTION_FEATURES
 # Policy input, the paper's eq 31 state s = [x, V_h, CAA, CAI, gamma, u_d, u_m]: the state
 # features, the authority quantities, the driver action and the machine action of the previous tick.
-POLICY_FEATURES: tuple[str, ...] = VH_FEATURES + (
+# (The pose features: the RL agent's networks are trained on those.)
+POLICY_EXTRA_FEATURES: tuple[str, ...] = (
     "vh",
     "caa",
     "cai",
@@ -36,6 +47,11 @@ POLICY_FEATURES: tuple[str, ...] = VH_FEATURES + (
     "torque_d_nm",
     "u_m_prev_rad",
 )
+POLICY_FEATURES: tuple[str, ...] = POSE_FEATURES + POLICY_EXTRA_FEATURES
+
+# The friction the networks are given while no estimate is available: the middle of the data's
+# range (0.7-0.95) and the scenarios' default. The controller's is `models.nominal_friction_mu`.
+NOMINAL_FRICTION_MU = 0.85
 
 FEATURE_UNITS: dict[str, str] = {
     "x_rel_m": "m",
@@ -46,6 +62,9 @@ FEATURE_UNITS: dict[str, str] = {
     "yaw_rate_radps": "rad/s",
     "obstacle_a_m": "m",
     "obstacle_b_m": "m",
+    "obstacle_vx_mps": "m/s",
+    "obstacle_vy_mps": "m/s",
+    "friction_mu": "1",
     "delta_f_rad": "rad",
     "torque_nm": "N*m",
     "vh": "1",
@@ -109,25 +128,73 @@ def h_ellipse_rate(
     return -2.0 * (x * np.asarray(vel_x_mps) / a**2 + y * np.asarray(vel_y_mps) / b**2)
 
 
+def obstacle_frame_velocity(
+    vel_x_mps: ArrayLike, vel_y_mps: ArrayLike, obstacle_yaw_rad: ArrayLike
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """An obstacle's velocity over the ground, test-track frame -> its own frame (x along its
+    major axis): what PERCEPTION_ObstacleMotion carries and the networks take (obstacle_vx_mps)."""
+    psi = np.asarray(obstacle_yaw_rad, dtype=np.float64)
+    vx = np.asarray(vel_x_mps, dtype=np.float64)
+    vy = np.asarray(vel_y_mps, dtype=np.float64)
+    cos_p, sin_p = np.cos(psi), np.sin(psi)
+    return cos_p * vx + sin_p * vy, -sin_p * vx + cos_p * vy
+
+
+def _pose_features(
+    x: ArrayLike, obstacle_xy_m: ArrayLike, obstacle_yaw_rad: ArrayLike, a_m: ArrayLike, b_m: ArrayLike,
+    n_features: int, out: NDArray[np.floating] | None,
+) -> NDArray[np.float64]:
+    """The POSE_FEATURES columns (the first 8) of a feature array of n_features columns."""
+    if out is None:
+        rel = to_obstacle_frame(x, obstacle_xy_m, obstacle_yaw_rad)
+        out = np.empty(rel.shape[:-1] + (n_features,))
+        out[..., :6] = rel
+    else:
+        to_obstacle_frame(x, obstacle_xy_m, obstacle_yaw_rad, out=out[..., :6])
+    out[..., 6] = a_m
+    out[..., 7] = b_m
+    return out
+
+
 def vh_features(
     x: ArrayLike,
     obstacle_xy_m: ArrayLike,
     obstacle_yaw_rad: ArrayLike,
     a_m: ArrayLike,
     b_m: ArrayLike,
+    *,
+    obstacle_vx_mps: ArrayLike,
+    friction_mu: ArrayLike,
     out: NDArray[np.floating] | None = None,
 ) -> NDArray[np.float64]:
     """Global state + obstacle -> V_h network input [..., len(VH_FEATURES)] in VH_FEATURES order.
 
-    a_m and b_m broadcast against the state's leading dims. `out`: an array of the result's
-    shape to write into (the loop passes a pre-allocated one: no allocation per tick).
+    a_m, b_m, obstacle_vx_mps (the obstacle's velocity along its major axis, over the ground)
+    and friction_mu broadcast against the state's leading dims. `out`: an array of the
+    result's shape to write into.
     """
-    if out is None:
-        rel = to_obstacle_frame(x, obstacle_xy_m, obstacle_yaw_rad)
-        out = np.empty(rel.shape[:-1] + (len(VH_FEATURES),))
-        out[..., :6] = rel
-    else:
-        to_obstacle_frame(x, obstacle_xy_m, obstacle_yaw_rad, out=out[..., :6])
-    out[..., 6] = a_m
-    out[..., 7] = b_m
+    out = _pose_features(x, obstacle_xy_m, obstacle_yaw_rad, a_m, b_m, len(VH_FEATURES), out)
+    out[..., 8] = obstacle_vx_mps
+    out[..., 9] = friction_mu
+    return out
+
+
+def state_features(
+    x: ArrayLike,
+    obstacle_xy_m: ArrayLike,
+    obstacle_yaw_rad: ArrayLike,
+    a_m: ArrayLike,
+    b_m: ArrayLike,
+    obstacle_vel_mps: tuple[float, float],
+    friction_mu: float,
+    out: NDArray[np.floating] | None = None,
+) -> NDArray[np.float64]:
+    """The runtime's state vector [..., len(STATE_FEATURES)] in STATE_FEATURES order; each
+    network takes its own columns of it (`models.Inference`). obstacle_vel_mps: the obstacle's
+    velocity over the ground in its own frame (x along the major axis, y across).
+    `out`: the loop's pre-allocated buffer (no allocation per tick)."""
+    out = _pose_features(x, obstacle_xy_m, obstacle_yaw_rad, a_m, b_m, len(STATE_FEATURES), out)
+    out[..., 8] = obstacle_vel_mps[0]
+    out[..., 9] = obstacle_vel_mps[1]
+    out[..., 10] = friction_mu
     return out

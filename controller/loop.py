@@ -29,7 +29,7 @@ from controller.can.codec import CanCodec
 from controller.can.errors import RxFault
 from controller.can.monitor import InputMonitor
 from controller.config import ControllerConfig
-from controller.geometry import VH_FEATURES, vh_features
+from controller.geometry import STATE_FEATURES, state_features
 from controller.logs import EventLog
 from controller.models import Inference, Models
 from controller.recorder import BusRecorder
@@ -37,7 +37,11 @@ from controller.safety import INFORMATIONAL, CarsShield, FaultFlags, Mode, Safet
 
 POSE, MOTION, DRIVER, SBW = "INS_Pose", "INS_Motion", "DRIVER_Input", "SBW_Feedback"
 CENTRE, SHAPE, ARMING = "PERCEPTION_ObstacleCentre", "PERCEPTION_ObstacleShape", "OPERATOR_Arming"
-REQUIRED_INPUTS = (POSE, MOTION, DRIVER, SBW, CENTRE, SHAPE, ARMING)
+OBSTACLE_MOTION, FRICTION = "PERCEPTION_ObstacleMotion", "ESC_Friction"
+REQUIRED_INPUTS = (POSE, MOTION, DRIVER, SBW, CENTRE, SHAPE, ARMING)  # also OBSTACLE_MOTION if a network takes it
+# ESC_Friction is optional: a car without an estimator never sends it and the nominal mu is
+# used; once seen it is monitored like any other input (a lost estimator is a fault).
+MONITORED_INPUTS = (*REQUIRED_INPUTS, OBSTACLE_MOTION, FRICTION)
 COMMAND, STATUS, AUTHORITY = "REACHSTEER_Command", "REACHSTEER_Status", "REACHSTEER_Authority"
 SBW_FOLLOWS = (1, 2)  # DRIVER (accepts commands) and COMMAND; INIT and FAULT cannot follow one
 _TIMEOUT_FAULTS = (RxFault.TIMEOUT, RxFault.NO_DATA)
@@ -109,7 +113,10 @@ class Controller:
         self.clock: Clock = clock or MonotonicClock()
         self.period_s = config.loop.period_s
         self.codec = codec or CanCodec(config.dbc)
-        self.monitor = InputMonitor(self.codec, config.monitor, REQUIRED_INPUTS)
+        self.monitor = InputMonitor(self.codec, config.monitor, MONITORED_INPUTS)
+        moving = models.uses("obstacle_vx_mps") or models.uses("obstacle_vy_mps")
+        self._required = (*REQUIRED_INPUTS, OBSTACLE_MOTION) if moving else REQUIRED_INPUTS
+        self._uses_friction = models.uses("friction_mu")
         self.safety = SafetyLayer.from_config(config.safety, self.period_s)
         self._authority: AuthorityParams = config.authority
         self._trigger = InterventionTrigger(config.authority)  # the one place the intervention decision lives
@@ -137,12 +144,13 @@ class Controller:
         self._pending = 0  # fault bits found outside update (deadline, send): reported next tick
         self._u_m_prev_rad: float | None = None
         self._obstacle: tuple[float, float, float, float, float] | None = None  # x, y, yaw, a, b
+        self._obstacle_vel_mps = (0.0, 0.0)  # obstacle frame; stays 0 when no network takes it
         self._obstacle_present = False
         self._obstacle_id: int | None = None
         self._obstacle_consistent_s: float | None = None
         # How long the two obstacle frames may disagree: the monitor's timeout of the shape frame.
         self._obstacle_mismatch_limit_s = self.codec.spec(SHAPE).cycle_time_s * config.monitor.timeout_cycles
-        self._state = np.empty(len(VH_FEATURES))  # this tick's V_h features, written in place
+        self._state = np.empty(len(STATE_FEATURES))  # this tick's state vector, written in place
         self._last_mode = Mode.OFF
         self._last_faults = 0
         self.last_output: TickOutput | None = None
@@ -191,19 +199,30 @@ class Controller:
 
     def _input_faults(self) -> int:
         flags = 0
-        for name in REQUIRED_INPUTS:
+        for name in self._required:
             if not self.monitor.valid(name):
                 timed_out = self.monitor.fault(name) in _TIMEOUT_FAULTS
                 flags |= _INPUT_TIMEOUT if timed_out else _INPUT_INVALID
+        if self._uses_friction and not self.monitor.valid(FRICTION):
+            fault = self.monitor.fault(FRICTION)
+            if fault is not RxFault.NO_DATA:  # never sent: no estimator, the nominal mu applies
+                flags |= _INPUT_TIMEOUT if fault is RxFault.TIMEOUT else _INPUT_INVALID
         return flags
+
+    def _friction_mu(self) -> float:
+        """The estimate while the ESC sends a valid one, else the configured nominal mu."""
+        v = self.monitor.values(FRICTION) if self.monitor.valid(FRICTION) else None
+        return float(v["friction_mu"]) if v is not None and v["friction_valid"] else self.config.models.nominal_friction_mu
 
     def _update_obstacle(self, now_s: float) -> int:
         """Keep the last consistent description (both frames agree on id and validity); the two
         frames of one update arrive apart, so a short disagreement is normal, a long one is not."""
         centre, shape = self.monitor.values(CENTRE), self.monitor.values(SHAPE)
-        if centre is None or shape is None:
+        motion = self.monitor.values(OBSTACLE_MOTION) if OBSTACLE_MOTION in self._required else shape
+        if centre is None or shape is None or motion is None:
             return 0  # already an input fault
-        if centre["obstacle_id"] == shape["obstacle_id"] and centre["obstacle_valid"] == shape["obstacle_valid"]:
+        if all(f["obstacle_id"] == centre["obstacle_id"] and f["obstacle_valid"] == centre["obstacle_valid"]
+               for f in (shape, motion)):
             if centre["obstacle_id"] != self._obstacle_id:
                 self._obstacle_id = centre["obstacle_id"]
                 self._trigger.reset()  # another obstacle: its own V_h decides afresh whether to intervene
@@ -213,6 +232,8 @@ class Controller:
                 centre["obstacle_x_m"], centre["obstacle_y_m"], shape["obstacle_yaw_rad"],
                 shape["obstacle_a_m"], shape["obstacle_b_m"],
             )
+            if motion is not shape:
+                self._obstacle_vel_mps = (motion["obstacle_vx_mps"], motion["obstacle_vy_mps"])
             return 0
         if self._obstacle_consistent_s is None or now_s - self._obstacle_consistent_s > self._obstacle_mismatch_limit_s:
             return _INPUT_INVALID
@@ -292,7 +313,7 @@ class Controller:
         ox, oy, oyaw, a, b = self._obstacle  # type: ignore[misc]
         vx = motion["vx_mps"]
         x = (pose["x_m"], pose["y_m"], motion["yaw_rad"], vx, motion["vy_mps"], motion["yaw_rate_radps"])
-        state = vh_features(x, (ox, oy), oyaw, a, b, out=self._state)
+        state = state_features(x, (ox, oy), oyaw, a, b, self._obstacle_vel_mps, self._friction_mu(), out=self._state)
         delta_d, torque_d = driver["delta_d_rad"], driver["torque_d_nm"]
         inf = self.inference
         nan = math.nan
@@ -374,9 +395,9 @@ class Controller:
 
     def _input_report(self) -> dict[str, str]:
         report = {}
-        for name in REQUIRED_INPUTS:
+        for name in (*self._required, FRICTION):
             st = self.monitor.status(name)
-            if not st.valid:
+            if not st.valid and not (name == FRICTION and st.fault is RxFault.NO_DATA):
                 report[name] = f"{st.fault.name}" + (f" (last reject: {st.last_reject_detail})" if st.last_reject_detail else "")
         return report
 

@@ -15,7 +15,15 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from controller.geometry import FEATURE_UNITS, POLICY_FEATURES, QH_FEATURES, VH_FEATURES
+from controller.geometry import (
+    ACTION_FEATURES,
+    FEATURE_UNITS,
+    POLICY_EXTRA_FEATURES,
+    POLICY_FEATURES,
+    QH_FEATURES,
+    STATE_FEATURES,
+    VH_FEATURES,
+)
 from controller.validation import first_error
 
 MANIFEST_NAME = "manifest.json"
@@ -37,9 +45,16 @@ class ManifestError(ValueError):
 
 @dataclass(frozen=True)
 class RoleContract:
-    """What the runtime feeds a network and what it expects back."""
+    """What the runtime feeds a network and what it expects back.
+
+    `features`: the inputs a network of this role is exported with today. `supplied`: every
+    input the runtime can feed; a network may take any of them, in any order (it names them in
+    the manifest), so an older network with fewer inputs stays loadable. `required`: inputs the
+    runtime needs the network to take (Q_h is asked about steering angles)."""
 
     features: tuple[str, ...]
+    supplied: tuple[str, ...]
+    required: tuple[str, ...]
     quantity: str
     unit: str
     sign: str
@@ -49,6 +64,8 @@ class RoleContract:
 CONTRACTS: dict[Role, RoleContract] = {
     "vh": RoleContract(
         VH_FEATURES,
+        STATE_FEATURES,
+        (),
         quantity="vh",
         unit="1",
         sign="positive_unsafe",
@@ -56,6 +73,8 @@ CONTRACTS: dict[Role, RoleContract] = {
     ),
     "qh": RoleContract(
         QH_FEATURES,
+        STATE_FEATURES + ACTION_FEATURES,
+        ("delta_f_rad",),
         quantity="qh",
         unit="1",
         sign="positive_unsafe",
@@ -63,6 +82,8 @@ CONTRACTS: dict[Role, RoleContract] = {
     ),
     "policy": RoleContract(
         POLICY_FEATURES,
+        STATE_FEATURES + POLICY_EXTRA_FEATURES,
+        (),
         quantity="delta_f_rad",
         unit="rad",
         sign="left_positive",
@@ -123,10 +144,14 @@ def contract_problems(role: Role, entry: NetworkEntry) -> list[tuple[str, str]]:
     c = CONTRACTS[role]
     problems: list[tuple[str, str]] = []
     names = tuple(f.name for f in entry.inputs)
-    if names != c.features:
-        problems.append(
-            (f"{role}.inputs", f"feature names/order {list(names)} differ from the runtime's {list(c.features)}")
-        )
+    unknown = [n for n in names if n not in c.supplied]
+    if unknown:
+        problems.append((f"{role}.inputs", f"the runtime cannot supply {unknown} (it supplies {list(c.supplied)})"))
+    if len(set(names)) != len(names):
+        problems.append((f"{role}.inputs", f"feature names repeat: {list(names)}"))
+    missing = [n for n in c.required if n not in names]
+    if missing:
+        problems.append((f"{role}.inputs", f"lacks the required inputs {missing}"))
     for i, f in enumerate(entry.inputs):
         want = FEATURE_UNITS.get(f.name)
         if want is not None and f.unit != want:
@@ -167,15 +192,17 @@ def sha256_file(path: str | Path) -> str:
     return h.hexdigest()
 
 
-def network_entry(role: Role, onnx_path: str | Path, input_name: str, output_name: str, training: Training) -> NetworkEntry:
-    """The manifest entry for a freshly exported network: the role's contract plus the file's hash."""
+def network_entry(role: Role, onnx_path: str | Path, input_name: str, output_name: str, training: Training,
+                  features: tuple[str, ...] | None = None) -> NetworkEntry:
+    """The manifest entry for a freshly exported network: its inputs (default: the role's
+    export features), the role's output contract and the file's hash."""
     c = CONTRACTS[role]
     onnx_path = Path(onnx_path)
     return NetworkEntry(
         file=onnx_path.name,
         sha256=sha256_file(onnx_path),
         input_name=input_name,
-        inputs=tuple(Feature(name=n, unit=FEATURE_UNITS[n]) for n in c.features),
+        inputs=tuple(Feature(name=n, unit=FEATURE_UNITS[n]) for n in (c.features if features is None else features)),
         output=Output(name=output_name, quantity=c.quantity, unit=c.unit, sign=c.sign, meaning=c.meaning),
         training=training,
     )

@@ -1,8 +1,8 @@
 """The three ONNX networks (V_h, Q_h, policy), checked against the manifest and run
 with pre-allocated buffers so a tick allocates nothing.
 
-Every network takes one float32 tensor [N, n_features] in its role's feature order
-(`manifest.CONTRACTS`) and returns [N, 1]. Any mismatch between a file and the manifest
+Every network takes one float32 tensor [N, n_features] in the feature order its manifest
+entry names (any of what the runtime supplies, `manifest.CONTRACTS`) and returns [N, 1]. Any mismatch between a file and the manifest
 raises `ManifestError` naming the file and the field: the service refuses to start.
 """
 
@@ -16,8 +16,8 @@ import numpy as np
 import onnxruntime as ort
 from numpy.typing import NDArray
 
+from controller.geometry import POLICY_EXTRA_FEATURES, STATE_FEATURES
 from controller.manifest import (
-    CONTRACTS,
     MANIFEST_NAME,
     ROLES,
     Manifest,
@@ -72,7 +72,7 @@ class Network:
         self.role = role
         self.path = path
         self.entry = entry
-        self.features = CONTRACTS[role].features
+        self.features = tuple(f.name for f in entry.inputs)
         self.sha256 = entry.sha256
         if not path.is_file():
             raise ManifestError(path, f"{role}.file", "missing")
@@ -129,6 +129,18 @@ class Network:
     def batch(self, rows: int) -> Batch:
         return Batch(self.session, self.entry.input_name, self.entry.output.name, rows, len(self.features))
 
+    def evaluate(self, values: NDArray[np.floating], names: tuple[str, ...]) -> NDArray[np.float64]:
+        """Offline batch inference (tools, validation; not the tick): values[..., len(names)]
+        with named columns, a superset of this network's inputs -> outputs [...]."""
+        missing = [f for f in self.features if f not in names]
+        if missing:
+            raise ValueError(f"{self.path}: the network takes {missing}, not among the given {list(names)}")
+        v = np.asarray(values)
+        x = np.ascontiguousarray(v.reshape(-1, len(names))[:, [names.index(f) for f in self.features]], dtype=np.float32)
+        run = self.session.run
+        out = [run(None, {self.entry.input_name: x[i : i + 65536]})[0][:, 0] for i in range(0, len(x), 65536)]
+        return (np.concatenate(out) if out else np.zeros(0)).astype(np.float64).reshape(v.shape[:-1])
+
 
 @dataclass(frozen=True)
 class Models:
@@ -140,6 +152,10 @@ class Models:
 
     def hashes(self) -> dict[str, str]:
         return {n.role: n.sha256 for n in (self.vh, self.qh, self.policy) if n is not None}
+
+    def uses(self, feature: str) -> bool:
+        """Whether any loaded network takes this input (the loop then needs its source)."""
+        return any(feature in n.features for n in (self.vh, self.qh, self.policy) if n is not None)
 
 
 def load_models(models_dir: str | Path, require_policy: bool) -> Models:
@@ -156,18 +172,30 @@ def load_models(models_dir: str | Path, require_policy: bool) -> Models:
     return Models(models_dir, manifest, nets["vh"], nets["qh"], nets["policy"])  # type: ignore[arg-type]
 
 
-_N_STATE = len(CONTRACTS["vh"].features)
-_QH_DELTA = CONTRACTS["qh"].features.index("delta_f_rad")
-_QH_TORQUE = CONTRACTS["qh"].features.index("torque_nm")
+class _Gather:
+    """Copies the state features a network takes from the state vector into its columns,
+    through a buffer of its own (no allocation per tick)."""
+
+    def __init__(self, features: tuple[str, ...], source: tuple[str, ...]) -> None:
+        pairs = [(j, source.index(f)) for j, f in enumerate(features) if f in source]
+        self.cols = np.array([p[0] for p in pairs], dtype=np.intp)
+        self.src = np.array([p[1] for p in pairs], dtype=np.intp)
+        self._buf = np.zeros(len(pairs))
+
+    def into(self, x: NDArray[np.float32], values: NDArray[np.float64]) -> None:
+        np.take(values, self.src, out=self._buf)
+        x[:, self.cols] = self._buf
 
 
 class Inference:
     """Per-tick network calls on pre-allocated buffers: set the state once, then ask.
 
-    `qh_grid` is the `QhBatch` of the safety package's shield: Q_h at the current state and
-    driver torque for a batch of `grid_rows` front-wheel angles. It keeps the rows after the
-    first for the current state: a second batch at the same state whose rows 1.. are the same
-    angles (the action grid and then the shield's, one tick) costs one single-row call.
+    The state is the runtime's vector (geometry.STATE_FEATURES order); each network gets the
+    columns it names. `qh_grid` is the `QhBatch` of the safety package's shield: Q_h at the
+    current state and driver torque for a batch of `grid_rows` front-wheel angles. It keeps
+    the rows after the first for the current state: a second batch at the same state whose
+    rows 1.. are the same angles (the action grid and then the shield's, one tick) costs one
+    single-row call.
     """
 
     def __init__(self, models: Models, grid_rows: int) -> None:
@@ -175,25 +203,36 @@ class Inference:
         self._qh_one = models.qh.batch(1)
         self._qh_grid = models.qh.batch(grid_rows)
         self._policy = models.policy.batch(1) if models.policy is not None else None
+        self._vh_cols = _Gather(models.vh.features, STATE_FEATURES)
+        self._qh_cols = _Gather(models.qh.features, STATE_FEATURES)
+        qf = models.qh.features
+        self._qh_delta = qf.index("delta_f_rad")
+        self._qh_torque = qf.index("torque_nm") if "torque_nm" in qf else None
+        if models.policy is not None:
+            pf = models.policy.features
+            self._policy_cols = _Gather(pf, STATE_FEATURES)
+            self._policy_extra = _Gather(pf, POLICY_EXTRA_FEATURES)
+        self._extra = np.zeros(len(POLICY_EXTRA_FEATURES))
         self.grid_rows = grid_rows
         self._kept_angles = b""  # rows 1.. of the last batch at this state, as bytes (cheapest to compare)
         self._kept_q = np.zeros(grid_rows, dtype=np.float32)
 
     def set_state(self, state: NDArray[np.float64], torque_nm: float) -> None:
-        """state: the V_h features (VH_FEATURES order) of this tick; torque: the driver's."""
+        """state: this tick's state vector (STATE_FEATURES order); torque: the driver's."""
         self._kept_angles = b""
-        self._vh.x[0] = state
+        self._vh_cols.into(self._vh.x, state)
         for b in (self._qh_one, self._qh_grid):
-            b.x[:, :_N_STATE] = state
-            b.x[:, _QH_TORQUE] = torque_nm
+            self._qh_cols.into(b.x, state)
+            if self._qh_torque is not None:
+                b.x[:, self._qh_torque] = torque_nm
         if self._policy is not None:
-            self._policy.x[0, :_N_STATE] = state
+            self._policy_cols.into(self._policy.x, state)
 
     def vh(self) -> float:
         return float(self._vh.run()[0])
 
     def qh(self, delta_f_rad: float) -> float:
-        self._qh_one.x[0, _QH_DELTA] = delta_f_rad
+        self._qh_one.x[0, self._qh_delta] = delta_f_rad
         return float(self._qh_one.run()[0])
 
     def qh_grid(self, delta_f_rad: NDArray[np.float64]) -> NDArray[np.float32]:
@@ -202,7 +241,7 @@ class Inference:
         if angles == self._kept_angles and len(delta_f_rad) == self.grid_rows:  # b"": also a 1-angle batch
             kept[0] = self.qh(float(delta_f_rad[0]))
             return kept
-        self._qh_grid.x[:, _QH_DELTA] = delta_f_rad
+        self._qh_grid.x[:, self._qh_delta] = delta_f_rad
         q = self._qh_grid.run()
         kept[:] = q
         self._kept_angles = angles
@@ -210,9 +249,10 @@ class Inference:
 
     def policy(self, vh: float, caa: float, cai: float, gamma: float,
                delta_d_rad: float, torque_d_nm: float, u_m_prev_rad: float) -> float:
-        """u_m of the policy (eq 31 state); the buffer's first columns hold this tick's state."""
+        """u_m of the policy (eq 31 state); the buffer's state columns hold this tick's state."""
         if self._policy is None:
             raise RuntimeError("no policy network loaded")
-        row = self._policy.x[0]
-        row[_N_STATE:] = (vh, caa, cai, gamma, delta_d_rad, torque_d_nm, u_m_prev_rad)
+        extra = self._extra
+        extra[:] = (vh, caa, cai, gamma, delta_d_rad, torque_d_nm, u_m_prev_rad)  # POLICY_EXTRA_FEATURES order
+        self._policy_extra.into(self._policy.x, extra)
         return float(self._policy.run()[0])

@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from controller.geometry import VH_FEATURES, vh_features
+from controller.geometry import NOMINAL_FRICTION_MU, VH_FEATURES, vh_features
 from controller.models import Network
 from controller.safety import Mode
 from tools.ticks import TickTable
@@ -36,13 +36,11 @@ Limits = tuple[tuple[float, float], tuple[float, float]]
 
 def network_vh(network: Network) -> VhFn:
     """The V_h network as a batch function (float32 inference): features [..., len(VH_FEATURES)]
-    -> V_h [...]. Also the simulated driver's vh_fn (`vsim.sim.driver_vh`)."""
-    session, name = network.session, network.entry.input_name
+    in VH_FEATURES order (the network takes its own columns) -> V_h [...]. Also the simulated
+    driver's vh_fn (`vsim.sim.driver_vh`)."""
 
     def vh(features: F64) -> F64:
-        x = np.ascontiguousarray(np.asarray(features, dtype=np.float32).reshape(-1, len(VH_FEATURES)))
-        (y,) = session.run(None, {name: x})
-        return np.asarray(y, dtype=np.float64).reshape(np.shape(features)[:-1])
+        return network.evaluate(features, VH_FEATURES)
 
     return vh
 
@@ -96,15 +94,18 @@ class CarsContour:
 
 
 def cars_contour(vh_fn: VhFn, obstacle: Obstacle, yaw_rad: float, vx_mps: float,
-                 xlim: tuple[float, float], ylim: tuple[float, float], t_s: float, n: int = 161) -> CarsContour:  # fmt: skip
-    """V_h over a grid of CG positions, for a car heading `yaw_rad` at `vx_mps` (vy = r = 0)."""
+                 xlim: tuple[float, float], ylim: tuple[float, float], t_s: float, n: int = 161, *,
+                 obstacle_vx_mps: float = 0.0, friction_mu: float = NOMINAL_FRICTION_MU) -> CarsContour:  # fmt: skip
+    """V_h over a grid of CG positions, for a car heading `yaw_rad` at `vx_mps` (vy = r = 0);
+    by default a static obstacle on a road of the nominal friction."""
     ox, oy, oyaw, a, b = obstacle
     xs = np.linspace(*xlim, n)
     ys = np.linspace(*ylim, max(41, int(n * (ylim[1] - ylim[0]) / max(xlim[1] - xlim[0], 1e-9))))
     gx, gy = np.meshgrid(xs, ys)
     states = np.zeros(gx.shape + (6,))
     states[..., 0], states[..., 1], states[..., 2], states[..., 3] = gx, gy, yaw_rad, vx_mps
-    feats = vh_features(states.reshape(-1, 6), (ox, oy), oyaw, a, b)
+    feats = vh_features(states.reshape(-1, 6), (ox, oy), oyaw, a, b, obstacle_vx_mps=obstacle_vx_mps,
+                        friction_mu=friction_mu)
     return CarsContour(xs, ys, vh_fn(feats).reshape(gx.shape), t_s, vx_mps, yaw_rad)
 
 

@@ -54,6 +54,12 @@ class MonitorConfig(BaseModel):
     min_obstacle_semi_axis_m: float = Field(
         0.1, gt=0.0, description="PERCEPTION_ObstacleShape plausibility: smallest semi-axis b of a valid obstacle"
     )
+    max_obstacle_speed_mps: float = Field(
+        50.0, gt=0.0, description="PERCEPTION_ObstacleMotion plausibility: obstacle speed over the ground (180 km/h)"
+    )
+    friction_mu_range: tuple[float, float] = Field(
+        (0.05, 1.3), description="ESC_Friction plausibility: a valid estimate outside this is no road surface"
+    )
 
 
 def plausibility_checks(config: MonitorConfig) -> dict[str, Plausibility]:
@@ -74,7 +80,26 @@ def plausibility_checks(config: MonitorConfig) -> dict[str, Plausibility]:
             return "obstacle_a_m", f"a = {v['obstacle_a_m']:g} m < b = {v['obstacle_b_m']:g} m: a is the major semi-axis"
         return None
 
-    return {"INS_Motion": ins_motion, "PERCEPTION_ObstacleShape": obstacle_shape}
+    def obstacle_motion(v: Mapping[str, float]) -> tuple[str, str] | None:
+        if not v["obstacle_valid"]:
+            return None
+        speed = (v["obstacle_vx_mps"] ** 2 + v["obstacle_vy_mps"] ** 2) ** 0.5
+        if speed > config.max_obstacle_speed_mps:
+            return "obstacle_vx_mps", f"obstacle speed {speed:.1f} m/s exceeds {config.max_obstacle_speed_mps:g}"
+        return None
+
+    def friction(v: Mapping[str, float]) -> tuple[str, str] | None:
+        lo, hi = config.friction_mu_range
+        if v["friction_valid"] and not lo <= v["friction_mu"] <= hi:
+            return "friction_mu", f"{v['friction_mu']:g} outside [{lo:g}, {hi:g}]"
+        return None
+
+    return {
+        "INS_Motion": ins_motion,
+        "PERCEPTION_ObstacleShape": obstacle_shape,
+        "PERCEPTION_ObstacleMotion": obstacle_motion,
+        "ESC_Friction": friction,
+    }
 
 
 @dataclass(frozen=True, slots=True)

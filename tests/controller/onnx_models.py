@@ -1,7 +1,7 @@
 """Small ONNX networks built with onnx.helper, for tests and benchmarks (no trained model is shipped).
 
 The analytic ones let a test predict every output:
-  V_h(x)    = w_vh . s + c_vh                      (s: the 8 state features)
+  V_h(x)    = w_vh . s + c_vh                      (s: the state features, default the 8 pose features)
   Q_h(x, u) = V_h(x) + k * (delta - w_opt . s)^2    (so min over delta is V_h, at delta* = w_opt . s)
   policy    = w_pol . p + c_pol                    (p: the 15 policy features)
 """
@@ -17,12 +17,14 @@ import onnx
 from numpy.typing import ArrayLike
 from onnx import TensorProto, helper, numpy_helper
 
-from controller.geometry import POLICY_FEATURES, QH_FEATURES, VH_FEATURES
+from controller.geometry import ACTION_FEATURES, POLICY_FEATURES, POSE_FEATURES
 from controller.manifest import Manifest, Training, network_entry, write_manifest
 from controller.models import FEATURES_METADATA_KEY
 
-N_STATE = len(VH_FEATURES)
-DELTA_COL = QH_FEATURES.index("delta_f_rad")
+# The analytic fixtures take the 8 pose features (the first networks' inputs): the runtime
+# must keep loading such networks. `state=VH_FEATURES` builds one with today's inputs.
+N_STATE = len(POSE_FEATURES)
+DELTA_COL = N_STATE + ACTION_FEATURES.index("delta_f_rad")
 
 
 def _model(nodes: list, inits: list, n_in: int, features: Sequence[str] | None,
@@ -52,17 +54,19 @@ def linear(weights: ArrayLike, bias: float, features: Sequence[str] | None = Non
     return _model(nodes, [_const("w", w), _const("c", [bias])], w.shape[0], features, input_name, output_name)
 
 
-def vh_linear(w_vh: ArrayLike, c_vh: float) -> onnx.ModelProto:
-    return linear(w_vh, c_vh, VH_FEATURES)
+def vh_linear(w_vh: ArrayLike, c_vh: float, state: Sequence[str] = POSE_FEATURES) -> onnx.ModelProto:
+    return linear(w_vh, c_vh, tuple(state))
 
 
-def qh_quadratic(w_vh: ArrayLike, c_vh: float, w_opt: ArrayLike, k: float) -> onnx.ModelProto:
-    n = len(QH_FEATURES)
+def qh_quadratic(w_vh: ArrayLike, c_vh: float, w_opt: ArrayLike, k: float,
+                 state: Sequence[str] = POSE_FEATURES) -> onnx.ModelProto:
+    features = tuple(state) + ACTION_FEATURES
+    n, n_state = len(features), len(state)
     wv = np.zeros((n, 1), np.float32)
-    wv[:N_STATE, 0] = w_vh
+    wv[:n_state, 0] = w_vh
     wd = np.zeros((n, 1), np.float32)  # delta - w_opt . s as one matrix product
-    wd[:N_STATE, 0] = -np.asarray(w_opt, dtype=np.float32)
-    wd[DELTA_COL, 0] = 1.0
+    wd[:n_state, 0] = -np.asarray(w_opt, dtype=np.float32)
+    wd[features.index("delta_f_rad"), 0] = 1.0
     nodes = [
         helper.make_node("MatMul", ["x", "wv"], ["v0"]),
         helper.make_node("Add", ["v0", "cv"], ["v"]),
@@ -72,7 +76,7 @@ def qh_quadratic(w_vh: ArrayLike, c_vh: float, w_opt: ArrayLike, k: float) -> on
         helper.make_node("Add", ["v", "kd2"], ["y"]),
     ]
     inits = [_const("wv", wv), _const("cv", [c_vh]), _const("wd", wd), _const("k", [k])]
-    return _model(nodes, inits, n, QH_FEATURES)
+    return _model(nodes, inits, n, features)
 
 
 def policy_linear(w_pol: ArrayLike, c_pol: float) -> onnx.ModelProto:
@@ -120,7 +124,10 @@ def write_models(directory: str | Path, vh: onnx.ModelProto, qh: onnx.ModelProto
             continue
         path = directory / f"{role}.onnx"
         onnx.save(model, path)
-        entries[role] = network_entry(role, path, model.graph.input[0].name, model.graph.output[0].name, TRAINING)
+        meta = {p.key: p.value for p in model.metadata_props}
+        features = tuple(json.loads(meta[FEATURES_METADATA_KEY])) if FEATURES_METADATA_KEY in meta else None
+        entries[role] = network_entry(role, path, model.graph.input[0].name, model.graph.output[0].name, TRAINING,
+                                      features)  # fmt: skip
     write_manifest(Manifest(created_utc="2026-01-01T00:00:00Z", reachsteer_version="test", **entries), directory)
     return directory
 
@@ -132,7 +139,7 @@ C_VH = -2.0
 W_OPT = np.array([0.0, 0.05, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0])  # steer towards larger |y_rel|
 K_DELTA = 20.0
 W_POL = np.zeros(len(POLICY_FEATURES))
-W_POL[VH_FEATURES.index("y_rel_m")] = 0.04
+W_POL[POLICY_FEATURES.index("y_rel_m")] = 0.04
 C_POL = 0.0
 
 

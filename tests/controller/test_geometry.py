@@ -1,7 +1,16 @@
 import numpy as np
 import pytest
 
-from controller.geometry import VH_FEATURES, QH_FEATURES, h_ellipse, to_obstacle_frame, vh_features
+from controller.geometry import (
+    QH_FEATURES,
+    STATE_FEATURES,
+    VH_FEATURES,
+    h_ellipse,
+    obstacle_frame_velocity,
+    state_features,
+    to_obstacle_frame,
+    vh_features,
+)
 
 
 def test_h_sign_follows_definition_1():
@@ -28,28 +37,42 @@ def test_obstacle_frame_rotation_round_trip():
 
 def test_feature_vector_order():
     x = np.array([1.0, 2.0, 0.1, 12.5, 0.2, 0.05])
-    f = vh_features(x, [11.0, 2.0], 0.0, 8.0, 5.0)
+    f = vh_features(x, [11.0, 2.0], 0.0, 8.0, 5.0, obstacle_vx_mps=9.0, friction_mu=0.8)
     assert f.shape == (len(VH_FEATURES),)
-    np.testing.assert_allclose(f, [-10.0, 0.0, 0.1, 12.5, 0.2, 0.05, 8.0, 5.0])
+    np.testing.assert_allclose(f, [-10.0, 0.0, 0.1, 12.5, 0.2, 0.05, 8.0, 5.0, 9.0, 0.8])
     assert QH_FEATURES[: len(VH_FEATURES)] == VH_FEATURES
+    s = state_features(x, [11.0, 2.0], 0.0, 8.0, 5.0, (9.0, -0.5), 0.8)
+    np.testing.assert_allclose(s, [-10.0, 0.0, 0.1, 12.5, 0.2, 0.05, 8.0, 5.0, 9.0, -0.5, 0.8])
+    # every V_h input is a column of the runtime's state vector, with the same value
+    np.testing.assert_array_equal(f, s[[STATE_FEATURES.index(n) for n in VH_FEATURES]])
+
+
+def test_obstacle_velocity_in_its_own_frame():
+    # a car heading 90 deg (along global +Y) at 10 m/s moves along its own major axis
+    vx, vy = obstacle_frame_velocity(0.0, 10.0, np.pi / 2)
+    assert vx == pytest.approx(10.0) and vy == pytest.approx(0.0, abs=1e-12)
+    vx, vy = obstacle_frame_velocity(3.0, 4.0, 0.0)
+    assert (vx, vy) == (3.0, 4.0)
 
 
 @pytest.mark.parametrize("out_dtype", [np.float64, np.float32])
 def test_features_written_into_a_reused_buffer_equal_a_fresh_computation(out_dtype) -> None:
     """The loop writes each tick's features into one pre-allocated buffer: same values, nothing stale."""
     rng = np.random.default_rng(3)
-    out = np.full(len(VH_FEATURES), np.nan, dtype=out_dtype)
+    out = np.full(len(STATE_FEATURES), np.nan, dtype=out_dtype)
     for _ in range(50):
         x = rng.normal(size=6) * [100, 100, 4, 20, 2, 1]
         c, psi, a, b = rng.normal(size=2) * 100, float(rng.uniform(-7, 7)), float(rng.uniform(1, 9)), 1.0
-        fresh = vh_features(x, c, psi, a, b)
-        assert vh_features(tuple(x), tuple(c), psi, a, b, out=out) is out
+        vel, mu = tuple(rng.normal(size=2) * 10), float(rng.uniform(0.7, 0.95))
+        fresh = state_features(x, c, psi, a, b, vel, mu)
+        assert state_features(tuple(x), tuple(c), psi, a, b, vel, mu, out=out) is out
         assert fresh.dtype == np.float64 and fresh.shape == out.shape
         np.testing.assert_array_equal(out, fresh.astype(out_dtype))  # exactly: one rounding either way
     batch = rng.normal(size=(7, 6))
     out_batch = np.empty((7, len(VH_FEATURES)))
-    vh_features(batch, [1.0, 2.0], 0.3, 8.0, 5.0, out=out_batch)
-    np.testing.assert_array_equal(out_batch, vh_features(batch, [1.0, 2.0], 0.3, 8.0, 5.0))
+    kw = {"obstacle_vx_mps": 4.0, "friction_mu": 0.9}
+    vh_features(batch, [1.0, 2.0], 0.3, 8.0, 5.0, out=out_batch, **kw)
+    np.testing.assert_array_equal(out_batch, vh_features(batch, [1.0, 2.0], 0.3, 8.0, 5.0, **kw))
     np.testing.assert_array_equal(to_obstacle_frame(batch, [1.0, 2.0], 0.3, out=np.empty((7, 6))),
                                   to_obstacle_frame(batch, [1.0, 2.0], 0.3))
 

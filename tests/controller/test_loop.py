@@ -579,7 +579,7 @@ def test_a_model_that_raises_is_a_model_error(rig: Rig, monkeypatch) -> None:
 
 
 def test_a_nonfinite_vh_is_a_fault(tmp_path: Path) -> None:
-    nan_vh = om.linear(np.zeros(8), float("nan"), om.VH_FEATURES)
+    nan_vh = om.linear(np.zeros(om.N_STATE), float("nan"), om.POSE_FEATURES)
     d = om.write_models(tmp_path, nan_vh, om.qh_quadratic(om.W_VH, om.C_VH, om.W_OPT, om.K_DELTA),
                         om.policy_linear(om.W_POL, om.C_POL))
     r = Rig(load_models(d, require_policy=True), config())
@@ -741,3 +741,83 @@ def test_update_is_deterministic_without_a_bus(models) -> None:
     a, b = replay(), replay()
     assert a == b
     assert a[-1].mode is Mode.ACTIVE
+
+
+# -- obstacle velocity and friction as network inputs (issue 10) ----------------------------
+
+# V_h over today's inputs: the fixture's pose weights plus obstacle velocity and friction.
+_W_NEW = np.concatenate([om.W_VH, [-0.2, 3.0]])  # VH_FEATURES order: ..., obstacle_vx_mps, friction_mu
+
+
+@pytest.fixture(scope="module")
+def moving_models(tmp_path_factory):
+    d = om.write_models(tmp_path_factory.mktemp("moving"), om.vh_linear(_W_NEW, om.C_VH, state=VH_FEATURES),
+                        om.qh_quadratic(_W_NEW, om.C_VH, np.concatenate([om.W_OPT, [0.0, 0.0]]), om.K_DELTA,
+                                        state=VH_FEATURES))  # fmt: skip
+    return load_models(d, require_policy=False)
+
+
+def _vh_new(values: dict[str, dict[str, float]], mu: float) -> float:
+    s = reference(values, config().authority)["s"]
+    return float(s @ om.W_VH + om.C_VH + _W_NEW[8] * values["PERCEPTION_ObstacleMotion"]["obstacle_vx_mps"]
+                 + _W_NEW[9] * mu)  # fmt: skip
+
+
+def test_obstacle_velocity_and_friction_reach_the_networks(moving_models) -> None:
+    r = make_rig(moving_models, models={"action_source": "reachability"})
+    try:
+        r.vehicle.values["PERCEPTION_ObstacleMotion"]["obstacle_vx_mps"] = 6.0
+        r.vehicle.values["ESC_Friction"]["friction_mu"] = 0.78
+        out = r.run(RECOVERY + 10)[-1]
+        assert out.faults == FaultFlags.NONE
+        assert out.vh == pytest.approx(_vh_new(r.vehicle.values, 0.78), abs=2e-5)
+        r.vehicle.values["ESC_Friction"]["friction_valid"] = 0  # the estimator has no estimate: nominal mu
+        out = r.run(12)[-1]
+        nominal = r.ctl.config.models.nominal_friction_mu
+        assert out.faults == FaultFlags.NONE and out.vh == pytest.approx(_vh_new(r.vehicle.values, nominal), abs=2e-5)
+    finally:
+        r.close()
+
+
+def test_a_car_without_a_friction_estimator_uses_the_nominal_mu(moving_models) -> None:
+    r = Rig(moving_models, config(models={"action_source": "reachability", "nominal_friction_mu": 0.9}),
+            silent={"ESC_Friction"})
+    try:
+        out = r.run(RECOVERY + 10)[-1]
+        assert out.mode is Mode.ACTIVE and out.faults == FaultFlags.NONE
+        assert out.vh == pytest.approx(_vh_new(r.vehicle.values, 0.9), abs=2e-5)
+    finally:
+        r.close()
+
+
+@pytest.mark.parametrize("name", ["PERCEPTION_ObstacleMotion", "ESC_Friction"])
+def test_a_lost_obstacle_motion_or_friction_estimate_is_an_input_fault(moving_models, name: str) -> None:
+    """Once the estimator has spoken, its silence is a timeout like any input's; the motion
+    frame is required from the start because the networks take the obstacle's velocity."""
+    r = make_rig(moving_models, models={"action_source": "reachability"})
+    try:
+        assert r.run(RECOVERY + 2)[-1].mode is Mode.ACTIVE
+        r.vehicle.silent.add(name)
+        outs = r.run(r.vehicle.every[name] * (r.ctl.config.monitor.timeout_cycles + 2))
+        assert outs[-1].mode is Mode.FAULT and outs[-1].faults & FaultFlags.INPUT_TIMEOUT
+    finally:
+        r.close()
+
+
+def test_models_without_the_new_inputs_do_not_need_their_frames(models) -> None:
+    r = Rig(models, config(), silent={"PERCEPTION_ObstacleMotion", "ESC_Friction"})
+    try:
+        assert r.run(RECOVERY + 5)[-1].mode is Mode.ACTIVE
+    finally:
+        r.close()
+
+
+def test_a_motion_frame_of_another_obstacle_is_inconsistent(moving_models) -> None:
+    r = make_rig(moving_models, models={"action_source": "reachability"})
+    try:
+        assert r.run(RECOVERY + 2)[-1].mode is Mode.ACTIVE
+        r.vehicle.values["PERCEPTION_ObstacleMotion"]["obstacle_id"] = 9
+        outs = r.run(40)
+        assert outs[-1].faults & FaultFlags.INPUT_INVALID
+    finally:
+        r.close()

@@ -9,7 +9,7 @@ import numpy as np
 import onnx
 import pytest
 
-from controller.geometry import POLICY_FEATURES, QH_FEATURES, VH_FEATURES
+from controller.geometry import ACTION_FEATURES, POLICY_FEATURES, POSE_FEATURES, STATE_FEATURES, VH_FEATURES
 from controller.manifest import MANIFEST_NAME, ManifestError, load_manifest
 from controller.models import Inference, load_models
 from tests.controller import onnx_models as om
@@ -39,7 +39,7 @@ def _raises(d: Path, file_part: str, field: str, require_policy: bool = True) ->
 def test_outputs_match_the_analytic_reference(models_dir: Path) -> None:
     m = load_models(models_dir, require_policy=True)
     rng = np.random.default_rng(1)
-    s = rng.normal(size=(5, len(VH_FEATURES)))
+    s = rng.normal(size=(5, om.N_STATE))
     delta = rng.normal(scale=0.1, size=5)
 
     vb = m.vh.batch(5)
@@ -47,8 +47,8 @@ def test_outputs_match_the_analytic_reference(models_dir: Path) -> None:
     np.testing.assert_allclose(vb.run(), s @ om.W_VH + om.C_VH, rtol=1e-5, atol=1e-5)
 
     qb = m.qh.batch(5)
-    qb.x[:, : len(VH_FEATURES)] = s
-    qb.x[:, QH_FEATURES.index("delta_f_rad")] = delta
+    qb.x[:, : om.N_STATE] = s
+    qb.x[:, om.DELTA_COL] = delta
     want_q = s @ om.W_VH + om.C_VH + om.K_DELTA * (delta - s @ om.W_OPT) ** 2
     np.testing.assert_allclose(qb.run(), want_q, rtol=1e-5, atol=1e-5)
 
@@ -73,7 +73,7 @@ def test_manifest_round_trip_and_hashes(models_dir: Path) -> None:
     m = load_models(models_dir, require_policy=True)
     assert set(m.hashes()) == {"vh", "qh", "policy"}
     assert m.manifest == load_manifest(models_dir / MANIFEST_NAME)
-    assert [f.name for f in m.manifest.qh.inputs] == list(QH_FEATURES)
+    assert [f.name for f in m.manifest.qh.inputs] == list(POSE_FEATURES + ACTION_FEATURES)
 
 
 def test_policy_is_optional_only_when_not_required(tmp_path: Path) -> None:
@@ -106,10 +106,41 @@ def test_corrupt_file_with_matching_hash(models_dir: Path) -> None:
 
 
 def test_feature_order_in_manifest(models_dir: Path) -> None:
+    """The manifest may name any order, but it must be the order the model was exported for."""
     def swap(r):
         r["vh"]["inputs"][0], r["vh"]["inputs"][1] = r["vh"]["inputs"][1], r["vh"]["inputs"][0]
     _edit_manifest(models_dir, swap)
-    _raises(models_dir, MANIFEST_NAME, "vh.inputs")
+    _raises(models_dir, "vh.onnx", "vh.inputs")
+
+
+@pytest.mark.parametrize("role", ["vh", "qh"])
+def test_a_model_whose_inputs_the_runtime_cannot_supply_is_refused(models_dir: Path, role: str) -> None:
+    _edit_manifest(models_dir, lambda r: r[role]["inputs"][1].update(name="road_grade_rad", unit="rad"))
+    e = _raises(models_dir, MANIFEST_NAME, f"{role}.inputs", require_policy=False)
+    assert "road_grade_rad" in e.problem
+
+
+def test_a_qh_without_the_steering_input_is_refused(models_dir: Path) -> None:
+    _edit_manifest(models_dir, lambda r: r["qh"].update(inputs=r["qh"]["inputs"][:8]))
+    e = _raises(models_dir, MANIFEST_NAME, "qh.inputs", require_policy=False)
+    assert "delta_f_rad" in e.problem
+
+
+def test_todays_inputs_are_fed_by_name_from_the_state_vector(tmp_path: Path) -> None:
+    """A network on today's VH_FEATURES (obstacle velocity and friction included) gets each of
+    its inputs from the runtime's state vector by name, next to an old 8-input Q_h."""
+    w = np.arange(1.0, len(VH_FEATURES) + 1.0) / 10.0
+    d = om.write_models(tmp_path, om.vh_linear(w, 0.5, state=VH_FEATURES),
+                        om.qh_quadratic(om.W_VH, om.C_VH, om.W_OPT, om.K_DELTA))  # fmt: skip
+    m = load_models(d, require_policy=False)
+    assert m.uses("friction_mu") and m.uses("obstacle_vx_mps") and not m.uses("obstacle_vy_mps")
+    inf = Inference(m, 3)
+    state = np.random.default_rng(2).normal(size=len(STATE_FEATURES))
+    inf.set_state(state, 0.0)
+    want = state[[STATE_FEATURES.index(n) for n in VH_FEATURES]] @ w + 0.5
+    assert inf.vh() == pytest.approx(want, rel=1e-5)
+    q_want = state[: om.N_STATE] @ om.W_VH + om.C_VH + om.K_DELTA * (0.1 - state[: om.N_STATE] @ om.W_OPT) ** 2
+    assert inf.qh(0.1) == pytest.approx(q_want, rel=1e-5)
 
 
 def test_feature_unit_in_manifest(models_dir: Path) -> None:
@@ -135,13 +166,13 @@ def _replace_model(d: Path, role: str, model: onnx.ModelProto) -> None:
 
 
 def test_model_exported_for_another_feature_order(models_dir: Path) -> None:
-    reordered = (VH_FEATURES[1], VH_FEATURES[0]) + VH_FEATURES[2:]
+    reordered = (POSE_FEATURES[1], POSE_FEATURES[0]) + POSE_FEATURES[2:]
     _replace_model(models_dir, "vh", om.linear(om.W_VH, om.C_VH, reordered))
     _raises(models_dir, "vh.onnx", "vh.inputs")
 
 
 def test_wrong_input_width(models_dir: Path) -> None:
-    _replace_model(models_dir, "qh", om.linear(np.ones(len(VH_FEATURES)), 0.0))  # a V_h-shaped net as Q_h
+    _replace_model(models_dir, "qh", om.linear(np.ones(om.N_STATE), 0.0))  # a V_h-shaped net as Q_h
     _raises(models_dir, "qh.onnx", "qh.inputs")
 
 
@@ -153,7 +184,7 @@ def test_wrong_input_name(models_dir: Path) -> None:
 def test_wrong_output_shape(models_dir: Path) -> None:
     from onnx import helper
 
-    n = len(VH_FEATURES)
+    n = om.N_STATE
     nodes = [helper.make_node("MatMul", ["x", "w"], ["y"])]
     model = om._model(nodes, [om._const("w", np.ones((n, 2)))], n, None, n_out=2)
     _replace_model(models_dir, "vh", model)
@@ -177,7 +208,7 @@ def test_qh_grid_keeps_its_rows_for_the_state(models_dir: Path) -> None:
         fresh.set_state(state, torque)
         return fresh.qh_grid(angles).copy()
 
-    state = rng.normal(size=len(VH_FEATURES))
+    state = rng.normal(size=len(STATE_FEATURES))
     inf.set_state(state, 10.0)
     first = np.concatenate([[0.05], grid])
     np.testing.assert_array_equal(inf.qh_grid(first), want(state, 10.0, first))
@@ -202,9 +233,9 @@ def test_qh_grid_keeps_nothing_for_a_batch_of_another_size(models_dir: Path) -> 
     m = load_models(models_dir, require_policy=False)
     inf, fresh = Inference(m, 6), Inference(m, 6)
     rng = np.random.default_rng(5)
-    inf.set_state(rng.normal(size=len(VH_FEATURES)), 10.0)
+    inf.set_state(rng.normal(size=len(STATE_FEATURES)), 10.0)
     inf.qh_grid(np.linspace(-0.2, 0.2, 6))
-    state = rng.normal(size=len(VH_FEATURES))
+    state = rng.normal(size=len(STATE_FEATURES))
     inf.set_state(state, 10.0)
     fresh.set_state(state, 10.0)
     got = inf.qh_grid(np.array([0.05]))

@@ -8,7 +8,7 @@ from collections.abc import Iterable
 import can
 
 from controller.can.codec import CanCodec
-from controller.loop import REQUIRED_INPUTS
+from controller.loop import MONITORED_INPUTS
 
 # A car at 15 m/s, 10.5 m before the centre of an 8 x 5 m ellipse, 3.25 m right of its axis:
 # with the analytic fixture models V_h = -5.75 (above the -10 activation threshold).
@@ -20,6 +20,8 @@ INPUT_VALUES: dict[str, dict[str, float]] = {
     "PERCEPTION_ObstacleShape": {
         "obstacle_yaw_rad": 0.0, "obstacle_a_m": 8.0, "obstacle_b_m": 5.0, "obstacle_valid": 1, "obstacle_id": 7,
     },
+    "PERCEPTION_ObstacleMotion": {"obstacle_vx_mps": 0.0, "obstacle_vy_mps": 0.0, "obstacle_valid": 1, "obstacle_id": 7},
+    "ESC_Friction": {"friction_mu": 0.8, "friction_valid": 1},
     "OPERATOR_Arming": {"enable_request": 1},
     "SBW_Feedback": {"delta_f_actual_rad": 0.02, "sbw_status": 1},
 }
@@ -45,21 +47,21 @@ class Vehicle:
     """Encodes the inputs with their own alive counters; `frames(k)` are those due at tick k
     of a `period_s` loop (each message at its DBC cycle time)."""
 
-    def __init__(self, codec: CanCodec | None = None, period_s: float = 0.01) -> None:
+    def __init__(self, codec: CanCodec | None = None, period_s: float = 0.01, silent: Iterable[str] = ()) -> None:
         self.codec = codec or CanCodec(node="SBW")
         self.values = copy.deepcopy(INPUT_VALUES)
-        self.every = {n: max(1, round(self.codec.spec(n).cycle_time_s / period_s)) for n in REQUIRED_INPUTS}
-        self.silent: set[str] = set()
+        self.every = {n: max(1, round(self.codec.spec(n).cycle_time_s / period_s)) for n in MONITORED_INPUTS}
+        self.silent: set[str] = set(silent)  # e.g. ESC_Friction: a car without a friction estimator
 
     def frame(self, name: str) -> can.Message:
         return self.codec.encode(name, self.values[name])
 
-    def frames(self, k: int, names: Iterable[str] = REQUIRED_INPUTS) -> list[can.Message]:
+    def frames(self, k: int, names: Iterable[str] = MONITORED_INPUTS) -> list[can.Message]:
         return [self.frame(n) for n in names if k % self.every[n] == 0 and n not in self.silent]
 
     def warm_up(self) -> list[can.Message]:
         """Enough frames of every input to make each message valid (recovery frames)."""
-        return [self.frame(n) for _ in range(5) for n in REQUIRED_INPUTS]
+        return [self.frame(n) for _ in range(5) for n in MONITORED_INPUTS if n not in self.silent]
 
 
 class Rig:
@@ -69,7 +71,7 @@ class Rig:
 
     _channels = 0
 
-    def __init__(self, models, config, *, warm: bool = True, logger=None) -> None:
+    def __init__(self, models, config, *, warm: bool = True, logger=None, silent: Iterable[str] = ()) -> None:
         from controller.loop import Controller
 
         Rig._channels += 1
@@ -79,7 +81,7 @@ class Rig:
         self.car = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
         self.ctl = Controller(config, models, self.bus, clock=self.clock, logger=logger)
         self.period_s = config.loop.period_s
-        self.vehicle = Vehicle(period_s=self.period_s)
+        self.vehicle = Vehicle(period_s=self.period_s, silent=silent)
         self.reader = CanCodec()
         self.k = 0
         self.sent: list[can.Message] = []

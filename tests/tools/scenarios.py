@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from controller.geometry import POLICY_FEATURES, VH_FEATURES
+from controller.geometry import POLICY_FEATURES, POSE_FEATURES
 from controller.manifest import load_manifest
 from controller.safety import INFORMATIONAL, FaultFlags, Mode
 from controller.safety.limits import SteerLimitsConfig
@@ -96,9 +96,9 @@ def steady_models(directory: Path) -> Path:
     """V_h = -5 everywhere (always above the -10 activation); Q_h grows fast away from
     delta* = 0.05 y_rel, so the driver's straight-ahead action has little insight (CAI ~ 0.2) and
     gamma is large; the policy steers away from the obstacle's axis (0.01 rad per metre)."""
-    n = len(VH_FEATURES)
+    n = len(POSE_FEATURES)  # the fixtures' networks take the pose features (as the first shipped ones)
     w_opt = np.zeros(n)
-    w_opt[VH_FEATURES.index("y_rel_m")] = 0.05
+    w_opt[POSE_FEATURES.index("y_rel_m")] = 0.05
     w_pol = np.zeros(len(POLICY_FEATURES))
     w_pol[POLICY_FEATURES.index("y_rel_m")] = 0.01
     return om.write_models(directory, om.vh_linear(np.zeros(n), -5.0), om.qh_quadratic(np.zeros(n), -5.0, w_opt, 100.0),

@@ -17,7 +17,7 @@ import pytest
 from tools import cli
 from controller.can import CanCodec, InputMonitor, MonitorConfig, RxFault
 from controller.config import ConfigError, parse_config
-from controller.loop import REQUIRED_INPUTS, Controller
+from controller.loop import MONITORED_INPUTS, REQUIRED_INPUTS, Controller
 from controller.models import load_models
 from controller.recorder import BusRecorder, RecorderError
 from controller.safety import FaultFlags, Mode
@@ -55,7 +55,7 @@ def listened_run() -> dict[str, Any]:
     cfg = _virtual({**sc.SCENARIO_B, "duration_s": 2.5}, "listen")
     listener = can.Bus(interface="virtual", channel="listen")
     codec = CanCodec()
-    monitor = InputMonitor(codec, MonitorConfig(), REQUIRED_INPUTS)
+    monitor = InputMonitor(codec, MonitorConfig(), MONITORED_INPUTS)
     frames: list[tuple[float, Any]] = []
     rejects: list[RxFault] = []
     valid_from: dict[str, float] = {}
@@ -69,7 +69,7 @@ def listened_run() -> dict[str, Any]:
                     rejects.append(fault)
                 frames.append((t, codec.decode(msg)))
             monitor.tick(t)
-            for n in REQUIRED_INPUTS:
+            for n in MONITORED_INPUTS:
                 if monitor.valid(n):
                     valid_from.setdefault(n, t)
         result = sim.result()
@@ -80,7 +80,7 @@ def listened_run() -> dict[str, Any]:
 def test_every_frame_passes_the_controllers_input_checks(listened_run: dict[str, Any]) -> None:
     assert listened_run["rejects"] == []
     mon = listened_run["monitor"]
-    for name in REQUIRED_INPUTS:
+    for name in MONITORED_INPUTS:
         assert mon.valid(name), name
         cycle = CODEC.spec(name).cycle_time_s
         # valid after recovery_frames (3) frames at its own cycle time, from t = 0
@@ -92,7 +92,7 @@ def test_each_message_at_its_dbc_cycle_time(listened_run: dict[str, Any]) -> Non
     times: dict[str, list[float]] = {}
     for t, f in listened_run["frames"]:
         times.setdefault(f.name, []).append(t)
-    assert set(times) == set(REQUIRED_INPUTS)
+    assert set(times) == set(MONITORED_INPUTS)
     for name, ts in times.items():
         cycle = CODEC.spec(name).cycle_time_s
         assert np.allclose(np.diff(ts), cycle), name

@@ -32,12 +32,12 @@ VX_RANGE_MPS = (8.0, 12.0)
 
 def features(x_m, y_m, vx_mps, a_m, b_m) -> NDArray[np.float64]:
     z = np.zeros_like(x_m)
-    return np.stack([x_m, y_m, z, vx_mps, z, z, a_m, b_m], axis=-1)
+    return np.stack([x_m, y_m, z, vx_mps, z, z, a_m, b_m, z, np.full_like(x_m, 0.85)], axis=-1)  # static, mu 0.85
 
 
 def sample_states(rng: np.random.Generator, n: int) -> NDArray[np.float64]:
     """Features of collision-free states in the region where the answer is in doubt."""
-    out = np.empty((0, 8))
+    out = np.empty((0, 10))
     while len(out) < n:
         a = rng.uniform(*A_RANGE_M, size=2 * n)
         b = rng.uniform(*B_RANGE_M, size=2 * n)

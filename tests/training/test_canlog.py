@@ -103,7 +103,7 @@ def _direct(states, inputs, rules):
 
 # Half an LSB of each DBC signal plus float slack (x, y: rotated into the obstacle frame, so sqrt(2)
 # half-LSBs), per VH_FEATURES column and per u column.
-X_TOL = np.array([0.0075, 0.0075, 1e-4, 0.006, 0.003, 6e-4, 0.006, 0.006])
+X_TOL = np.array([0.0075, 0.0075, 1e-4, 0.006, 0.003, 6e-4, 0.006, 0.006, 0.0, 1e-6])  # + obstacle_vx (0), mu
 U_TOL = np.array([1e-4, 0.11])
 
 

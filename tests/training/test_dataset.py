@@ -6,9 +6,9 @@ from training.reach.dataset import DatasetError, ShardWriter, TransitionDataset
 
 def _batch(rng, n):
     return {
-        "x": rng.normal(size=(n, 8)),
+        "x": rng.normal(size=(n, 10)),
         "u": rng.normal(size=(n, 2)),
-        "x_next": rng.normal(size=(n, 8)),
+        "x_next": rng.normal(size=(n, 10)),
         "h": rng.normal(size=n),
         "h_next": rng.normal(size=n),
         "done": rng.random(n) < 0.1,

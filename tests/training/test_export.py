@@ -22,6 +22,7 @@ def sample_features(features: tuple[str, ...], n: int, seed: int = 0) -> NDArray
         "x_rel_m": (-80.0, 40.0), "y_rel_m": (-25.0, 25.0), "yaw_rel_rad": (-0.8, 0.8), "vx_mps": (0.0, 20.0),
         "vy_mps": (-3.0, 3.0), "yaw_rate_radps": (-1.0, 1.0), "obstacle_a_m": (1.0, 12.0),
         "obstacle_b_m": (0.5, 8.0), "delta_f_rad": (-0.6, 0.6), "torque_nm": (-6000.0, 3000.0),
+        "obstacle_vx_mps": (-5.0, 30.0), "friction_mu": (0.3, 1.2),
     }
     rng = np.random.default_rng(seed)
     lo, hi = np.array([span[f] for f in features]).T
@@ -57,8 +58,8 @@ def trained(tmp_path_factory):
 def test_graph_applies_normalisation_to_raw_features(tmp_path):
     nets = build_networks(LearnConfig(hidden=16, layers=2))
     with torch.no_grad():  # far from identity, so a graph without it would be badly off
-        nets.vh.in_mean.copy_(torch.tensor([-20.0, 1.0, 0.0, 12.0, 0.0, 0.0, 8.0, 5.0]))
-        nets.vh.in_std.copy_(torch.tensor([15.0, 6.0, 0.1, 2.5, 0.5, 0.2, 2.0, 1.5]))
+        nets.vh.in_mean.copy_(torch.tensor([-20.0, 1.0, 0.0, 12.0, 0.0, 0.0, 8.0, 5.0, 4.0, 0.82]))
+        nets.vh.in_std.copy_(torch.tensor([15.0, 6.0, 0.1, 2.5, 0.5, 0.2, 2.0, 1.5, 5.0, 0.07]))
         nets.vh.out_offset.fill_(-6.0)
         nets.vh.out_scale.fill_(4.0)
     path = tmp_path / "vh.onnx"

@@ -249,9 +249,12 @@ def test_driver_strategy_reproduces_the_episode_runner():
         friction=np.array([mu]),
         a_m=np.array([a]),
         b_m=np.array([b]),
+        lead_v0_mps=np.zeros(1),
+        lead_brake_s=np.full(1, np.inf),
+        lead_decel_mps2=np.zeros(1),
     )
     params = VehicleParams()
-    policy = _mixed_policy(np.random.default_rng(0), episodes, cfg, params)
+    policy = _mixed_policy(np.random.default_rng(0), episodes, cfg, params, episodes.obstacle_track(np.arange(301) * 0.01))
     states, inputs = simulate(episodes.x0, episodes.friction, policy, params, 0.01, 300)
 
     capped = dataclasses.replace(params, max_brake_torque_nm=0.95 * full_brake_torque_nm(params))
@@ -285,3 +288,33 @@ def test_bad_driver_ranges_name_the_field():
         GenerateConfig(driver={"cai": (0.2, 1.5)})
     with pytest.raises(ValidationError, match="bogus"):
         GenerateConfig(driver={"params": {"bogus": (0.0, 1.0)}})
+
+
+def test_lead_track_cruises_brakes_to_a_stop_and_stands():
+    from training.reach.generate import EpisodeBatch
+
+    n = 3
+    ep = EpisodeBatch(strategy=np.array(["nothing"] * n), x0=np.zeros((n, 6)), friction=np.full(n, 0.8),
+                      a_m=np.full(n, 5.0), b_m=np.full(n, 2.5), lead_v0_mps=np.array([0.0, 10.0, 10.0]),
+                      lead_brake_s=np.array([np.inf, np.inf, 1.0]), lead_decel_mps2=np.array([0.0, 0.0, 5.0]))  # fmt: skip
+    t = np.arange(0.0, 6.0, 0.01)
+    pos, vel = ep.obstacle_track(t)
+    np.testing.assert_array_equal(pos[0], 0.0)
+    np.testing.assert_allclose(pos[1], 10.0 * t)
+    np.testing.assert_allclose(vel[2][t <= 1.0], 10.0)
+    assert vel[2][-1] == 0.0 and pos[2][-1] == pytest.approx(10.0 + 10.0**2 / (2 * 5.0))  # v0^2 / 2d after onset
+    np.testing.assert_allclose(np.diff(pos[2]) / 0.01, 0.5 * (vel[2][1:] + vel[2][:-1]), atol=1e-9)
+
+
+def test_moving_obstacles_and_friction_are_in_the_features():
+    from controller.geometry import VH_FEATURES
+
+    cfg = GenerateConfig(episodes=64, batch_size=64, seed=4)
+    batch, _ = generate_batch(cfg, 0)
+    x = batch["x"]
+    ovx, mu = x[:, VH_FEATURES.index("obstacle_vx_mps")], x[:, VH_FEATURES.index("friction_mu")]
+    assert (ovx == 0.0).any() and (ovx > 0.0).any() and (ovx >= 0.0).all()
+    assert cfg.initial.friction[0] <= mu.min() and mu.max() <= cfg.initial.friction[1]
+    # h is the constraint of the relative position: the obstacle-frame state moves with the lead
+    a, b = x[:, VH_FEATURES.index("obstacle_a_m")], x[:, VH_FEATURES.index("obstacle_b_m")]
+    np.testing.assert_allclose(batch["h"], 1.0 - (x[:, 0] / a) ** 2 - (x[:, 1] / b) ** 2, rtol=1e-4, atol=1e-4)

@@ -104,14 +104,14 @@ def test_value_properties_on_the_ellipse(ellipse_vi):
 
 
 def test_vh_fn_interface(ellipse_vi):
-    f = np.array([[-28.0, 0.0, 0.0, 8.0, 0.0, 0.0, 8.0, 5.0], [-10.0, 0.0, 0.0, 15.0, 0.0, 0.0, 8.0, 5.0]])
+    f = np.array([[-28.0, 0.0, 0.0, 8.0, 0.0, 0.0, 8.0, 5.0, 0.0, 0.85], [-10.0, 0.0, 0.0, 15.0, 0.0, 0.0, 8.0, 5.0, 0.0, 0.85]])
     v = ellipse_vi.vh_fn(f)
     assert v.shape == (2,) and v[0] < 0 < v[1]
     with pytest.raises(ValueError, match="vy_mps"):
-        ellipse_vi.vh_fn(np.array([[0.0, 0.0, 0.0, 8.0, 0.5, 0.0, 8.0, 5.0]]))
+        ellipse_vi.vh_fn(np.array([[0.0, 0.0, 0.0, 8.0, 0.5, 0.0, 8.0, 5.0, 0.0, 0.85]]))
     with pytest.raises(ValueError, match="obstacle_a_m"):
-        ellipse_vi.vh_fn(np.array([[0.0, 0.0, 0.0, 8.0, 0.0, 0.0, 6.5, 4.5]]))
-    with pytest.raises(ValueError, match=r"\[N, 8\]"):
+        ellipse_vi.vh_fn(np.array([[0.0, 0.0, 0.0, 8.0, 0.0, 0.0, 6.5, 4.5, 0.0, 0.85]]))
+    with pytest.raises(ValueError, match=r"\[N, 10\]"):
         ellipse_vi.vh_fn(np.zeros((3, 6)))
     with pytest.raises(ValueError, match="speed"):
         ellipse_vi(0.0, 0.0, 0.0, 30.0)

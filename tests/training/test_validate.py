@@ -143,6 +143,7 @@ def test_learned_vh_loads_from_a_models_folder_with_its_gamma(tmp_path: Path):
 
     from controller.manifest import Manifest, Training, network_entry, write_manifest
     from training.reach.validate import load_learned_vh
+    from controller.geometry import POSE_FEATURES, VH_FEATURES
     from tests.controller.onnx_models import C_VH, W_VH, qh_quadratic, vh_linear
 
     config = {"learn": {"gamma_end": 0.995, "h_clip_min": -15.0}, "dataset": {"decision_dt_s": 0.1}}
@@ -151,12 +152,14 @@ def test_learned_vh_loads_from_a_models_folder_with_its_gamma(tmp_path: Path):
     for role, model in (("vh", vh_linear(W_VH, C_VH)), ("qh", qh_quadratic(W_VH, C_VH, W_VH, 1.0))):
         path = tmp_path / f"{role}.onnx"
         onnx.save(model, path)
-        entries[role] = network_entry(role, path, model.graph.input[0].name, model.graph.output[0].name, training)
+        features = POSE_FEATURES + (("delta_f_rad", "torque_nm") if role == "qh" else ())
+        entries[role] = network_entry(role, path, model.graph.input[0].name, model.graph.output[0].name, training,
+                                      features)  # fmt: skip
     write_manifest(Manifest(created_utc="2026-01-01T00:00:00Z", reachsteer_version="test", **entries), tmp_path)
-    learned = load_learned_vh(tmp_path)
+    learned = load_learned_vh(tmp_path)  # an 8-input network fed from VH_FEATURES rows by name
     assert learned.gamma == 0.995 and learned.h_clip_min == -15.0 and learned.decision_dt_s == 0.1
-    f = np.random.default_rng(0).normal(size=(70_000, 8)) * 10  # more rows than one inference chunk
-    np.testing.assert_allclose(learned.vh_fn(f), f @ W_VH + C_VH, rtol=1e-5, atol=1e-4)
+    f = np.random.default_rng(0).normal(size=(70_000, len(VH_FEATURES))) * 10  # more rows than one inference chunk
+    np.testing.assert_allclose(learned.vh_fn(f), f[:, :8] @ W_VH + C_VH, rtol=1e-5, atol=1e-4)
     (tmp_path / "vh.onnx").write_bytes(b"tampered")
     with pytest.raises(ValueError, match="sha256"):
         load_learned_vh(tmp_path)

@@ -8,7 +8,7 @@ A, B = 8.0, 5.0
 
 
 def feats(x, y, yaw=0.0, vx=12.5, vy=0.0, a=A, b=B):
-    return np.array([x, y, yaw, vx, vy, 0.0, a, b], dtype=float)
+    return np.array([x, y, yaw, vx, vy, 0.0, a, b, 0.0, 0.85], dtype=float)  # static obstacle, mu input unused
 
 
 def simulated_best_clearance(f, mu, n_angles, dt=1e-3):
@@ -77,7 +77,7 @@ def test_inside_standing_passed_and_symmetric():
     leaving = feats(12.0, 0.0, vx=12.5)  # behind the obstacle, driving away
     assert proxy(leaving) == pytest.approx(2.0 * -4.0)
     f = feats(-18.0, 1.5, 0.1, 11.0, 0.4)
-    mirrored = f * np.array([1, -1, -1, 1, -1, -1, 1, 1])
+    mirrored = f * np.array([1, -1, -1, 1, -1, -1, 1, 1, 1, 1])
     assert proxy(mirrored) == pytest.approx(proxy(f))
 
 
@@ -103,4 +103,4 @@ def test_bad_features_are_rejected():
     with pytest.raises(ValueError, match="last dimension"):
         GeometricVh()(np.zeros(7))
     with pytest.raises(ValueError, match="broadcast"):
-        GeometricVh(mu=np.array([0.8, 0.9]))(np.zeros((3, 8)))
+        GeometricVh(mu=np.array([0.8, 0.9]))(np.zeros((3, 10)))

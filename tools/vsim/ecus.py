@@ -38,6 +38,9 @@ class World:
     obstacle_b_m: float
     obstacle_id: int
     armed: bool
+    obstacle_vx_mps: float  # over the ground, obstacle frame (along its major axis)
+    obstacle_vy_mps: float
+    friction_mu: float  # the simulated road's: the ESC's estimate is taken as exact
 
 
 def _obstacle_centre(w: World) -> dict[str, float]:
@@ -59,6 +62,13 @@ def _obstacle_shape(w: World) -> dict[str, float]:
     }
 
 
+def _obstacle_motion(w: World) -> dict[str, float]:
+    if not w.obstacle_visible:
+        return {"obstacle_vx_mps": 0.0, "obstacle_vy_mps": 0.0, "obstacle_valid": 0, "obstacle_id": w.obstacle_id}
+    return {"obstacle_vx_mps": w.obstacle_vx_mps, "obstacle_vy_mps": w.obstacle_vy_mps, "obstacle_valid": 1,
+            "obstacle_id": w.obstacle_id}  # fmt: skip
+
+
 # message name -> SI payload values from the world
 SIGNAL_SOURCES: Mapping[str, Callable[[World], dict[str, float]]] = {
     "SBW_Feedback": lambda w: {"delta_f_actual_rad": w.delta_actual_rad, "sbw_status": w.sbw_status},
@@ -72,6 +82,8 @@ SIGNAL_SOURCES: Mapping[str, Callable[[World], dict[str, float]]] = {
     "DRIVER_Input": lambda w: {"delta_d_rad": w.delta_d_rad, "torque_d_nm": w.torque_d_nm},
     "PERCEPTION_ObstacleCentre": _obstacle_centre,
     "PERCEPTION_ObstacleShape": _obstacle_shape,
+    "PERCEPTION_ObstacleMotion": _obstacle_motion,
+    "ESC_Friction": lambda w: {"friction_mu": w.friction_mu, "friction_valid": 1},
     "OPERATOR_Arming": lambda w: {"enable_request": int(w.armed)},
 }
 

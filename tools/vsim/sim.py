@@ -105,7 +105,8 @@ class VehicleSimulator:
         # The driver cannot demand more than the contract carries: the vehicle gets what the bus says.
         limits = (max(-self.vehicle_params.max_brake_torque_nm, torque.minimum),
                   min(self.vehicle_params.max_drive_torque_nm, torque.maximum))  # fmt: skip
-        self.driver = DriverModel(config.driver, 1, self.period_s, vh_fn or driver_vh(config), config.seed, limits)
+        self.driver = DriverModel(config.driver, 1, self.period_s, vh_fn or driver_vh(config), config.seed, limits,
+                                  config.scenario.mu)
         self._x = self.scenario.initial_state()
         self.driver.reset(self._x, self.scenario.v0_mps)
         self.meter = OutcomeMeter(self._x)
@@ -185,6 +186,8 @@ class VehicleSimulator:
             obstacle_x_m=float(obstacle.xy_m[0, 0]), obstacle_y_m=float(obstacle.xy_m[0, 1]),
             obstacle_yaw_rad=float(obstacle.yaw_rad[0]), obstacle_a_m=float(obstacle.a_m[0]),
             obstacle_b_m=float(obstacle.b_m[0]), obstacle_id=1, armed=armed,
+            obstacle_vx_mps=float(np.broadcast_to(obstacle.vx_mps, (1,))[0]), obstacle_vy_mps=0.0,
+            friction_mu=float(self.scenario.mu[0]),
         )  # fmt: skip
         self._transmit(k, now_s, world)
         self._write_trace(k, now_s, ds, h[0], obstacle.xy_m[0], visible, armed)

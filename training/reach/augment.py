@@ -18,10 +18,11 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from controller.geometry import VH_FEATURES, wrap_angle
+from controller.geometry import NOMINAL_FRICTION_MU, VH_FEATURES, wrap_angle
 from training.reach.dataset import FIELDS
 from training.reach.transitions import EpisodeRules, add_stats, build_transitions
 
+# obstacle_vx_mps and friction_mu are unchanged by the mirror (the obstacle moves along its axis)
 _MIRROR_STATE = [VH_FEATURES.index(n) for n in ("y_rel_m", "yaw_rel_rad", "vy_mps", "yaw_rate_radps")]
 _YAW = VH_FEATURES.index("yaw_rel_rad")
 
@@ -55,8 +56,10 @@ class AugmentedTransitions:
 
     def __init__(self, inputs: NDArray[np.float64], a_m: NDArray[np.float64], b_m: NDArray[np.float64],
                  steps_per_decision: int, rules: EpisodeRules, stats: dict[str, Any], *, mirror: bool,
+                 friction_mu: NDArray[np.float64] | float = NOMINAL_FRICTION_MU, obstacle_vx_mps: NDArray[np.float64] | None = None,
                  n_steps: NDArray[np.int64] | None = None) -> None:  # fmt: skip
         self._args = (inputs, a_m, b_m, steps_per_decision, rules, n_steps)
+        self._context = {"friction_mu": friction_mu, "obstacle_vx_mps": obstacle_vx_mps}
         self.stats = stats
         self._mirror = mirror
         self._parts: list[dict[str, NDArray[Any]]] = []
@@ -64,7 +67,7 @@ class AugmentedTransitions:
     def add(self, source: str, states: NDArray[np.float64]) -> NDArray[np.int64]:
         """Transitions of `states` (and their mirror image); returns each sequence's outcome."""
         inputs, a_m, b_m, spd, rules, n_steps = self._args
-        batch, outcome, n_trans = build_transitions(states, inputs, a_m, b_m, spd, rules, n_steps)
+        batch, outcome, n_trans = build_transitions(states, inputs, a_m, b_m, spd, rules, n_steps, **self._context)
         add_stats(self.stats, source, outcome, n_trans, batch)
         self._parts.append(batch)
         if self._mirror:

@@ -35,7 +35,7 @@ from tqdm import tqdm
 
 from controller.version import __version__
 from controller.can import CanCodec, CanFrameError
-from controller.geometry import to_obstacle_frame, wrap_angle
+from controller.geometry import NOMINAL_FRICTION_MU, to_obstacle_frame, wrap_angle
 from training.reach.augment import AugmentedTransitions, translate_states
 from training.reach.dataset import FIELDS, DatasetManifest, ShardWriter
 from training.reach.strategies import Range, check_ranges
@@ -76,6 +76,11 @@ class LogImportConfig(BaseModel):
     translations: int = Field(0, ge=0, description="shifted copies per segment")
     translate_m: Range = Field((-15.0, 15.0), description="range of the shift along the obstacle's x axis")
     seed: int = Field(0, ge=0, description="seed of the translation draws")
+    friction_mu: float = Field(
+        NOMINAL_FRICTION_MU, gt=0.0, le=1.5,
+        description="the logged track's friction, the networks' friction input (segments are static obstacles: "
+        "one that moves starts a new segment, so obstacle_vx_mps is 0)",
+    )
 
     @model_validator(mode="after")
     def _consistent(self) -> LogImportConfig:
@@ -241,7 +246,7 @@ def segment_transitions(
     a = np.array([s.a_m for s in segs])
     b = np.array([s.b_m for s in segs])
     out = AugmentedTransitions(inputs, a, b, cfg.steps_per_decision, cfg.rules, empty_stats(), mirror=cfg.mirror,
-                               n_steps=n_steps)  # fmt: skip
+                               friction_mu=np.full(len(segs), cfg.friction_mu), n_steps=n_steps)  # fmt: skip
     out.add("original", states)
     for _ in range(cfg.translations):
         out.add("translated", translate_states(states, rng.uniform(*cfg.translate_m, size=len(segs))))

@@ -66,7 +66,9 @@ class InitialRanges(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
     speed_mps: Range = (8.0, 16.0)
-    friction: Range = Field((0.75, 0.9), description="tire-road mu, per episode (Table II)")
+    friction: Range = Field(
+        (0.7, 0.95), description="tire-road mu, per episode (Table II's 0.75-0.9 and a margin; a network input)"
+    )
     lateral_offset_m: Range = Field((-7.0, 7.0), description="initial y_rel of the CG")
     yaw_rad: Range = (-0.15, 0.15)
     vy_mps: Range = (-0.2, 0.2)
@@ -101,6 +103,37 @@ class ObstacleRanges(BaseModel):
         if self.b_m[0] <= 0.0 or self.b_m[0] > self.a_m[1]:
             raise ValueError("b_m must start above 0 and not above a_m's upper bound")
         return self
+
+
+class LeadRanges(BaseModel):
+    """Moving obstacles: a lead car ahead on the obstacle's major axis (its heading), which
+    cruises, or brakes at a constant deceleration up to the friction limit until it stands.
+    Its velocity over the ground is the networks' obstacle_vx_mps (never negative)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    kind_weights: dict[str, float] = Field(
+        default_factory=lambda: {"static": 0.5, "cruise": 0.2, "brake": 0.3},
+        description="static obstacle, lead cruising, lead braking",
+    )
+    speed_ratio: Range = Field((0.2, 1.1), description="lead's initial speed over the car's")
+    extra_gap_m: Range = Field(
+        (1.0, 25.0), description="moving: near tip ahead of the CG = closing speed x start_time_gap + this"
+    )
+    brake_onset_s: Range = Field((0.0, 3.0), description="when a braking lead starts to brake")
+    brake_decel_frac: Range = Field((0.3, 1.0), description="its deceleration over mu g")
+
+    @model_validator(mode="after")
+    def _valid(self) -> LeadRanges:
+        check_ranges(self)
+        unknown = set(self.kind_weights) - set(LEAD_KINDS)
+        w = list(self.kind_weights.values())
+        if unknown or any(not math.isfinite(x) or x < 0.0 for x in w) or sum(w) <= 0.0:
+            raise ValueError(f"kind_weights: kinds among {list(LEAD_KINDS)}, finite, >= 0, not all zero")
+        return self
+
+
+LEAD_KINDS: tuple[str, ...] = ("static", "cruise", "brake")
 
 
 class AugmentConfig(BaseModel):
@@ -155,6 +188,7 @@ class GenerateConfig(BaseModel):
     horizon_s: float = Field(7.0, gt=0.0, description="time limit of an episode")
     initial: InitialRanges = Field(default_factory=InitialRanges)
     obstacle: ObstacleRanges = Field(default_factory=ObstacleRanges)
+    lead: LeadRanges = Field(default_factory=LeadRanges)
     strategy_weights: dict[str, float] = Field(
         default_factory=lambda: {"nothing": 0.06, "swerve": 0.38, "brake": 0.12, "brake_steer": 0.24, "driver": 0.20}
     )
@@ -198,6 +232,17 @@ class EpisodeBatch:
     friction: NDArray[np.float64]
     a_m: NDArray[np.float64]
     b_m: NDArray[np.float64]
+    lead_v0_mps: NDArray[np.float64]  # 0 for a static obstacle
+    lead_brake_s: NDArray[np.float64]  # onset of braking (inf: never)
+    lead_decel_mps2: NDArray[np.float64]
+
+    def obstacle_track(self, t_s: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """(position along its x axis since t = 0 [E, T], velocity [E, T]) at the times t_s[T]."""
+        t = np.asarray(t_s)[None, :]
+        v0, tb, d = self.lead_v0_mps[:, None], self.lead_brake_s[:, None], self.lead_decel_mps2[:, None]
+        t_brake = np.minimum(t, tb)
+        tau = np.clip(t - tb, 0.0, np.where(d > 0.0, v0 / np.maximum(d, 1e-9), 0.0))  # braking time until it stands
+        return v0 * t_brake + v0 * tau - 0.5 * d * tau**2, np.maximum(v0 - d * tau, 0.0)
 
 
 def sample_obstacles(rng: np.random.Generator, n: int, cfg: ObstacleRanges) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
@@ -214,9 +259,13 @@ def sample_obstacles(rng: np.random.Generator, n: int, cfg: ObstacleRanges) -> t
     return a, b
 
 
-def start_x_m(rng: np.random.Generator, speed_mps: NDArray[np.float64], a_m: NDArray[np.float64], cfg: InitialRanges) -> NDArray[np.float64]:
-    """Initial x_rel: the near tip of the ellipse lies speed * time_gap ahead of the CG."""
-    return -(a_m + speed_mps * rng.uniform(*cfg.start_time_gap_s, size=len(a_m)))
+def start_x_m(rng: np.random.Generator, speed_mps: NDArray[np.float64], a_m: NDArray[np.float64], cfg: InitialRanges,
+              lead_v0_mps: NDArray[np.float64], lead: LeadRanges) -> NDArray[np.float64]:
+    """Initial x_rel: the near tip of the ellipse lies closing speed * time_gap ahead of the CG,
+    plus, for a moving obstacle, an extra gap (a lead at the car's speed is met only if it brakes)."""
+    closing = np.maximum(speed_mps - lead_v0_mps, 0.0)
+    extra = np.where(lead_v0_mps > 0.0, rng.uniform(*lead.extra_gap_m, size=len(a_m)), 0.0)
+    return -(a_m + closing * rng.uniform(*cfg.start_time_gap_s, size=len(a_m)) + extra)
 
 
 def sample_episodes(rng: np.random.Generator, n: int, cfg: GenerateConfig) -> EpisodeBatch:
@@ -226,9 +275,16 @@ def sample_episodes(rng: np.random.Generator, n: int, cfg: GenerateConfig) -> Ep
     a, b = sample_obstacles(rng, n, cfg.obstacle)
     ini = cfg.initial
     speed = rng.uniform(*ini.speed_mps, size=n)
+    friction = rng.uniform(*ini.friction, size=n)
+    kinds = list(cfg.lead.kind_weights)
+    kw = np.array([cfg.lead.kind_weights[k] for k in kinds])
+    kind = np.array(kinds)[rng.choice(len(kinds), size=n, p=kw / kw.sum())]
+    v0 = np.where(kind == "static", 0.0, speed * rng.uniform(*cfg.lead.speed_ratio, size=n))
+    brake_s = np.where(kind == "brake", rng.uniform(*cfg.lead.brake_onset_s, size=n), np.inf)
+    decel = np.where(kind == "brake", rng.uniform(*cfg.lead.brake_decel_frac, size=n) * friction * 9.81, 0.0)
     x0 = np.stack(
         [
-            start_x_m(rng, speed, a, ini),
+            start_x_m(rng, speed, a, ini, v0, cfg.lead),
             rng.uniform(*ini.lateral_offset_m, size=n),
             rng.uniform(*ini.yaw_rad, size=n),
             speed,
@@ -237,7 +293,7 @@ def sample_episodes(rng: np.random.Generator, n: int, cfg: GenerateConfig) -> Ep
         ],
         axis=-1,
     )
-    return EpisodeBatch(strategy, x0, rng.uniform(*ini.friction, size=n), a, b)
+    return EpisodeBatch(strategy, x0, friction, a, b, v0, brake_s, decel)
 
 
 Policy = Callable[[float, NDArray[np.float64], NDArray[np.bool_]], NDArray[np.float64]]
@@ -291,9 +347,10 @@ def full_brake_torque_nm(params: VehicleParams) -> float:
 
 
 def _driver_policy(
-    rng: np.random.Generator, episodes: EpisodeBatch, idx: NDArray[np.int64], cfg: GenerateConfig, params: VehicleParams
-) -> Callable[[NDArray[np.float64]], NDArray[np.float64]]:
-    """Driver-model inputs for the episodes `idx` of the batch: f(x_all[E, 6]) -> u[len(idx), 2]."""
+    rng: np.random.Generator, episodes: EpisodeBatch, idx: NDArray[np.int64], cfg: GenerateConfig, params: VehicleParams,
+    track: tuple[NDArray[np.float64], NDArray[np.float64]],
+) -> Callable[[int, NDArray[np.float64]], NDArray[np.float64]]:
+    """Driver-model inputs for the episodes `idx` of the batch: f(fine step i, x_all[E, 6]) -> u[len(idx), 2]."""
     n = len(idx)
     ranges = cfg.driver
     draws = {k: rng.uniform(lo, hi, size=n) for k, (lo, hi) in ranges.params.items()}
@@ -303,35 +360,38 @@ def _driver_policy(
     gap = rng.uniform(*ranges.perception_gap_m, size=n)
     seeds = rng.integers(0, 2**62, size=n)
     a, b = episodes.a_m[idx], episodes.b_m[idx]
-    obstacle = Obstacle(np.zeros((n, 2)), np.zeros(n), a, b)
+    pos, vel = track[0][idx], track[1][idx]
     # Braking torque capped like the scripted brakes: beyond about m g r the ABS adds nothing.
     torque_limits = (-cfg.scripted.brake_fraction[1] * full_brake_torque_nm(params), params.max_drive_torque_nm)
-    model = DriverModel(drivers, n, cfg.sim_dt_s, GeometricVh(mu=episodes.friction[idx]), seeds, torque_limits)
+    model = DriverModel(drivers, n, cfg.sim_dt_s, GeometricVh(mu=episodes.friction[idx]), seeds, torque_limits,
+                        episodes.friction[idx])
     model.reset(episodes.x0[idx], episodes.x0[idx, 3])
     perceived = np.zeros(n, dtype=bool)
 
-    def act(x: NDArray[np.float64]) -> NDArray[np.float64]:
+    def act(i: int, x: NDArray[np.float64]) -> NDArray[np.float64]:
         """Steps every driver (the model has no per-car skip); the caller skips when none is active."""
         xs = x[idx]
-        perceived[:] |= -xs[:, 0] - a <= gap
+        obstacle = Obstacle(np.column_stack([pos[:, i], np.zeros(n)]), np.zeros(n), a, b, vel[:, i])
+        perceived[:] |= pos[:, i] - xs[:, 0] - a <= gap
         return model.step(xs, obstacle, perceived, cai).u_d
 
     return act
 
 
 def _mixed_policy(
-    rng: np.random.Generator, episodes: EpisodeBatch, cfg: GenerateConfig, params: VehicleParams
+    rng: np.random.Generator, episodes: EpisodeBatch, cfg: GenerateConfig, params: VehicleParams,
+    track: tuple[NDArray[np.float64], NDArray[np.float64]],
 ) -> Policy:
     """One policy for the batch: scripted plans everywhere, driver-model inputs where drawn."""
     plan = sample_plan(rng, np.where(episodes.strategy == "driver", "nothing", episodes.strategy), cfg.scripted, full_brake_torque_nm(params))
     scripted = ScriptedDriver(plan)
     idx = np.flatnonzero(episodes.strategy == "driver")
-    driver = _driver_policy(rng, episodes, idx, cfg, params) if len(idx) else None
+    driver = _driver_policy(rng, episodes, idx, cfg, params, track) if len(idx) else None
 
     def policy(t_s: float, x: NDArray[np.float64], active: NDArray[np.bool_]) -> NDArray[np.float64]:
         u = scripted.action(t_s, cfg.sim_dt_s)
         if driver is not None and active[idx].any():
-            u[idx] = driver(x)
+            u[idx] = driver(round(t_s / cfg.sim_dt_s), x)
         return u
 
     return policy
@@ -343,19 +403,24 @@ def generate_batch(cfg: GenerateConfig, index: int, params: VehicleParams | None
     rng = np.random.default_rng(np.random.SeedSequence(cfg.seed, spawn_key=(index,)))
     n = min(cfg.batch_size, cfg.episodes - index * cfg.batch_size)
     episodes = sample_episodes(rng, n, cfg)
-    policy = _mixed_policy(rng, episodes, cfg, params)
+    # The simulation runs in the obstacle's frame at t = 0; a lead car moves along its x axis.
+    track = episodes.obstacle_track(np.arange(cfg.fine_steps + 1) * cfg.sim_dt_s)
+    policy = _mixed_policy(rng, episodes, cfg, params, track)
     spd = cfg.steps_per_decision
     # Shifted copies redraw the start gap as originals do; drawn first so that the simulation
     # can stop each episode once every copy of it has ended.
     shifts = np.column_stack(
         [np.zeros(n)]
-        + [start_x_m(rng, episodes.x0[:, 3], episodes.a_m, cfg.initial) - episodes.x0[:, 0] for _ in range(cfg.augment.translations)]
-    )
-    tracker = EndTracker(shifts, episodes.a_m, episodes.b_m, spd, cfg.rules)
+        + [start_x_m(rng, episodes.x0[:, 3], episodes.a_m, cfg.initial, episodes.lead_v0_mps, cfg.lead) - episodes.x0[:, 0]
+           for _ in range(cfg.augment.translations)]
+    )  # fmt: skip
+    tracker = EndTracker(shifts, episodes.a_m, episodes.b_m, spd, cfg.rules, track)
     states, inputs = simulate(episodes.x0, episodes.friction, policy, params, cfg.sim_dt_s, cfg.fine_steps, tracker)
+    states[..., 0] -= track[0]  # relative to the (moving) obstacle: the obstacle-frame state
 
     out = AugmentedTransitions(inputs, episodes.a_m, episodes.b_m, spd, cfg.rules, empty_stats(STRATEGIES),
-                               mirror=cfg.augment.mirror)  # fmt: skip
+                               mirror=cfg.augment.mirror, friction_mu=episodes.friction,
+                               obstacle_vx_mps=track[1])  # fmt: skip
     outcome = out.add("original", states)
     for s in STRATEGIES:
         sel = episodes.strategy == s

@@ -26,7 +26,7 @@ import numpy as np
 from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, Field
 
-from controller.geometry import h_ellipse, h_ellipse_rate, vh_features
+from controller.geometry import NOMINAL_FRICTION_MU, h_ellipse, h_ellipse_rate, vh_features
 
 OUTCOMES: tuple[str, ...] = ("collision", "passed", "stopped", "left_roi", "time_limit")
 SOURCES: tuple[str, ...] = ("original", "translated", "mirrored")  # where a transition came from
@@ -59,12 +59,18 @@ def build_transitions(
     steps_per_decision: int,
     rules: EpisodeRules,
     n_steps: NDArray[np.int64] | None = None,
+    *,
+    friction_mu: NDArray[np.float64] | float = NOMINAL_FRICTION_MU,
+    obstacle_vx_mps: NDArray[np.float64] | None = None,
 ) -> tuple[dict[str, NDArray[Any]], NDArray[np.int64], NDArray[np.int64]]:
     """Transitions of a batch of episodes.
 
-    states[E, T+1, 6]: fine-step states in the obstacle frame ([x_rel, y_rel, yaw_rel, vx, vy, r]).
+    states[E, T+1, 6]: fine-step states in the obstacle frame ([x_rel, y_rel, yaw_rel, vx, vy, r]),
+    relative to the obstacle's position at that step when it moves.
     inputs[E, T, 2]: the input applied from fine step i to i+1.  a_m, b_m[E]: ellipse semi-axes.
-    n_steps[E]: valid fine steps per episode (default T).
+    n_steps[E]: valid fine steps per episode (default T). friction_mu[E]: the episode's road.
+    obstacle_vx_mps[E, T+1]: the obstacle's velocity along its major axis over the ground
+    (None: a static obstacle).
     Returns (batch in dataset.FIELDS layout, outcome index into OUTCOMES per episode or -1 for an
     episode that starts in collision, number of transitions per episode).
     """
@@ -95,8 +101,10 @@ def build_transitions(
     c_step = np.where(collided, hit.argmax(axis=1), n_fine + 1)
 
     # Boundary checks at decision states k = 1..k_max.
+    ovx = np.zeros((n_ep, n_fine + 1)) if obstacle_vx_mps is None else np.asarray(obstacle_vx_mps, dtype=np.float64)
+    mu = np.broadcast_to(np.asarray(friction_mu, dtype=np.float64), (n_ep,))
     dec = states[:, n : k_max * n + 1 : n]  # [E, k_max, 6]
-    passed, stopped, left = boundary_ends(dec, a[:, None], b[:, None], rules)
+    passed, stopped, left = boundary_ends(dec, a[:, None], b[:, None], rules, ovx[:, n : k_max * n + 1 : n])
     ends = passed | stopped | left
     k_idx = np.arange(1, k_max + 1)
     ends &= k_idx[None, :] <= k_avail[:, None]
@@ -125,11 +133,11 @@ def build_transitions(
     cum_u = np.concatenate([np.zeros((n_ep, 1, 2)), np.cumsum(inputs, axis=1)], axis=1)
     u = (cum_u[e_row, i1] - cum_u[e_row, i0]) / (i1 - i0)[:, None]
     done = is_coll | (last & np.isin(outcome[e_row], (1, 2)))
-    a_row, b_row = a[e_row], b[e_row]
+    a_row, b_row, mu_row = a[e_row], b[e_row], mu[e_row]
     batch = {
-        "x": _features(states[e_row, i0], a_row, b_row),
+        "x": _features(states[e_row, i0], a_row, b_row, ovx[e_row, i0], mu_row),
         "u": u,
-        "x_next": _features(states[e_row, i1], a_row, b_row),
+        "x_next": _features(states[e_row, i1], a_row, b_row, ovx[e_row, i1], mu_row),
         "h": h_fine[e_row, i0],
         "h_next": h_fine[e_row, i1],
         "done": done,
@@ -138,15 +146,21 @@ def build_transitions(
 
 
 def boundary_ends(
-    s: NDArray[np.float64], a: NDArray[np.float64], b: NDArray[np.float64], rules: EpisodeRules
+    s: NDArray[np.float64], a: NDArray[np.float64], b: NDArray[np.float64], rules: EpisodeRules,
+    obstacle_vx_mps: NDArray[np.float64] | float = 0.0,
 ) -> tuple[NDArray[np.bool_], NDArray[np.bool_], NDArray[np.bool_]]:
-    """(passed, stopped, left_roi) for obstacle-frame states s[..., 6] at decision boundaries."""
+    """(passed, stopped, left_roi) for obstacle-frame states s[..., 6] at decision boundaries.
+
+    With a moving obstacle (obstacle_vx_mps along its major axis, >= 0: it never reverses)
+    "passed" uses the CG's velocity relative to it, and "stopped" is terminal only where the
+    obstacle cannot come closer (static, or driving away ahead of the car)."""
     x, y, yaw, vx, vy = (s[..., i] for i in range(5))
     vel_x = vx * np.cos(yaw) - vy * np.sin(yaw)  # CG velocity in the obstacle frame
     vel_y = vx * np.sin(yaw) + vy * np.cos(yaw)
-    dh_dt = h_ellipse_rate(x, y, vel_x, vel_y, a, b)
-    passed = (np.abs(x) > a) & (x * vel_x > 0.0) & (dh_dt <= 0.0)
-    stopped = vx <= rules.v_stop_mps
+    rel_x = vel_x - obstacle_vx_mps
+    dh_dt = h_ellipse_rate(x, y, rel_x, vel_y, a, b)
+    passed = (np.abs(x) > a) & (x * rel_x > 0.0) & (dh_dt <= 0.0)
+    stopped = (vx <= rules.v_stop_mps) & (np.asarray(obstacle_vx_mps) * x <= 0.0)
     left = np.abs(y) > b + rules.roi_lateral_m
     return passed, stopped, left
 
@@ -156,11 +170,15 @@ class EndTracker:
     shifts_m[E, C] (copy 0 is usually the original, shift 0), by build_transitions' rules.
 
     Such an episode need not be simulated further: no copy of it reads the later states.
+    `obstacle`: (position along x [E, T+1], velocity [E, T+1]) of a moving obstacle whose frame
+    is the simulation's at t = 0; None for a static one.
     """
 
     def __init__(
-        self, shifts_m: NDArray[np.float64], a_m: NDArray[np.float64], b_m: NDArray[np.float64], steps_per_decision: int, rules: EpisodeRules
+        self, shifts_m: NDArray[np.float64], a_m: NDArray[np.float64], b_m: NDArray[np.float64], steps_per_decision: int, rules: EpisodeRules,
+        obstacle: tuple[NDArray[np.float64], NDArray[np.float64]] | None = None,
     ):
+        self.obstacle = obstacle
         self.shifts = np.asarray(shifts_m, dtype=np.float64)
         self.a = np.asarray(a_m, dtype=np.float64)[:, None]
         self.b = np.asarray(b_m, dtype=np.float64)[:, None]
@@ -172,16 +190,21 @@ class EndTracker:
         """Record fine-step state i (x[E, 6], obstacle frame, unshifted); returns ended-in-all-copies[E]."""
         xs = x[:, None, :].repeat(self.shifts.shape[1], axis=1)
         xs[..., 0] += self.shifts
+        ovx: NDArray[np.float64] | float = 0.0
+        if self.obstacle is not None:
+            xs[..., 0] -= self.obstacle[0][:, i, None]
+            ovx = self.obstacle[1][:, i, None]
         self.ended |= h_ellipse(xs[..., 0], xs[..., 1], self.a, self.b) >= 0.0
         if i > 0 and i % self.n == 0:
-            passed, stopped, left = boundary_ends(xs, self.a, self.b, self.rules)
+            passed, stopped, left = boundary_ends(xs, self.a, self.b, self.rules, ovx)
             self.ended |= passed | stopped | left
         return self.ended.all(axis=1)
 
 
-def _features(s: NDArray[np.float64], a: NDArray[np.float64], b: NDArray[np.float64]) -> NDArray[np.float32]:
+def _features(s: NDArray[np.float64], a: NDArray[np.float64], b: NDArray[np.float64],
+              obstacle_vx_mps: NDArray[np.float64], friction_mu: NDArray[np.float64]) -> NDArray[np.float32]:
     """Obstacle-frame state rows (the obstacle sits at the origin, yaw 0) -> VH_FEATURES rows."""
-    return vh_features(s, _ORIGIN, 0.0, a, b).astype(np.float32)
+    return vh_features(s, _ORIGIN, 0.0, a, b, obstacle_vx_mps=obstacle_vx_mps, friction_mu=friction_mu).astype(np.float32)
 
 
 def outcome_counts(outcome: NDArray[np.int64]) -> dict[str, int]:

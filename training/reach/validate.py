@@ -224,6 +224,7 @@ class Slice:
     yaw_rad: float
     xs_m: NDArray[np.float64]
     ys_m: NDArray[np.float64]
+    mu: float
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -236,10 +237,11 @@ class Slice:
         return np.column_stack([x.ravel(), y.ravel(), np.full(n, self.yaw_rad), np.full(n, self.vx_mps), np.zeros((n, 2))])
 
     def features(self) -> NDArray[np.float64]:
-        """[N, 8] V_h network input in VH_FEATURES order."""
+        """[N, len(VH_FEATURES)] V_h input in VH_FEATURES order: a static obstacle, friction mu."""
         a, b = self.obstacle.semi_axes_m
         s = self.states()
-        return np.column_stack([s, np.full(len(s), a), np.full(len(s), b)])
+        n = len(s)
+        return np.column_stack([s, np.full(n, a), np.full(n, b), np.zeros(n), np.full(n, self.mu)])
 
     def free(self) -> NDArray[np.bool_]:
         x, y = np.meshgrid(self.xs_m, self.ys_m, indexing="ij")
@@ -294,14 +296,10 @@ def load_learned_vh(models_dir: str | Path) -> LearnedVh:
     models_dir = Path(models_dir)
     manifest = load_manifest(models_dir / MODELS_MANIFEST)
     net = Network("vh", models_dir / manifest.vh.file, manifest.vh)
-    if tuple(net.features) != VH_FEATURES:
-        raise ValueError(f"{net.path}: V_h features {net.features} are not geometry.VH_FEATURES")
     cfg = manifest.vh.training.config
 
     def vh_fn(features: NDArray[np.float64]) -> NDArray[np.float64]:
-        f = np.ascontiguousarray(features, dtype=np.float32)
-        out = [net.session.run(None, {net.entry.input_name: f[i : i + 65536]})[0][:, 0] for i in range(0, len(f), 65536)]
-        return np.concatenate(out).astype(np.float64) if out else np.zeros(0)
+        return net.evaluate(features, VH_FEATURES)  # an older network takes its subset of the columns
 
     def _num(*keys: str) -> float | None:
         # breadth first through nested sections (the export nests them: {"learn": ..., "dataset": ...})
@@ -412,7 +410,7 @@ def run_validation(
         oracles = {m: RolloutOracle(ob, params, mu=m, config=config.oracle) for m in (mu, *config.mu_sensitivity)}
         todo = [(v, y) for v in config.speeds_mps for y in config.yaws_rad]
         for vx, yaw in tqdm(todo, desc=f"slices {ob.label}", disable=not progress, leave=False):
-            sl = Slice(ob, vx, yaw, xs, ys)
+            sl = Slice(ob, vx, yaw, xs, ys, mu)
             st, free = sl.states(), sl.free()
             unsafe = {
                 "oracle": oracle_unsafe(oracles[mu], st, sl.shape),
@@ -421,8 +419,9 @@ def run_validation(
             }
             if learned is not None:
                 unsafe["learned"] = learned_unsafe(sl)
-                for m in config.mu_sensitivity:
-                    c = compare_sets(oracle_unsafe(oracles[m], st, sl.shape), unsafe["learned"], free, xs, ys)
+                for m in config.mu_sensitivity:  # the learned V_h told the friction (a network input)
+                    pred = learned_unsafe(Slice(ob, vx, yaw, xs, ys, m))
+                    c = compare_sets(oracle_unsafe(oracles[m], st, sl.shape), pred, free, xs, ys)
                     sensitivity.append({"obstacle": ob.label, "vx_mps": vx, "yaw_rad": yaw, "mu": m, **asdict(c)})
             if i == 0 and yaw == 0.0 and config.library_check is not None:
                 rich = RolloutOracle(ob, params, mu=mu, config=config.oracle.model_copy(update={"library": config.library_check}))
@@ -453,7 +452,8 @@ def run_validation(
         for v in config.figure_speeds_mps:
             st = np.column_stack([X.ravel(), Y.ravel(), np.zeros(X.size), np.full(X.size, v), np.zeros((X.size, 2))])
             if use_learned:
-                feats = np.column_stack([st, np.full(X.size, axes[0]), np.full(X.size, axes[1])])  # type: ignore[index]
+                feats = np.column_stack([st, np.full(X.size, axes[0]), np.full(X.size, axes[1]),  # type: ignore[index]
+                                         np.zeros(X.size), np.full(X.size, mu)])  # fmt: skip
                 values = np.asarray(learned.vh_fn(feats), dtype=np.float64)  # type: ignore[union-attr]
                 source = "learned V_h (ONNX)"
             else:

@@ -36,7 +36,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from controller.geometry import vh_features, wrap_angle
+from controller.geometry import NOMINAL_FRICTION_MU, vh_features, wrap_angle
 
 F64 = NDArray[np.float64]
 VhFn = Callable[[F64], F64]
@@ -107,12 +107,14 @@ ROBUSTNESS_RANGES: dict[str, tuple[float, float]] = {
 
 
 class Obstacle(NamedTuple):
-    """Obstacle pose and envelope per car: xy_m (B, 2), yaw_rad (B,), a_m (B,), b_m (B,)."""
+    """Obstacle pose and envelope per car: xy_m (B, 2), yaw_rad (B,), a_m (B,), b_m (B,);
+    vx_mps: its velocity over the ground along its major axis ((B,) or a scalar; 0: static)."""
 
     xy_m: F64
     yaw_rad: F64
     a_m: F64
     b_m: F64
+    vx_mps: F64 | float = 0.0
 
 
 class DriverStep(NamedTuple):
@@ -173,6 +175,7 @@ class DriverModel:
         vh_fn: VhFn,
         seeds: int | ArrayLike,
         torque_limits_nm: tuple[float, float],
+        friction_mu: float | ArrayLike = NOMINAL_FRICTION_MU,
     ) -> None:
         if not (isinstance(batch, (int, np.integer)) and batch >= 1):
             raise ValueError(f"batch must be an int >= 1, got {batch!r}")
@@ -192,6 +195,7 @@ class DriverModel:
         self.batch = int(batch)
         self.dt_s = float(dt_s)
         self.vh_fn = vh_fn
+        self.friction_mu = np.broadcast_to(np.asarray(friction_mu, dtype=np.float64), (batch,)).copy()  # V_h input
         self.torque_limits_nm = (float(brake_nm), float(drive_nm))
         self.params = plist
         self._seeds = [int(s) for s in seed_arr]
@@ -260,7 +264,8 @@ class DriverModel:
             raise ValueError("cai must lie in [0, 1]")
         c = self._c
 
-        feats = vh_features(x, obstacle.xy_m, obstacle.yaw_rad, obstacle.a_m, obstacle.b_m)
+        feats = vh_features(x, obstacle.xy_m, obstacle.yaw_rad, obstacle.a_m, obstacle.b_m,
+                            obstacle_vx_mps=obstacle.vx_mps, friction_mu=self.friction_mu)
         x_rel, y_rel, yaw_rel = feats[:, 0], feats[:, 1], feats[:, 2]
         vh = np.where(seen, np.asarray(self.vh_fn(feats), dtype=np.float64), np.nan)
 

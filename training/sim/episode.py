@@ -206,7 +206,7 @@ def run_episodes(
 
     scen = ScenarioBatch(slist, n)
     vh_callable = vh_fn if vh_fn is not None else GeometricVh(mu=scen.mu)
-    drv = DriverModel(dlist, n, dt_s, vh_callable, seeds, (-vp.max_brake_torque_nm, vp.max_drive_torque_nm))
+    drv = DriverModel(dlist, n, dt_s, vh_callable, seeds, (-vp.max_brake_torque_nm, vp.max_drive_torque_nm), scen.mu)
     x = scen.initial_state()
     drv.reset(x, scen.v0_mps)
     meter = OutcomeMeter(x)

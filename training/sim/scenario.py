@@ -100,7 +100,8 @@ class ScenarioBatch:
         xy = self._xy0.copy()
         if self.kind == "lead_braking":
             xy[:, 0] += self.lead_travel_m(t_s)
-        return Obstacle(xy, self._yaw, self.a_m, self.b_m)
+            return Obstacle(xy, self._yaw, self.a_m, self.b_m, self.lead_speed_mps(t_s))
+        return Obstacle(xy, self._yaw, self.a_m, self.b_m, np.zeros(self.batch))
 
     def event(self, t_s: float, x: F64, obstacle: Obstacle) -> NDArray[np.bool_]:
         """Whether the event condition holds now (the caller latches it)."""
@@ -108,6 +109,15 @@ class ScenarioBatch:
             edge_ahead = obstacle.xy_m[:, 0] - obstacle.a_m - x[:, 0]
             return edge_ahead <= self.gap_m
         return np.full(self.batch, t_s >= self.t_event_s)
+
+    def lead_speed_mps(self, t_s: float) -> F64:
+        """The lead vehicle's speed: the time derivative of lead_travel_m."""
+        v0, j, d = self.v0_mps, self._jerk, self._decel
+        tau = np.maximum(t_s - self.t_event_s, 0.0)
+        t_ramp = d / j
+        v_ramp = v0 - 0.5 * j * np.minimum(tau, t_ramp) ** 2
+        v = np.where(tau <= t_ramp, v_ramp, v_ramp - d * (tau - t_ramp))
+        return np.maximum(v, 0.0)
 
     def lead_travel_m(self, t_s: float) -> F64:
         """Distance the lead vehicle has covered since t = 0: v0 until the event, then a

@@ -8,6 +8,8 @@ NOMINAL: dict[str, dict[str, float]] = {
     "PERCEPTION_ObstacleShape": {
         "obstacle_yaw_rad": 0.0, "obstacle_a_m": 8.0, "obstacle_b_m": 5.0, "obstacle_valid": 1, "obstacle_id": 7,
     },
+    "PERCEPTION_ObstacleMotion": {"obstacle_vx_mps": 12.5, "obstacle_vy_mps": 0.0, "obstacle_valid": 1, "obstacle_id": 7},
+    "ESC_Friction": {"friction_mu": 0.85, "friction_valid": 1},
     "OPERATOR_Arming": {"enable_request": 1},
     "SBW_Feedback": {"delta_f_actual_rad": 0.01, "sbw_status": 1},
     "REACHSTEER_Command": {"delta_f_cmd_rad": -0.05, "cmd_active": 1, "gamma": 0.4},
@@ -19,10 +21,12 @@ NOMINAL: dict[str, dict[str, float]] = {
 
 INPUTS = (
     "DRIVER_Input",
+    "ESC_Friction",
     "INS_Motion",
     "INS_Pose",
     "OPERATOR_Arming",
     "PERCEPTION_ObstacleCentre",
+    "PERCEPTION_ObstacleMotion",
     "PERCEPTION_ObstacleShape",
     "SBW_Feedback",
 )

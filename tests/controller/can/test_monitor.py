@@ -14,6 +14,7 @@ from tests.controller.can.test_codec import with_raw
 CYCLE_S = {
     "INS_Pose": 0.01, "INS_Motion": 0.01, "DRIVER_Input": 0.01, "SBW_Feedback": 0.01,
     "PERCEPTION_ObstacleCentre": 0.05, "PERCEPTION_ObstacleShape": 0.05, "OPERATOR_Arming": 0.1,
+    "PERCEPTION_ObstacleMotion": 0.05, "ESC_Friction": 0.1,
 }
 
 
