@@ -127,6 +127,13 @@ class NetworkEntry(_Strict):
     training: Training
 
 
+class CalibrationRef(_Strict):
+    """The thresholds derived from these networks (`reachsteer calibrate`, docs/reachability.md)."""
+
+    file: str = Field(pattern=r"^[A-Za-z0-9_.\-]+\.json$", description="file name inside the models folder")
+    sha256: str = Field(pattern=r"^[0-9a-f]{64}$")
+
+
 class Manifest(_Strict):
     schema_version: Literal[1] = SCHEMA_VERSION
     created_utc: str
@@ -134,6 +141,7 @@ class Manifest(_Strict):
     vh: NetworkEntry
     qh: NetworkEntry
     policy: NetworkEntry | None = None
+    calibration: CalibrationRef | None = None
 
     def entry(self, role: Role) -> NetworkEntry | None:
         return getattr(self, role)

@@ -165,6 +165,14 @@ def load_models(models_dir: str | Path, require_policy: bool) -> Models:
     manifest = load_manifest(manifest_path)
     if require_policy and manifest.policy is None:
         raise ManifestError(manifest_path, "policy", "missing, but the configured action source is the policy")
+    cal = manifest.calibration
+    if cal is not None:  # thresholds derived from these networks: the file must be the one recorded
+        cal_path = models_dir / cal.file
+        if not cal_path.is_file():
+            raise ManifestError(cal_path, "calibration.file", "missing")
+        digest = sha256_file(cal_path)
+        if digest != cal.sha256:
+            raise ManifestError(cal_path, "calibration.sha256", f"manifest says {cal.sha256}, file has {digest}")
     nets: dict[str, Network | None] = {}
     for role in ROLES:
         entry = manifest.entry(role)

@@ -22,6 +22,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "training.reach.validate",
         "validate the learned V_h against a rollout oracle and grid value iteration; write the report",
     ),
+    "calibrate": (
+        "training.reach.calibrate",
+        "derive the paper's thresholds (trigger, CAA, driver model, CAI window) from the shipped V_h; write them",
+    ),
     "replay": ("tools.replay_cli", "run the controller offline on a recorded bus log and diff its outputs"),
     "demo": ("tools.demo_cli", "simulated sudden obstacle: driver alone vs shared control, with a report"),
 }

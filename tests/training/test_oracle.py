@@ -134,3 +134,33 @@ def test_bad_input_is_rejected():
         oracle.evaluate(np.array([[np.nan, 0, 0, 10, 0, 0]]))
     with pytest.raises(ValueError, match="mu"):
         RolloutOracle(ELLIPSE, PARAMS, mu=0.0)
+
+
+def test_following_a_lead_is_safe_and_a_hard_braking_lead_too_close_is_not():
+    from training.reach.oracle import LeadMotion
+
+    lead_env = Ellipse(5.0, 2.5)
+    v = 12.5
+    # CG 15 m behind the lead's envelope tip, both at 12.5 m/s: coasting behind it is an escape
+    follow = np.array([[-(5.0 + 15.0), 0.0, 0.0, v, 0.0, 0.0]])
+    cruising = RolloutOracle(lead_env, PARAMS, mu=0.85, config=SMALL, lead=LeadMotion(v))
+    assert cruising.evaluate(follow).avoidable.all()
+    # the same state against a static obstacle 15 m ahead at 12.5 m/s: only steering helps, and a
+    # lead that stands at 2 m ahead at this speed cannot be avoided
+    close = np.array([[-(5.0 + 2.0), 0.0, 0.0, v, 0.0, 0.0]])
+    standing = RolloutOracle(lead_env, PARAMS, mu=0.85, config=SMALL, lead=LeadMotion(0.0))
+    assert not standing.evaluate(close).avoidable.any()
+    # a lead braking at 0.8 mu g right in front: braking as hard keeps the gap (an escape), from 2 m too
+    braking = RolloutOracle(lead_env, PARAMS, mu=0.85, config=SMALL, lead=LeadMotion(v, 0.8 * 0.85 * 9.81))
+    assert braking.evaluate(follow).avoidable.all()
+
+
+def test_a_standing_lead_is_the_static_obstacle():
+    from training.reach.oracle import LeadMotion
+
+    rng = np.random.default_rng(2)
+    states = np.column_stack([rng.uniform(-30, -8, 40), rng.uniform(-6, 6, 40), np.zeros(40), np.full(40, 12.0),
+                              np.zeros((40, 2))])  # fmt: skip
+    static = RolloutOracle(ELLIPSE, PARAMS, config=SMALL).evaluate(states).avoidable
+    lead0 = RolloutOracle(ELLIPSE, PARAMS, config=SMALL, lead=LeadMotion(0.0)).evaluate(states).avoidable
+    np.testing.assert_array_equal(static, lead0)

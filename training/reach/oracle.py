@@ -24,6 +24,13 @@ driver model's arms manage, since the vehicle model itself has no rate limit; br
   brake_then   brake hard for t_b, then release and steer
   steer_then   steer for t_s, then brake hard while holding the steer
 
+Moving obstacles (`LeadMotion`): the obstacle drives along its own x axis at v0 and, from
+`brake_onset_s` on, brakes at a constant deceleration until it stands; it is known to the
+oracle (the learned V_h sees only its present velocity). Relative to it, an escape is also a
+car that ends the horizon behind it without closing in (x_rel < 0, its speed along the
+obstacle's axis at most the obstacle's): following, or falling back. "Stopped" counts only
+where the obstacle cannot come closer (it never reverses).
+
 Batching: the vehicle model is invariant under translation and rotation of the ground frame
 (X, Y and yaw enter only the pose integration), so each distinct body state (vx, vy, r) is
 simulated once per manoeuvre from the origin, all of them in one vehicle call per step, and
@@ -167,6 +174,23 @@ def inputs(manoeuvres: list[Manoeuvre], dt_s: float, n_steps: int) -> NDArray[np
 
 
 @dataclass(frozen=True)
+class LeadMotion:
+    """A moving obstacle along its own x axis (>= 0 m/s): v0, then braking from onset on."""
+
+    v0_mps: float
+    decel_mps2: float = 0.0
+    brake_onset_s: float = 0.0
+
+    def track(self, t_s: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """(distance covered since t = 0, velocity) at the times t_s."""
+        t = np.asarray(t_s, dtype=np.float64)
+        t_stop = self.v0_mps / self.decel_mps2 if self.decel_mps2 > 0.0 else math.inf
+        tau = np.clip(t - self.brake_onset_s, 0.0, t_stop)
+        pos = self.v0_mps * np.minimum(t, self.brake_onset_s) + self.v0_mps * tau - 0.5 * self.decel_mps2 * tau**2
+        return pos, np.maximum(self.v0_mps - self.decel_mps2 * tau, 0.0)
+
+
+@dataclass(frozen=True)
 class OracleResult:
     avoidable: NDArray[np.bool_]  # [N]
     witness: NDArray[np.int64]  # [N] library index of a successful manoeuvre (first found), -1 if none
@@ -176,7 +200,8 @@ class OracleResult:
 class RolloutOracle:
     """Avoidability of obstacle-frame states [x_rel, y_rel, yaw_rel, vx, vy, r] by the manoeuvre library."""
 
-    def __init__(self, obstacle: Obstacle, params: Any, mu: float | None = None, config: OracleConfig | None = None):
+    def __init__(self, obstacle: Obstacle, params: Any, mu: float | None = None, config: OracleConfig | None = None,
+                 lead: LeadMotion | None = None):
         from training.sim import vehicle
 
         self._vehicle = vehicle
@@ -187,6 +212,11 @@ class RolloutOracle:
             raise ValueError(f"mu must be finite and > 0, got {mu!r}")
         self.config = config or OracleConfig()
         self.n_steps = int(round(self.config.horizon_s / self.config.dt_s))
+        self.lead = lead
+        if lead is not None and not (lead.v0_mps >= 0.0 and lead.decel_mps2 >= 0.0):
+            raise ValueError(f"a lead moves forward and brakes (v0, decel >= 0), got {lead}")
+        t = self.config.dt_s * np.arange(self.n_steps + 1)
+        self._lead_pos, self._lead_vel = lead.track(t) if lead is not None else (np.zeros_like(t), np.zeros_like(t))
 
     def library(self, vx0_mps: float) -> list[Manoeuvre]:
         return library(self.params, vx0_mps, self.mu, self.config.library)
@@ -251,10 +281,16 @@ class RolloutOracle:
                 c = np.cos(poses[sel, 2])[:, None, None]
                 sn = np.sin(poses[sel, 2])[:, None, None]
                 px = poses[sel, 0][:, None, None] + c * pos[None, sl, :, 0] - sn * pos[None, sl, :, 1]
+                px -= self._lead_pos  # relative to a moving obstacle (0 for a static one)
                 py = poses[sel, 1][:, None, None] + sn * pos[None, sl, :, 0] + c * pos[None, sl, :, 1]
                 passed = np.logical_or.accumulate(px > x_pass, axis=-1)
                 h = np.where(passed, -np.inf, self.obstacle.h(px, py))
-                success = (h.max(axis=-1) < 0.0) & (passed[..., -1] | stopped[None, sl])  # [P, m_chunk]
+                end = passed[..., -1] | stopped[None, sl]
+                if self.lead is not None:
+                    v_end = self._lead_vel[-1]
+                    end = (passed[..., -1] | (stopped[None, sl] & (v_end == 0.0))
+                           | ((px[..., -1] < 0.0) & ((px[..., -1] - px[..., -2]) <= 0.0)))  # fmt: skip
+                success = (h.max(axis=-1) < 0.0) & end  # [P, m_chunk]
                 hit = success.any(axis=1)
                 ok[sel[hit]] = True
                 wit[sel[hit]] = m0 + np.argmax(success[hit], axis=1)

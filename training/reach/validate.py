@@ -35,7 +35,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from controller.geometry import VH_FEATURES
 from training.reach.gridvi import GridValue, ReducedModel, ValueGrid, value_iteration
-from training.reach.oracle import LibraryConfig, OracleConfig, RolloutOracle
+from training.reach.oracle import LeadMotion, LibraryConfig, OracleConfig, RolloutOracle
 from training.reach.shapes import Ellipse, Obstacle, TShape, circle
 
 VhFn = Callable[[NDArray[np.float64]], NDArray[np.float64]]
@@ -154,12 +154,26 @@ class TShapeConfig(BaseModel):
     stem_width_m: float = Field(3.0, gt=0.0)
 
 
+class LeadCase(BaseModel):
+    """A moving-obstacle slice family: a lead car on the ego's heading (yaw 0, vy = r = 0) that
+    drives at speed_ratio x the ego's speed and brakes from t = 0 at decel_frac x mu g."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    label: str
+    speed_ratio: float = Field(ge=0.0, le=2.0)
+    decel_frac: float = Field(0.0, ge=0.0, le=1.0)
+
+    def lead(self, vx_mps: float, mu: float, gravity_mps2: float) -> LeadMotion:
+        return LeadMotion(self.speed_ratio * vx_mps, self.decel_frac * mu * gravity_mps2)
+
+
 class ValidationConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
     name: str
-    speeds_mps: tuple[float, ...] = (8.0, 12.5, 15.0)
-    yaws_rad: tuple[float, ...] = (-0.1, 0.0, 0.1)
+    speeds_mps: tuple[float, ...] = (8.0, 12.5, 16.0)
+    yaws_rad: tuple[float, ...] = (-0.2, 0.0, 0.2)
     ellipses_m: tuple[tuple[float, float], ...] = Field(
         ((8.0, 5.0), (6.5, 4.5)), description="(a, b) semi-axes: the training size, then held-out sizes"
     )
@@ -180,6 +194,14 @@ class ValidationConfig(BaseModel):
     library_check: LibraryConfig | None = Field(
         RICH_LIBRARY, description="a denser library run on the yaw = 0 slices of the first ellipse: how converged the oracle is"
     )
+    lead_ellipse_m: tuple[float, float] = Field((5.0, 2.5), description="the lead car's envelope (the lead_braking scenario's)")
+    lead_cases: tuple[LeadCase, ...] = (
+        LeadCase(label="lead cruising at 0.6 v", speed_ratio=0.6),
+        LeadCase(label="lead at the same speed", speed_ratio=1.0),
+        LeadCase(label="lead at the same speed braking at 0.8 mu g", speed_ratio=1.0, decel_frac=0.8),
+    )
+    lead_speeds_mps: tuple[float, ...] = (8.0, 12.5, 16.0)
+    lead_mus: tuple[float, ...] = (0.75, 0.85, 0.9)
 
 
 PRESETS: dict[str, ValidationConfig] = {
@@ -191,6 +213,8 @@ PRESETS: dict[str, ValidationConfig] = {
         step_m=1.0,
         mu_sensitivity=(),
         library_check=None,
+        lead_speeds_mps=(12.5,),
+        lead_mus=(0.85,),
         grid=ValueGrid(xy_step_m=1.0, yaw_step_rad=0.1, v_levels_mps=tuple(float(v) for v in np.arange(0.0, 16.01, 0.5))),
         oracle=OracleConfig(
             horizon_s=7.0,
@@ -225,6 +249,7 @@ class Slice:
     xs_m: NDArray[np.float64]
     ys_m: NDArray[np.float64]
     mu: float
+    obstacle_vx_mps: float = 0.0
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -241,7 +266,7 @@ class Slice:
         a, b = self.obstacle.semi_axes_m
         s = self.states()
         n = len(s)
-        return np.column_stack([s, np.full(n, a), np.full(n, b), np.zeros(n), np.full(n, self.mu)])
+        return np.column_stack([s, np.full(n, a), np.full(n, b), np.full(n, self.obstacle_vx_mps), np.full(n, self.mu)])
 
     def free(self) -> NDArray[np.bool_]:
         x, y = np.meshgrid(self.xs_m, self.ys_m, indexing="ij")
@@ -347,6 +372,8 @@ class Validation:
     ys_m: NDArray[np.float64]
     slices: list[SliceResult]
     sensitivity: list[dict[str, Any]]  # learned vs oracle at other frictions, per slice
+    moving: list[SliceResult]  # lead-car slices: learned vs oracle (obstacle label names the case and mu)
+    by_mu: list[SliceResult]  # yaw-0 static slices at the other frictions: learned vs oracle (label names mu)
     library_check: list[dict[str, Any]]  # oracle vs the richer check library, per slice
     vi_runs: list[dict[str, Any]]
     oracle_library: dict[str, int]  # family -> count
@@ -401,6 +428,7 @@ def run_validation(
     ys = _axis(*config.window_y_m, config.step_m)
     slices: list[SliceResult] = []
     sensitivity: list[dict[str, Any]] = []
+    by_mu: list[SliceResult] = []
     library_check: list[dict[str, Any]] = []
     vi_one: dict[str, GridValue] = {}
     for i, (a, b) in enumerate(config.ellipses_m):
@@ -421,8 +449,12 @@ def run_validation(
                 unsafe["learned"] = learned_unsafe(sl)
                 for m in config.mu_sensitivity:  # the learned V_h told the friction (a network input)
                     pred = learned_unsafe(Slice(ob, vx, yaw, xs, ys, m))
-                    c = compare_sets(oracle_unsafe(oracles[m], st, sl.shape), pred, free, xs, ys)
+                    ref = oracle_unsafe(oracles[m], st, sl.shape)
+                    c = compare_sets(ref, pred, free, xs, ys)
                     sensitivity.append({"obstacle": ob.label, "vx_mps": vx, "yaw_rad": yaw, "mu": m, **asdict(c)})
+                    if yaw == 0.0:
+                        by_mu.append(SliceResult(f"{ob.label}, μ {m:g}", vx, yaw, {"oracle": ref, "learned": pred},
+                                                 {"learned|oracle": c}))
             if i == 0 and yaw == 0.0 and config.library_check is not None:
                 rich = RolloutOracle(ob, params, mu=mu, config=config.oracle.model_copy(update={"library": config.library_check}))
                 rich_unsafe = oracle_unsafe(rich, st, sl.shape)
@@ -440,6 +472,19 @@ def run_validation(
             slices.append(r)
             log.info("slice", obstacle=ob.label, vx_mps=vx, yaw_rad=yaw,
                      **{k: round(c.iou, 4) for k, c in r.comparisons.items()})
+
+    moving: list[SliceResult] = []
+    lead_ob = Ellipse(*config.lead_ellipse_m)
+    todo_lead = [(c, v, m) for c in config.lead_cases for m in config.lead_mus for v in config.lead_speeds_mps]
+    for case, vx, m in tqdm(todo_lead if learned is not None else [], desc="lead slices", disable=not progress, leave=False):
+        lead = case.lead(vx, m, params.gravity_mps2)
+        sl = Slice(lead_ob, vx, 0.0, xs, ys, m, lead.v0_mps)
+        o = RolloutOracle(lead_ob, params, mu=m, config=config.oracle, lead=lead)
+        unsafe = {"oracle": oracle_unsafe(o, sl.states(), sl.shape), "learned": learned_unsafe(sl)}
+        r = SliceResult(f"{case.label}, μ {m:g}", vx, 0.0, unsafe)
+        r.comparisons["learned|oracle"] = compare_sets(unsafe["oracle"], unsafe["learned"], sl.free(), xs, ys)
+        moving.append(r)
+        log.info("lead_slice", case=case.label, mu=m, vx_mps=vx, iou=round(r.comparisons["learned|oracle"].iou, 4))
 
     figure: list[FigurePanel] = []
     X, Y = np.meshgrid(xs, ys, indexing="ij")
@@ -463,7 +508,7 @@ def run_validation(
     return Validation(
         config=config, mu=mu, gamma_learner=gamma_l, h_clip_min=clip, decision_dt_s=dt,
         learned=learned.description if learned else None, xs_m=xs, ys_m=ys, slices=slices,
-        sensitivity=sensitivity, library_check=library_check, vi_runs=vi_runs,
+        sensitivity=sensitivity, moving=moving, by_mu=by_mu, library_check=library_check, vi_runs=vi_runs,
         oracle_library=_count(RolloutOracle(Ellipse(*config.ellipses_m[0]), params, mu=mu, config=config.oracle).library(10.0)),
         figure=figure, timings_s=timings,
     )

@@ -19,6 +19,7 @@ from training.reach.validate import COMPARISONS, GOAL_FALSE_SAFE, GOAL_IOU, Vali
 REPORT_NAME = "reachability_validation.md"
 METRICS_NAME = "reachability_validation.json"
 FIG2_NAME = "reach_fig2.png"
+MOVING_PNG = "reach_validation_moving.png"
 STYLE = {  # method -> (colour, line style, legend)
     "oracle": ("black", "-", "rollout oracle (full vehicle)"),
     "learned": ("tab:red", "--", "learned V_h = 0"),
@@ -78,6 +79,7 @@ def metrics_json(val: Validation) -> dict[str, Any]:
             for s in val.slices
         ],
         "friction_sensitivity": val.sensitivity,
+        "moving": [{"case": r.obstacle, "vx_mps": r.vx_mps, **asdict(r.comparisons["learned|oracle"])} for r in val.moving],
         "library_check": val.library_check,
         "grid_vi": val.vi_runs,
         "oracle_library": val.oracle_library,
@@ -153,6 +155,37 @@ def plot_slices(val: Validation, out_dir: Path) -> list[Path]:
         plt.close(fig)
         paths.append(path)
     return paths
+
+
+def plot_rows(val: Validation, results: list[Any], outline: np.ndarray, title: str, path: Path) -> Path | None:
+    """Learned over oracle boundaries: one row per result label (case, friction), one column per speed."""
+    if not results:
+        return None
+    plt = _pyplot()
+    xs, ys = val.xs_m, val.ys_m
+    rows = list(dict.fromkeys(s.obstacle for s in results))
+    speeds = list(dict.fromkeys(s.vx_mps for s in results))
+    fig, axes = plt.subplots(len(rows), len(speeds), figsize=(4.0 * len(speeds), 2.0 * len(rows) + 0.8),
+                             sharex=True, sharey=True, squeeze=False, layout="constrained")
+    for s in results:
+        ax = axes[rows.index(s.obstacle)][speeds.index(s.vx_mps)]
+        ax.fill(outline[:, 0], outline[:, 1], color="0.85", zorder=0)
+        for method in ("oracle", "learned"):
+            color, ls, _ = STYLE[method]
+            m = s.unsafe[method]
+            if m.any() and not m.all():
+                ax.contour(xs, ys, m.T.astype(float), levels=[0.5], colors=color, linestyles=ls, linewidths=1.3)
+        c = s.comparisons["learned|oracle"]
+        ax.set_title(f"{s.obstacle}, vx {s.vx_mps:g} m/s:\nIoU {c.iou:.2f} (h<0: {c.iou_free:.2f}), false-safe "
+                     f"{_fmt(c.false_safe_rate, True)}, P95 {c.boundary_p95_m:.2f} m", fontsize=6)
+        ax.set_aspect("equal")
+        ax.tick_params(labelsize=7)
+    handles = [plt.Line2D([], [], color=STYLE[m][0], ls=STYLE[m][1], label=STYLE[m][2]) for m in ("oracle", "learned")]
+    fig.legend(handles=handles, loc="outside lower center", ncol=2, fontsize=8, frameon=False)
+    fig.suptitle(title, fontsize=10)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
 
 
 def plot_figure2(val: Validation, out_dir: Path) -> tuple[Path, list[str]]:
@@ -290,7 +323,7 @@ def write_report(
         lines.append("")
     if val.sensitivity:
         lines += ["## Friction sensitivity: learned vs the oracle at other μ", "",
-                  "The networks take no friction input and the data spans μ 0.75-0.9.", "",
+                  "The networks are given the friction (an input since reachability v2; data μ 0.7-0.95).", "",
                   "| μ | false-safe pooled | false-safe worst | IoU mean | IoU h<0 mean |", "|---|---|---|---|---|"]
         for mu in cfg.mu_sensitivity:
             rows_mu = [r for r in val.sensitivity if r["mu"] == mu]
@@ -299,6 +332,22 @@ def write_report(
             lines.append(f"| {mu:g} | {_fmt(fs, True)} | {_fmt(_nanmax([r['false_safe_rate'] for r in rows_mu]), True)} | "
                          f"{_fmt(float(np.mean([r['iou'] for r in rows_mu])))} | "
                          f"{_fmt(float(np.mean([r['iou_free'] for r in rows_mu])))} |")
+        lines.append("")
+    if val.moving:
+        lines += ["## Moving obstacles: learned vs the oracle behind a lead car", "",
+                  "The oracle knows the lead's future (cruising, or braking from now on at the case's deceleration "
+                  "until it stands); the learned V_h sees only its present velocity (obstacle_vx_mps). An escape "
+                  "behind a moving lead is also ending the horizon behind it without closing in.", "",
+                  "| case | vx m/s | ref-unsafe (h<0) | false-safe | false-unsafe | IoU | IoU h<0 | P95 m |",
+                  "|---|---|---|---|---|---|---|---|"]
+        for r in val.moving:
+            c = r.comparisons["learned|oracle"]
+            lines.append(f"| {r.obstacle} | {r.vx_mps:g} | {c.n_ref_unsafe} | {_fmt(c.false_safe_rate, True)} | "
+                         f"{_fmt(c.false_unsafe_rate, True)} | {c.iou:.2f} | {c.iou_free:.2f} | {c.boundary_p95_m:.2f} |")
+        lines += ["", f"![moving]({MOVING_PNG})", ""]
+    if val.by_mu:
+        lines += ["Boundaries at the other frictions (yaw 0):", ""]
+        lines += [f"![mu {a:g}x{b:g}](reach_validation_mu_{_slug(Ellipse(a, b).label)}.png)" for a, b in cfg.ellipses_m]
         lines.append("")
     lines += ["## Boundaries", ""]
     for p in slice_plots:
@@ -338,6 +387,15 @@ def write_all(val: Validation, out_dir: Path) -> Path:
     """Report, metrics JSON and every PNG into out_dir; returns the report's path."""
     out_dir.mkdir(parents=True, exist_ok=True)
     plots = plot_slices(val, out_dir)
+    lead = val.config.lead_ellipse_m
+    plot_rows(val, val.moving, Ellipse(*lead).outline(),
+              f"CARS boundaries behind a moving lead (envelope {lead[0]:g} x {lead[1]:g} m), relative frame, yaw 0",
+              out_dir / MOVING_PNG)
+    for a, b in val.config.ellipses_m:
+        ob = Ellipse(a, b)
+        plot_rows(val, [r for r in val.by_mu if r.obstacle.startswith(ob.label)], ob.outline(),
+                  f"CARS boundaries at other frictions (the networks are told μ), {ob.label}, yaw 0",
+                  out_dir / f"reach_validation_mu_{_slug(ob.label)}.png")
     fig2, captions = plot_figure2(val, out_dir) if val.figure else (None, [])
     text = json.dumps(_finite_or_none(metrics_json(val)), indent=1, allow_nan=False)
     (out_dir / METRICS_NAME).write_text(text, encoding="utf-8")
