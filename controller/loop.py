@@ -118,8 +118,9 @@ class Controller:
         self._required = (*REQUIRED_INPUTS, OBSTACLE_MOTION) if moving else REQUIRED_INPUTS
         self._uses_friction = models.uses("friction_mu")
         self.safety = SafetyLayer.from_config(config.safety, self.period_s)
-        self._authority: AuthorityParams = config.authority
-        self._trigger = InterventionTrigger(config.authority)  # the one place the intervention decision lives
+        # the calibrated thresholds of the loaded networks where the configuration sets none (docs/reachability.md)
+        self._authority: AuthorityParams = models.authority(config.authority)
+        self._trigger = InterventionTrigger(self._authority)  # the one place the intervention decision lives
         self._use_policy = config.models.action_source == "policy"
         if self._use_policy and models.policy is None:
             raise ValueError("models.action_source is 'policy' but no policy network is loaded")

@@ -9,8 +9,10 @@ raises `ManifestError` naming the file and the field: the service refuses to sta
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import onnxruntime as ort
@@ -142,6 +144,10 @@ class Network:
         return (np.concatenate(out) if out else np.zeros(0)).astype(np.float64).reshape(v.shape[:-1])
 
 
+# calibration.json keys -> the AuthorityParams fields they set (`reachsteer calibrate`)
+CALIBRATED_AUTHORITY = ("vh_activation", "c_caa", "alpha_caa")
+
+
 @dataclass(frozen=True)
 class Models:
     directory: Path
@@ -149,6 +155,16 @@ class Models:
     vh: Network
     qh: Network
     policy: Network | None
+    calibration: dict[str, Any] | None = None  # models/calibration.json, derived from this V_h
+
+    def authority(self, params: Any) -> Any:
+        """`params` (AuthorityParams) with the calibrated thresholds of these networks wherever the
+        configuration does not set them itself: the paper's numbers on this V_h's scale."""
+        if self.calibration is None:
+            return params
+        t = self.calibration["thresholds"]
+        update = {k: float(t[k]) for k in CALIBRATED_AUTHORITY if k not in params.model_fields_set}
+        return params.model_validate({**params.model_dump(), **update}) if update else params
 
     def hashes(self) -> dict[str, str]:
         return {n.role: n.sha256 for n in (self.vh, self.qh, self.policy) if n is not None}
@@ -173,11 +189,22 @@ def load_models(models_dir: str | Path, require_policy: bool) -> Models:
         digest = sha256_file(cal_path)
         if digest != cal.sha256:
             raise ManifestError(cal_path, "calibration.sha256", f"manifest says {cal.sha256}, file has {digest}")
+        try:
+            calibration = json.loads(cal_path.read_text(encoding="utf-8"))
+            thresholds = {k: float(calibration["thresholds"][k]) for k in CALIBRATED_AUTHORITY}
+        except (ValueError, KeyError, TypeError) as e:
+            raise ManifestError(cal_path, "calibration.file", f"not a calibration: {e!r}") from None
+        if calibration.get("vh_sha256") != manifest.vh.sha256:
+            raise ManifestError(cal_path, "calibration.file", "derived from another V_h: rerun `reachsteer calibrate`")
+        if not all(map(math.isfinite, thresholds.values())):
+            raise ManifestError(cal_path, "calibration.file", f"non-finite thresholds {thresholds}")
+    else:
+        calibration = None
     nets: dict[str, Network | None] = {}
     for role in ROLES:
         entry = manifest.entry(role)
         nets[role] = None if entry is None else Network(role, models_dir / entry.file, entry)
-    return Models(models_dir, manifest, nets["vh"], nets["qh"], nets["policy"])  # type: ignore[arg-type]
+    return Models(models_dir, manifest, nets["vh"], nets["qh"], nets["policy"], calibration)  # type: ignore[arg-type]
 
 
 class _Gather:

@@ -176,8 +176,9 @@ def write_report(out_dir: Path, runs: list[DemoRun], config: ControllerConfig, m
         paths[f"{r.key}_ticks"] = r.table.write_csv(out_dir / f"{r.key}_ticks.csv")
     plot_runs = [Run.from_table(r.label, r.table, r.collision_xy_m) for r in runs]
     shared = next(i for i, r in enumerate(runs) if r.key == "shared_control")
-    paths.update(write_run_plots(plot_runs, out_dir, network_vh(models.vh), config.authority.vh_activation,
-                                 steering_run=shared, title=f"{SCENARIO_TEXT}\n{models_text(models)}"))  # fmt: skip
+    trigger = models.authority(config.authority).vh_activation  # calibrated to these networks
+    paths.update(write_run_plots(plot_runs, out_dir, network_vh(models.vh), trigger, steering_run=shared,
+                                 title=f"{SCENARIO_TEXT}\n{models_text(models)}"))  # fmt: skip
     paths["episodes"] = plot_episodes([(r.label, r.trajectory) for r in runs], out_dir / "episodes.png", title=SCENARIO_TEXT)
     table = summary_table(runs)
     md = [

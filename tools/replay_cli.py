@@ -118,7 +118,7 @@ def main(args: argparse.Namespace) -> int:
     result.write(out_dir)
     if not args.no_plots and len(result.table):
         write_run_plots([Run.from_table("replay", result.table)], out_dir, network_vh(models.vh),
-                        config.authority.vh_activation, title=f"replay of {args.log.name}")  # fmt: skip
+                        models.authority(config.authority).vh_activation, title=f"replay of {args.log.name}")  # fmt: skip
     s, diff = result.summary, result.diff
     if not args.quiet:
         speed = s["speed_x_realtime"]

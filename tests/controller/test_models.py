@@ -248,3 +248,32 @@ def _counting(run, calls: list[int], rows: int):
         return run()
 
     return wrapped
+
+
+def _calibrate(d: Path, thresholds: dict, vh_sha: str | None = None) -> None:
+    from controller.manifest import sha256_file
+
+    raw = json.loads((d / MANIFEST_NAME).read_text())
+    cal = {"thresholds": thresholds, "vh_sha256": vh_sha or raw["vh"]["sha256"]}
+    (d / "calibration.json").write_text(json.dumps(cal))
+    raw["calibration"] = {"file": "calibration.json", "sha256": sha256_file(d / "calibration.json")}
+    (d / MANIFEST_NAME).write_text(json.dumps(raw))
+
+
+def test_calibrated_thresholds_apply_where_the_configuration_sets_none(models_dir: Path) -> None:
+    from controller.authority import AuthorityParams
+
+    _calibrate(models_dir, {"vh_activation": -4.5, "c_caa": 8.7, "alpha_caa": 0.35})
+    m = load_models(models_dir, require_policy=False)
+    p = m.authority(AuthorityParams())
+    assert (p.vh_activation, p.c_caa, p.alpha_caa) == (-4.5, 8.7, 0.35)
+    mine = m.authority(AuthorityParams(vh_activation=-7.0))  # the operator's own value wins
+    assert (mine.vh_activation, mine.c_caa) == (-7.0, 8.7)
+
+
+def test_a_calibration_of_another_vh_or_edited_is_refused(models_dir: Path) -> None:
+    _calibrate(models_dir, {"vh_activation": -4.5, "c_caa": 8.7, "alpha_caa": 0.35}, vh_sha="0" * 64)
+    _raises(models_dir, "calibration.json", "calibration.file", require_policy=False)
+    _calibrate(models_dir, {"vh_activation": -4.5, "c_caa": 8.7, "alpha_caa": 0.35})
+    (models_dir / "calibration.json").write_text("{}")
+    _raises(models_dir, "calibration.json", "calibration.sha256", require_policy=False)
