@@ -1,15 +1,16 @@
 #!/usr/bin/env bash
-# Rebuilds models/vh.onnx, models/qh.onnx, models/manifest.json and models/calibration.json from
-# nothing: the dataset (static obstacles and lead cars, mu 0.7-0.95; about 1.5 min on 2 cores), the
-# training (see docs/reachability.md for times) and the calibration of the controller's thresholds
-# (which also rewrites deploy/controller.toml's [authority] values). Re-running it resumes an
-# interrupted training from runs/reach2-seed0 and reuses a finished dataset.
+# Rebuilds models/vh.onnx, models/qh.onnx and models/manifest.json from nothing: the dataset
+# (about 1 min on 2 cores) and the training (see docs/reachability.md for times). Re-running it
+# resumes an interrupted training from runs/reach-seed0 and reuses a finished dataset. These first
+# (8-input, static-obstacle) networks were made at the git commit their manifest records; run this
+# script (without its last line) at that commit to rebuild them bit for bit (today's generator makes the reachability-v2
+# data: models/candidates/v2/reproduce.sh). The last step derives models/calibration.json and the
+# thresholds in deploy/controller.toml from them (works at any commit since reachability v2).
 set -euo pipefail
 cd "$(dirname "$0")/.."
-DATA=data/reach2
-GEN="reachsteer dataset generate --out $DATA --episodes 30000 --seed 0 --workers 2"
-TRAIN="reachsteer train-reach --dataset $DATA --out models --config models/train_reach.json --seed 0 --run-dir runs/reach2-seed0"
-CAL="reachsteer calibrate --models models --deploy deploy/controller.toml"
+DATA=data/reach30k
+GEN="reachsteer dataset generate --out $DATA --episodes 30000 --seed 0"
+TRAIN="reachsteer train-reach --dataset $DATA --out models --config models/train_reach.json --seed 0"
 [ -f "$DATA/manifest.json" ] || $GEN
-$TRAIN --recipe "bash models/reproduce.sh, i.e. $GEN && $TRAIN && $CAL"
-$CAL
+$TRAIN --recipe "bash models/reproduce.sh, i.e. $GEN && $TRAIN"
+reachsteer calibrate --models models --deploy deploy/controller.toml

@@ -171,6 +171,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--models", type=Path, default=Path("models"), help="folder with manifest.json and vh.onnx")
     parser.add_argument("--deploy", type=Path, default=Path("deploy/controller.toml"),
                         help="controller configuration whose [authority] thresholds are rewritten")
+    parser.add_argument("--no-deploy", action="store_true", help="write models/calibration.json only (a candidate)")
     parser.add_argument("--no-oracle", action="store_true", help="skip the oracle's boundary (a few seconds)")
 
 
@@ -194,7 +195,8 @@ def main(args: argparse.Namespace) -> int:
     path.write_text(json.dumps(cal, indent=1) + "\n", encoding="utf-8")
     write_manifest(manifest.model_copy(update={"calibration": CalibrationRef(file=CALIBRATION_NAME, sha256=sha256_file(path))}),
                    models_dir)
-    write_deploy_authority(Path(args.deploy), cal["thresholds"])
+    if not args.no_deploy:
+        write_deploy_authority(Path(args.deploy), cal["thresholds"])
     log.info("calibrated", path=str(path), **{k: v for k, v in cal["thresholds"].items() if k != "cai_window"})
     print(json.dumps(cal["thresholds"], indent=1))
     return 0
