@@ -120,7 +120,7 @@ def main(args: argparse.Namespace) -> int:
     if not args.no_plots and len(result.table):
         try:
             write_run_plots([Run.from_table("replay", result.table)], out_dir, network_vh(models.vh),
-                            config.authority.vh_activation, title=f"replay of {args.log.name}")  # fmt: skip
+                            models.authority(config.authority).vh_activation, title=f"replay of {args.log.name}")  # fmt: skip
         except ModuleNotFoundError as e:  # the vehicle computer's runtime install: no matplotlib
             if (extra := missing_extra(e)) is None:
                 raise
