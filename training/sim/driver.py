@@ -27,6 +27,7 @@ in `geometry.VH_FEATURES` order, so the learned network replaces the geometric p
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from enum import IntEnum
@@ -173,6 +174,7 @@ class DriverModel:
         vh_fn: VhFn,
         seeds: int | ArrayLike,
         torque_limits_nm: tuple[float, float],
+        max_delay_s: float = 0.0,
     ) -> None:
         if not (isinstance(batch, (int, np.integer)) and batch >= 1):
             raise ValueError(f"batch must be an int >= 1, got {batch!r}")
@@ -200,7 +202,8 @@ class DriverModel:
         delay_steps = self._c.t_m_s / self.dt_s
         self._delay_int = np.floor(delay_steps).astype(np.int64)
         self._delay_frac = delay_steps - self._delay_int
-        self._n_slots = int(self._delay_int.max()) + 2
+        # max_delay_s sizes the delay line for drivers that `reset_rows` brings in later.
+        self._n_slots = int(max(self._delay_int.max(), math.floor(max_delay_s / self.dt_s))) + 2
         self._rows = np.arange(self.batch)
         self._initialised = False
 
@@ -245,6 +248,52 @@ class DriverModel:
         self._noise = np.empty((self.batch, _NOISE_BLOCK_STEPS))
         self._noise_idx = _NOISE_BLOCK_STEPS
         self._initialised = True
+
+    def reset_rows(self, rows: ArrayLike, params: Sequence[DriverParams], seeds: ArrayLike, x0: ArrayLike,
+                   v_ori_mps: ArrayLike) -> None:  # fmt: skip
+        """Start a new episode for some cars only (a vectorised env's autoreset), each with its own
+        driver and seed; the others go on. Car i then behaves as car 0 of a fresh batch-1 model
+        reset with the same driver, seed and state (the noise stream included)."""
+        if not self._initialised:
+            raise RuntimeError("DriverModel.reset_rows called before reset")
+        idx = np.asarray(rows, dtype=np.int64).reshape(-1)
+        plist = list(params)
+        seed_list = [int(s) for s in np.asarray(seeds, dtype=np.int64).reshape(-1)]
+        if len(plist) != idx.size or len(seed_list) != idx.size:
+            raise ValueError(f"{idx.size} rows need as many params and seeds, got {len(plist)} and {len(seed_list)}")
+        x0 = np.asarray(x0, dtype=np.float64).reshape(idx.size, 6)
+        v_ori = np.broadcast_to(np.asarray(v_ori_mps, dtype=np.float64), (idx.size,))
+        if not (np.all(np.isfinite(x0)) and np.all(np.isfinite(v_ori)) and np.all(v_ori >= 0.0)):
+            raise ValueError("x0 and v_ori_mps must be finite, v_ori_mps >= 0")
+        fresh = DriverModel(plist, idx.size, self.dt_s, self.vh_fn, seed_list, self.torque_limits_nm)
+        if int(fresh._delay_int.max()) + 2 > self._n_slots:
+            raise ValueError(f"T_m up to {max(p.t_m_s for p in plist)} s exceeds the delay line; give max_delay_s")
+        for name in vars(self._c):
+            getattr(self._c, name)[idx] = getattr(fresh._c, name)
+        self._delay_int[idx], self._delay_frac[idx] = fresh._delay_int, fresh._delay_frac
+        if len(self.params) != self.batch:
+            self.params = self.params * self.batch  # one entry per car from now on
+        for k, i in enumerate(idx):
+            self.params[i] = plist[k]
+            self._seeds[i] = seed_list[k]
+        self._lane_xy[idx] = x0[:, :2]
+        self._lane_yaw[idx] = x0[:, 2]
+        self._v_ori[idx] = v_ori
+        self.phase[idx] = Phase.CRUISE
+        self._side[idx] = 0.0
+        self._approach[idx] = 0.0
+        theta0 = np.zeros(idx.size)  # the lane runs through x0 along its heading: eq 16 gives 0 there
+        self._buf[idx, :, 0] = theta0[:, None]
+        self._buf[idx, :, 1] = v_ori[:, None]
+        self._lag_state[idx] = self._c.k_steer[idx] * theta0
+        self._delta_prev[idx] = np.clip(self._lag_state[idx], -self._c.max_steer_rad[idx], self._c.max_steer_rad[idx])
+        self._integral[idx] = 0.0
+        self._vx_prev[idx] = x0[:, 3]
+        # The car's noise stream starts at the current block position: drawing in pieces gives
+        # the same numbers as one block (numpy's generators are sequential).
+        for k, i in enumerate(idx):
+            self._rngs[i] = np.random.default_rng(seed_list[k])
+            self._noise[i, self._noise_idx :] = self._rngs[i].standard_normal(_NOISE_BLOCK_STEPS - self._noise_idx)
 
     def step(self, x: ArrayLike, obstacle: Obstacle, perceived: ArrayLike, cai: ArrayLike) -> DriverStep:
         """One step at the model's dt. `perceived[B]` marks cars whose driver sees the obstacle
