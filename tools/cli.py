@@ -24,6 +24,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     ),
     "replay": ("tools.replay_cli", "run the controller offline on a recorded bus log and diff its outputs"),
     "demo": ("tools.demo_cli", "simulated sudden obstacle: driver alone vs shared control, with a report"),
+    "train-rl": ("training.rl.train_cli", "SAC for the machine action (eqs 31-39): one run or a seed x method sweep"),
+    "eval-rl": ("training.rl.evaluate", "evaluate policies, the Q_h argmin and the driver on the same episodes"),
 }
 
 

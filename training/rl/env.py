@@ -376,24 +376,15 @@ class _Cars:
     def _safety(self, target: F64, delta_d: F64) -> F64:
         """Each car's safety layer; the shield's Q_h rows of all cars that may be ACTIVE this
         tick (intervening, or commanding last tick: a hand-back) in one batch."""
-        n, g = self.n, self._unit_grid.size
-        bounds = [self.layers[i].envelope.angle_bound_rad(float(self.x[i, 3])) for i in range(n)]
+        n = self.n
+        bounds = self.angle_bounds()
         maybe = [i for i in range(n) if bounds[i] is not None and (self.intervening[i] or self.layers[i].mode is Mode.ACTIVE)]
-        rows: dict[int, tuple[F64, F32]] = {}
-        if maybe:
-            cand = np.empty((len(maybe), g + 1))
-            b = np.array([bounds[i] for i in maybe])
-            cand[:, 0] = np.clip(target[maybe], -b, b)
-            cand[:, 1:] = self._unit_grid[None, :] * b[:, None]
-            feats = np.repeat(self.feats[maybe], g + 1, axis=0)
-            torque = np.repeat(self.u_d[maybe, 1], g + 1)
-            q = self.nets.qh(feats, cand.reshape(-1), torque).reshape(len(maybe), g + 1)
-            rows = {i: (cand[k], q[k]) for k, i in enumerate(maybe)}
+        rows = self.shield_rows(target, bounds, maybe)
         applied = delta_d.copy()
         for i in range(n):
             s = self.layers[i].update(
                 armed=True, intervene=bool(self.intervening[i]), faults=0, measured_angle_rad=float(self.measured[i]),
-                vx_mps=float(self.x[i, 3]), target_angle_rad=float(target[i]), q_h=self._qh_fn(i, rows.get(i)),
+                vx_mps=float(self.x[i, 3]), target_angle_rad=float(target[i]), q_h=self.qh_fn(i, rows.get(i)),
             )  # fmt: skip
             if s.mode in (Mode.FAULT, Mode.OFF):
                 self.triggers[i].reset()  # as the controller: a new engagement needs V_h above the threshold
@@ -403,7 +394,27 @@ class _Cars:
                 self.ep_shield[i] += int(bool(s.faults & FaultFlags.SHIELD_ACTIVE))
         return applied
 
-    def _qh_fn(self, i: int, pre: tuple[F64, F32] | None) -> Callable[[F64], Any]:
+    def angle_bounds(self) -> list[float | None]:
+        """The envelope's angle bound of each car at its speed (None: no command admissible)."""
+        return [self.layers[i].envelope.angle_bound_rad(float(self.x[i, 3])) for i in range(self.n)]
+
+    def shield_rows(self, target: F64, bounds: list[float | None], cars: list[int]) -> dict[int, tuple[F64, F32]]:
+        """Q_h at this tick's state and driver torque for the shield's candidates [clip(target),
+        grid * bound] of these cars, one batch; car -> (candidates, Q_h). `qh_fn` checks that the
+        shield asks for exactly these angles."""
+        if not cars:
+            return {}
+        g = self._unit_grid.size
+        cand = np.empty((len(cars), g + 1))
+        b = np.array([bounds[i] for i in cars], dtype=np.float64)
+        cand[:, 0] = np.clip(target[cars], -b, b)
+        cand[:, 1:] = self._unit_grid[None, :] * b[:, None]
+        feats = np.repeat(self.feats[cars], g + 1, axis=0)
+        torque = np.repeat(self.u_d[cars, 1], g + 1)
+        q = self.nets.qh(feats, cand.reshape(-1), torque).reshape(len(cars), g + 1)
+        return {i: (cand[k], q[k]) for k, i in enumerate(cars)}
+
+    def qh_fn(self, i: int, pre: tuple[F64, F32] | None) -> Callable[[F64], Any]:
         def q_h(angles: F64) -> F32:
             if pre is not None and np.array_equal(angles, pre[0]):
                 return pre[1]

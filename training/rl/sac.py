@@ -80,8 +80,9 @@ class Args:
     """actor learning rate (Adam)"""
     q_lr: float = 1e-3
     """critic learning rate (Adam)"""
-    updates_per_step: int = 4
-    """gradient updates of the critics per vector-env step (num_envs transitions)"""
+    updates_per_step: int = 2
+    """gradient updates of the critics per vector-env step (num_envs transitions): 1 per 8 transitions at
+    16 cars, what one core of this machine affords (about 4 ms per update at hidden 128)"""
     policy_frequency: int = 2
     """actor and alpha updates every this many critic updates (delayed, as TD3 and CleanRL)"""
     target_network_frequency: int = 1
@@ -92,8 +93,8 @@ class Args:
     """initial (or, without autotune, fixed) entropy temperature"""
     target_entropy_scale: float = 1.0
     """target entropy = -scale * action dimensions (the SAC default, 1.0)"""
-    hidden: int = 256
-    """units of the two hidden layers of actor and critics"""
+    hidden: int = 128
+    """units of the two hidden layers of actor and critics (a 15-input, 1-output problem; 256 costs 3x)"""
     reach_init: bool = True
     """pre-train the target critics from Q_h (section IV.D); --no-reach-init is the ablation"""
     pretrain_actions: int = 4

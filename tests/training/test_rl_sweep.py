@@ -1,0 +1,46 @@
+"""The seed x method sweep: a local Ray instance and local processes give the same results."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from training.rl.sac import Args
+from training.rl.sweep import run_sweep, sweep_jobs
+
+TIMING = {"wall_s", "sps"}
+
+
+def _tiny(tmp: Path) -> Args:
+    return Args(total_timesteps=480, num_envs=4, learning_starts=240, pretrain_steps=10, pretrain_actions=1,
+                log_every=240, checkpoint_every=480, hidden=16, batch_size=32, updates_per_step=1, out_dir=str(tmp))
+
+
+def _strip(results: list[dict]) -> list[str]:
+    """Everything but the timings, as JSON (NaN compares equal there: no episode ended yet)."""
+    out = []
+    for r in results:
+        r = {k: v for k, v in r.items() if k not in TIMING}
+        r["curve"] = [{k: v for k, v in row.items() if k not in TIMING} for row in r["curve"]]
+        r["args"] = {k: v for k, v in r["args"].items() if k != "out_dir"}
+        out.append(json.dumps(r, sort_keys=True))
+    return out
+
+
+def test_sweep_jobs_one_per_method_and_seed(tmp_path: Path) -> None:
+    jobs = sweep_jobs(_tiny(tmp_path), [1, 2], ["reach", "state"])
+    assert [(j.method, j.seed, j.reach_init) for j in jobs] == [
+        ("reach", 1, True), ("reach", 2, True), ("state", 1, False), ("state", 2, False)]
+    assert len({j.out_dir for j in jobs}) == 4
+
+
+@pytest.mark.slow
+def test_two_run_sweep_on_local_ray_equals_local_processes(tmp_path: Path) -> None:
+    pytest.importorskip("ray")
+    ray_res = run_sweep(_tiny(tmp_path / "ray"), [1, 2], ["reach"], backend="ray", workers=2)
+    proc_res = run_sweep(_tiny(tmp_path / "proc"), [1, 2], ["reach"], backend="process", workers=2)
+    assert len(ray_res) == 2 and _strip(ray_res) == _strip(proc_res)
+    assert _strip(ray_res)[0] != _strip(ray_res)[1]  # the seeds differ
+    assert (tmp_path / "ray" / "reach-s2" / "progress.csv").is_file()
