@@ -68,3 +68,31 @@ def test_sources_meet_the_same_episodes() -> None:
 def test_wilson_interval() -> None:
     lo, hi = wilson_interval(93, 100)
     assert lo == pytest.approx(0.8625, abs=1e-3) and hi == pytest.approx(0.9657, abs=1e-3)
+
+
+def test_reach_labels_follow_qh_of_the_blended_angle() -> None:
+    from controller.geometry import POLICY_FEATURES as F
+    from training.rl.env import _Networks
+    from training.rl.train import reach_labels
+
+    cfg = EnvConfig()
+    nets = _Networks(None)
+    s = np.zeros((3, len(F)))
+    s[:, :8] = [[-30.0, 0.0, 0.0, 12.5, 0.0, 0.0, 8.0, 5.0]] * 3
+    s[:, F.index("gamma")] = [0.0, 1.0, 0.5]
+    s[:, F.index("delta_d_rad")] = 0.1
+    a = np.array([[1.0], [-0.4], [0.6]])
+    u_f = np.array([0.1, -0.2, 0.5 * 0.3 + 0.5 * 0.1])  # gamma 0: the driver's angle whatever the action
+    q = nets.qh(s[:, :8], u_f, np.zeros(3)).astype(np.float64)
+    want = -20.0 / (1.0 + np.exp(-q / 2.0))
+    np.testing.assert_allclose(reach_labels(nets, cfg, s, a), want, rtol=1e-6)
+
+
+def test_train_rl_command_runs_and_exports(tmp_path: Path) -> None:
+    from tools.cli import main
+
+    rc = main(["train-rl", "--total-timesteps", "320", "--num-envs", "4", "--learning-starts", "160",
+               "--pretrain-steps", "5", "--hidden", "16", "--batch-size", "32", "--log-every", "160",
+               "--out-dir", str(tmp_path / "run"), "--no-progress", "--export", str(tmp_path / "models")])
+    assert rc == 0 and (tmp_path / "run" / "summary.json").is_file()
+    assert load_models(tmp_path / "models", require_policy=True).policy is not None
