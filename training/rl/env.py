@@ -93,13 +93,19 @@ class RewardParams(BaseModel):
 class ScenarioRanges(BaseModel):
     """Scenario protocol of section V.A, randomised per episode (uniform in each range).
 
-    The driver model's CAI starts at 0 (the driver has not noticed the obstacle: it cruises) and
-    is drawn from cai_range once V_h enters the detection window [detection_vh, 0]. detection_vh
-    = -15 is the controller's calibration for the shipped V_h network (authority.c_caa = 15: CAA
-    reaches 1 at V_h = -15; vh_activation = -10 is the trigger, Table I's V_h = -10), the
-    paper's window [-15, 0]. With the shipped V_h (models/manifest.json of 2026-12-12, h clipped
-    at -20) that is 35-45 m before the obstacle at 12.5-15 m/s; the episode starts further away
-    (gap_range) so that every car starts outside the window."""
+    "CAI was initialised to 0 and assigned random values within [0.2, 0.9] when V_h fell in the
+    range [-15, 0] ... emulates various levels of urgency, reflecting how drivers detect
+    obstacles": the driver model's CAI is 0 (the driver has not noticed the obstacle and cruises
+    on) until V_h reaches the episode's detection value, drawn uniformly from detection_vh =
+    [-15, 0], and then takes a value drawn from cai. Read so, the moment of detection is the
+    urgency; a fixed early detection would let every driver of this model stop in time (eq 20
+    brakes to a stand once V_h > -3), and the machine would have nothing to do. Table I's
+    evaluation triggers at V_h = -10: detection_vh = (-10, -10). The numbers are on the shipped
+    V_h's scale (models/manifest.json of 2026-12-12, h clipped at -20), the calibration the
+    controller's defaults use: authority.c_caa = 15 (CAA reaches 1 at V_h = -15) and
+    vh_activation = -10 (the machine's trigger). V_h = -15 lies 35-45 m before the obstacle at
+    12.5-15 m/s; the episode starts further away (gap_m), outside the window. The machine sees
+    the obstacle from the start (perception is exact); only the driver's attention is modelled."""
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
@@ -112,7 +118,7 @@ class ScenarioRanges(BaseModel):
     v0_mps: tuple[float, float] = Field((10.0, 15.0), description="initial speed (Table II: 12.5 m/s)")
     mu: tuple[float, float] = Field((0.75, 0.9), description="tire-road friction (Table II)")
     cai: tuple[float, float] = Field((0.2, 0.9), description="driver insight once the obstacle is detected")
-    detection_vh: float = Field(-15.0, le=0.0, description="V_h at which the driver detects the obstacle")
+    detection_vh: tuple[float, float] = Field((-15.0, 0.0), description="V_h at which the driver detects the obstacle")
     t_m_s: tuple[float, float] = ROBUSTNESS_RANGES["t_m_s"]
     k_lambda: tuple[float, float] = ROBUSTNESS_RANGES["k_lambda"]
     sigma_rad: tuple[float, float] = ROBUSTNESS_RANGES["sigma_rad"]
@@ -173,6 +179,7 @@ class Episode(NamedTuple):
     scenario: ScenarioParams
     driver: DriverParams
     cai: float
+    detection_vh: float
     driver_seed: int
 
 
@@ -189,7 +196,7 @@ def draw_episode(rng: np.random.Generator, r: ScenarioRanges) -> Episode:
     )  # fmt: skip
     driver = DriverParams(t_m_s=u(r.t_m_s), k_lambda=u(r.k_lambda), sigma_rad=u(r.sigma_rad),
                           preferred_side="left" if rng.random() < 0.5 else "right")
-    return Episode(scenario, driver, u(r.cai), int(rng.integers(0, 2**31 - 1)))
+    return Episode(scenario, driver, u(r.cai), u(r.detection_vh), int(rng.integers(0, 2**31 - 1)))
 
 
 class _Networks:
@@ -242,6 +249,7 @@ class _Cars:
         self.tick = np.zeros(n, dtype=np.int64)
         self.cai_driver = np.zeros(n)  # the driver model's insight: 0 until detection
         self.cai_drawn = np.zeros(n)
+        self.detection_vh = np.zeros(n)
         self.perceived = np.zeros(n, dtype=bool)
         self.measured = np.zeros(n)
         self.u_m_prev = np.zeros(n)
@@ -290,6 +298,7 @@ class _Cars:
         self.driver.reset_rows(rows, [e.driver for e in eps], [e.driver_seed for e in eps], x0, x0[:, 3])
         self.tick[rows] = 0
         self.cai_drawn[rows] = [e.cai for e in eps]
+        self.detection_vh[rows] = [e.detection_vh for e in eps]
         self.cai_driver[rows] = 0.0
         self.perceived[rows] = False
         self.measured[rows] = 0.0  # straight ahead on the lane centre
@@ -348,7 +357,7 @@ class _Cars:
         obstacle = self.scen.obstacle(self.tick * DT_S)
         self.feats = vh_features(self.x, obstacle.xy_m, obstacle.yaw_rad, obstacle.a_m, obstacle.b_m)
         self.vh = self.nets.vh(self.feats).astype(np.float64)
-        detected = self.scen.event(self.tick * DT_S, self.x, obstacle) & (self.vh >= self.config.scenario.detection_vh)
+        detected = self.scen.event(self.tick * DT_S, self.x, obstacle) & (self.vh >= self.detection_vh)
         newly = detected & ~self.perceived
         self.perceived |= newly
         self.cai_driver = np.where(self.perceived, self.cai_drawn, 0.0)
@@ -432,7 +441,7 @@ class _Cars:
             "cars_entry": bool(self.ep_cars[i]), "collided": bool(self.ep_collided[i]),
             "vh_max": float(self.ep_vh_max[i]), "progress_m": float(self.x[i, 0] - self.x_r[i]),
             "active_ticks": int(self.ep_active[i]), "shield_ticks": int(self.ep_shield[i]),
-            "cai": e.cai, "mu": e.scenario.mu, "v0_mps": e.scenario.v0_mps, "t_m_s": e.driver.t_m_s,
+            "cai": e.cai, "detection_vh": e.detection_vh, "mu": e.scenario.mu, "v0_mps": e.scenario.v0_mps, "t_m_s": e.driver.t_m_s,
             "k_lambda": e.driver.k_lambda,
         }  # fmt: skip
 

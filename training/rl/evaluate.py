@@ -127,6 +127,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--episodes-per-car", type=int, default=4)
     parser.add_argument("--seed", type=int, default=10_000, help="car i uses seed + i (disjoint from training seeds)")
     parser.add_argument("--cai", type=float, help="fix the driver's CAI (Table I: 0.3, 0.7); default U[0.2, 0.9]")
+    parser.add_argument("--detection-vh", type=float, help="fix the V_h at which the driver detects (Table I: -10); "
+                        "default U[-15, 0]")
     parser.add_argument("--scenario", default="sudden_obstacle", choices=["sudden_obstacle", "lead_braking"])
     parser.add_argument("--models-dir", help="V_h/Q_h of the env (default: shipped)")
     parser.add_argument("--out", type=Path, required=True, help="writes OUT.md and OUT.json")
@@ -138,6 +140,8 @@ def main(ns: argparse.Namespace) -> int:
     scenario: dict[str, Any] = {"kind": ns.scenario}
     if ns.cai is not None:
         scenario["cai"] = (ns.cai, ns.cai)
+    if ns.detection_vh is not None:
+        scenario["detection_vh"] = (ns.detection_vh, ns.detection_vh)
     config = EnvConfig(models_dir=ns.models_dir, scenario=scenario)
     results = {s: evaluate(resolve(s, config), config, ns.cars, ns.episodes_per_car, ns.seed, progress=True)
                for s in ns.source}  # fmt: skip
