@@ -44,6 +44,7 @@ from gymnasium.vector import AutoresetMode
 from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from controller.can.codec import CanCodec
 from controller.authority import AuthorityParams, InterventionTrigger, allocate, blend
 from controller.geometry import POLICY_FEATURES, VH_FEATURES, h_ellipse, vh_features
 from controller.models import load_models
@@ -240,8 +241,11 @@ class _Cars:
         self.rngs: list[np.random.Generator] = [np.random.default_rng() for _ in range(n)]
         self.episodes: list[Episode | None] = [None] * n
         first = draw_episode(np.random.default_rng(0), r)
-        self.driver = DriverModel([first.driver] * n, n, DT_S, self._cached_vh, [0] * n,
-                                  (-self.vp.max_brake_torque_nm, self.vp.max_drive_torque_nm),
+        torque = CanCodec().spec("DRIVER_Input").signals["torque_d_nm"]
+        # The driver cannot demand more than the CAN contract carries (as tools/vsim): the car and
+        # the controller's Q_h get the same torque.
+        limits = (max(-self.vp.max_brake_torque_nm, torque.minimum), min(self.vp.max_drive_torque_nm, torque.maximum))
+        self.driver = DriverModel([first.driver] * n, n, DT_S, self._cached_vh, [0] * n, limits,
                                   max_delay_s=r.t_m_s[1])  # fmt: skip
         self.driver.reset(np.zeros((n, 6)), np.full(n, first.scenario.v0_mps))
         self.scen: ScenarioBatch | None = None
