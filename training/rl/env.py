@@ -35,6 +35,7 @@ Rewards (eqs 33-37) and the constants: `RewardParams`. Scenario protocol: `Scena
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from typing import Any, Literal, NamedTuple
 
@@ -267,6 +268,10 @@ class _Cars:
         self.ep_shield = np.zeros(n, dtype=np.int64)
         self.ep_active = np.zeros(n, dtype=np.int64)
         self.ep_vh_max = np.full(n, -np.inf)
+        self.ep_change_rad = np.zeros(n)  # sum |delta_f - delta_d| after the driver's detection (M.N.S.A.D.)
+        self.ep_driver_rad = np.zeros(n)  # sum |delta_d| after it
+        self.ep_x_detect = np.full(n, np.nan)  # X at the detection (M.F.D.)
+        self.ep_x_max = np.full(n, -np.inf)
         # the pending tick's controller quantities (computed with the observation)
         self.feats = np.zeros((n, _N_STATE))
         self.vh = np.zeros(n)
@@ -316,6 +321,10 @@ class _Cars:
         for a in (self.ep_return, self.ep_cars, self.ep_collided, self.ep_shield, self.ep_active):
             a[rows] = 0
         self.ep_vh_max[rows] = -np.inf
+        self.ep_change_rad[rows] = 0.0
+        self.ep_driver_rad[rows] = 0.0
+        self.ep_x_detect[rows] = np.nan
+        self.ep_x_max[rows] = -np.inf
         self._controller_inputs(rows)
 
     def _controller_inputs(self, rows: NDArray[np.int64] | slice) -> None:
@@ -351,6 +360,9 @@ class _Cars:
         gamma = self.gamma.copy()
         target = np.where(self.intervening, blend(gamma, u_m, delta_d), delta_d)
         applied = self._safety(target, delta_d)
+        after = self.perceived  # this tick's angles count once the driver has detected the obstacle
+        self.ep_change_rad += np.where(after, np.abs(applied - delta_d), 0.0)
+        self.ep_driver_rad += np.where(after, np.abs(delta_d), 0.0)
         self.x = vehicle.step(self.x, np.stack([applied, torque_d], axis=-1), self.vp, DT_S, mu=self.scen.mu)
         self.measured = applied
         u_m_prev = self.u_m_prev.copy()
@@ -364,6 +376,8 @@ class _Cars:
         detected = self.scen.event(self.tick * DT_S, self.x, obstacle) & (self.vh >= self.detection_vh)
         newly = detected & ~self.perceived
         self.perceived |= newly
+        self.ep_x_detect = np.where(newly, self.x[:, 0], self.ep_x_detect)
+        self.ep_x_max = np.where(self.perceived, np.maximum(self.ep_x_max, self.x[:, 0]), self.ep_x_max)
         self.cai_driver = np.where(self.perceived, self.cai_drawn, 0.0)
         ds = self.driver.step(self.x, obstacle, self.perceived, self.cai_driver)  # V_h from the cache above
         self.u_d = ds.u_d
@@ -444,7 +458,11 @@ class _Cars:
             "success": bool(not (self.ep_cars[i] or self.ep_collided[i])),
             "cars_entry": bool(self.ep_cars[i]), "collided": bool(self.ep_collided[i]),
             "vh_max": float(self.ep_vh_max[i]), "progress_m": float(self.x[i, 0] - self.x_r[i]),
-            "active_ticks": int(self.ep_active[i]), "shield_ticks": int(self.ep_shield[i]),
+            "active_ticks": int(self.ep_active[i]),
+            # the project's M.N.S.A.D. (tools/vsim/summary.py): sum |delta_f - delta_d| / sum |delta_d| after
+            # the detection; M.F.D.: the largest forward distance after it (the lane is +X). NaN without one.
+            "mnsad": float(self.ep_change_rad[i] / self.ep_driver_rad[i]) if self.ep_driver_rad[i] > 0 else math.nan,
+            "mfd_m": float(self.ep_x_max[i] - self.ep_x_detect[i]), "shield_ticks": int(self.ep_shield[i]),
             "cai": e.cai, "detection_vh": e.detection_vh, "mu": e.scenario.mu, "v0_mps": e.scenario.v0_mps, "t_m_s": e.driver.t_m_s,
             "k_lambda": e.driver.k_lambda,
         }  # fmt: skip

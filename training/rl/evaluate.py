@@ -93,10 +93,16 @@ def evaluate(source: Source, config: EnvConfig, cars: int, episodes_per_car: int
         "cars_entries": sum(e["cars_entry"] for e in eps), "collisions": sum(e["collided"] for e in eps),
         "mean_return": float(np.mean([e["return"] for e in eps])),
         "mean_progress_m": float(np.mean([e["progress_m"] for e in eps])),
+        "mnsad_mean": _nanmean([e["mnsad"] for e in eps]), "mfd_mean_m": _nanmean([e["mfd_m"] for e in eps]),
         "active_share": float(sum(e["active_ticks"] for e in eps) / sum(e["length"] for e in eps)),
         "shield_ticks": sum(e["shield_ticks"] for e in eps),
     }  # fmt: skip
     return {"metrics": metrics, "episodes": eps}
+
+
+def _nanmean(values: list[float]) -> float:
+    v = np.asarray(values, dtype=np.float64)
+    return float(np.nanmean(v)) if np.isfinite(v).any() else math.nan
 
 
 def resolve(spec: str, config: EnvConfig) -> Source:
@@ -111,12 +117,13 @@ def resolve(spec: str, config: EnvConfig) -> Source:
 
 def markdown(results: dict[str, dict[str, Any]], command: str) -> str:
     lines = [f"Command: `{command}`", "", "| source | episodes | success (95 % CI) | CARS entries | collisions | "
-             "mean return | mean X_t - X_r [m] | active share |", "|---|---|---|---|---|---|---|---|"]  # fmt: skip
+             "M.N.S.A.D. | M.F.D. [m] | mean return | mean X_t - X_r [m] | active share |",
+             "|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
     for name, r in results.items():
         m = r["metrics"]
         lo, hi = m["success_ci95"]
         lines.append(f"| {name} | {m['episodes']} | {100 * m['success_rate']:.1f} % ({100 * lo:.1f}-{100 * hi:.1f}) | "
-                     f"{m['cars_entries']} | {m['collisions']} | {m['mean_return']:.2f} | {m['mean_progress_m']:.1f} | "
+                     f"{m['cars_entries']} | {m['collisions']} | {m['mnsad_mean']:.3f} | {m['mfd_mean_m']:.1f} | {m['mean_return']:.2f} | {m['mean_progress_m']:.1f} | "
                      f"{m['active_share']:.3f} |")  # fmt: skip
     return "\n".join(lines) + "\n"
 
