@@ -121,3 +121,18 @@ def test_driver_reset_rows_equals_a_fresh_driver() -> None:
         a = drv.step(xs, obst, np.ones(n, dtype=bool), np.full(n, 0.5))
         b = fresh.step(xs[1:2], Obstacle(*(v[1:2] for v in obst)), np.ones(1, dtype=bool), np.full(1, 0.5))
         np.testing.assert_array_equal(a.u_d[1], b.u_d[0])
+
+
+def test_lead_braking_scenario_moves_the_obstacle() -> None:
+    env = ReachSteerEnv(EnvConfig(scenario={"kind": "lead_braking", "gap_m": (20.0, 20.0), "duration_s": 3.0}))
+    env.reset(seed=2)
+    cars = env.cars
+    lead_x = [float(cars.scen.obstacle(cars.tick * 0.01).xy_m[0, 0])]
+    while True:
+        _, _, term, trunc, info = env.step(np.array([0.0], dtype=np.float32))
+        lead_x.append(float(cars.scen.obstacle(cars.tick * 0.01).xy_m[0, 0]))
+        if term or trunc:
+            break
+    moves = np.diff(lead_x)
+    assert moves[0] > 0.1 and moves[-1] < 0.5 * moves[0]  # drives at v0, then brakes
+    assert "episode" in info
