@@ -136,3 +136,15 @@ def test_lead_braking_scenario_moves_the_obstacle() -> None:
     moves = np.diff(lead_x)
     assert moves[0] > 0.1 and moves[-1] < 0.5 * moves[0]  # drives at v0, then brakes
     assert "episode" in info
+
+
+def test_baseline_observations() -> None:
+    from training.rl.env import potential_risk
+
+    for method, n in (("state", 11), ("potential", 12)):
+        env = ReachSteerEnv(EnvConfig(method=method))
+        obs, _ = env.reset(seed=1)
+        assert obs.shape == (n,) == env.observation_space.shape
+        assert len(OBSERVATION_FEATURES[method]) == n and "vh" not in OBSERVATION_FEATURES[method]
+    edge = np.array([[8.0, 0.0, 0, 0, 0, 0, 8.0, 5.0], [0.0, 10.0, 0, 0, 0, 0, 8.0, 5.0]])
+    np.testing.assert_allclose(potential_risk(edge), [1.0, np.exp(-3.0)])  # h = 0 at the edge, -3 at y = 2b
