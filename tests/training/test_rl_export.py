@@ -94,5 +94,16 @@ def test_train_rl_command_runs_and_exports(tmp_path: Path) -> None:
     rc = main(["train-rl", "--total-timesteps", "320", "--num-envs", "4", "--learning-starts", "160",
                "--pretrain-steps", "5", "--hidden", "16", "--batch-size", "32", "--log-every", "160",
                "--out-dir", str(tmp_path / "run"), "--no-progress", "--export", str(tmp_path / "models")])
-    assert rc == 0 and (tmp_path / "run" / "summary.json").is_file()
+    assert rc == 0 and (tmp_path / "run" / "summary.json").is_file() and (tmp_path / "run" / "learning_curve.png").is_file()
     assert load_models(tmp_path / "models", require_policy=True).policy is not None
+
+
+def test_learning_curves_mean_and_standard_error(tmp_path: Path) -> None:
+    from training.rl.plots import learning_curves
+
+    def run(method: str, seed: int, offset: float) -> dict:
+        curve = [{"episodes": 10 * k, "episodic_return": -50.0 + 5 * k + offset} for k in range(1, 6)]
+        return {"args": {"method": method, "seed": seed}, "curve": curve}
+
+    out = learning_curves([run("reach", 1, 0.0), run("reach", 2, 2.0), run("state", 1, -3.0)], tmp_path / "f8.png")
+    assert out.stat().st_size > 1000

@@ -54,6 +54,9 @@ def main(ns: argparse.Namespace) -> int:
                             address=ns.address, workers=ns.workers)  # fmt: skip
         out = Path(args.out_dir) / "sweep.json"
         out.write_text(json.dumps(results, indent=2) + "\n")
+        from training.rl.plots import learning_curves
+
+        learning_curves(results, Path(args.out_dir) / "learning_curves.png")
         log.info("sweep_done", runs=len(results), summary=str(out))
         return 0
     from training.rl.train import run, summary
@@ -61,6 +64,9 @@ def main(ns: argparse.Namespace) -> int:
     res = run(args)
     s = summary(args, res)
     Path(args.out_dir, "summary.json").write_text(json.dumps(s, indent=2) + "\n")
+    from training.rl.plots import learning_curves
+
+    learning_curves([s], Path(args.out_dir) / "learning_curve.png")
     if ns.export is not None:
         from training.rl.export import export_policy
 
