@@ -36,6 +36,9 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "train-rl": ("training.rl.train_cli", "SAC for the machine action (eqs 31-39): one run or a seed x method sweep"),
     "eval-rl": ("training.rl.evaluate", "evaluate policies, the Q_h argmin and the driver on the same episodes"),
 }
+# Commands whose extra is larger than the one of the first missing module they meet (the RL
+# commands import torch and numba before gymnasium): the line names the extra that is enough.
+COMMAND_EXTRA: dict[str, str] = {"train-rl": "rl", "eval-rl": "rl"}
 
 
 def _build_parser(argv: list[str]) -> argparse.ArgumentParser:
@@ -68,6 +71,7 @@ def main(argv: list[str] | None = None) -> int:
         if extra is None:
             raise
         command = next((a for a in argv if not a.startswith("-")), "")
+        extra = COMMAND_EXTRA.get(command, extra)
         print(f"reachsteer {command}: {needs_extra(extra)} ({e.name} is not installed)", file=sys.stderr)
         return EX_MISSING_EXTRA
 

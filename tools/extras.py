@@ -11,6 +11,8 @@ EXTRA_OF_MODULE: dict[str, str] = {
     "torch": "train",
     "onnx": "train",
     "asammdf": "mf4",
+    "gymnasium": "rl",
+    "ray": "rl",
 }
 
 

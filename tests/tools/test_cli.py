@@ -4,6 +4,7 @@ naming the extra to install (exit status 2), never with a traceback."""
 
 from __future__ import annotations
 
+import shutil
 import subprocess
 import sys
 import tomllib
@@ -33,6 +34,9 @@ CASES: dict[str, tuple[list[str], str | None]] = {
     "train-reach": (["--dataset", "ds"], "train"),
     "validate-reach": (["--out", "v", "--quiet"], "sim"),
     "demo": (["--out", "demo"], "sim"),
+    "calibrate": (["--models", "m", "--no-deploy"], "sim"),  # m: a copy of the shipped models (below)
+    "train-rl": (["--total-timesteps", "10", "--out-dir", "rl"], "rl"),
+    "eval-rl": (["--source", "argmin", "--cars", "1", "--episodes-per-car", "1"], "rl"),
 }
 
 
@@ -43,11 +47,14 @@ def test_every_command_is_covered() -> None:
 @pytest.mark.parametrize("command", sorted(CASES))
 def test_a_missing_extra_is_one_line_naming_it(tmp_path: Path, command: str) -> None:
     args, extra = CASES[command]
+    if command == "calibrate":  # reaches the oracle (numba) before it writes anything
+        shutil.copytree(REPO / "models", tmp_path / "m")
     proc, seen = _command(tmp_path, [command, *args])
     assert proc.returncode == cli.EX_MISSING_EXTRA, proc.stderr
     assert proc.stderr.splitlines() == [proc.stderr.strip()]  # one line, no traceback
     assert proc.stderr.startswith(f"reachsteer {command}: needs the [{extra}] extra: pip install 'reachsteer[{extra}]'")
-    assert len(seen["refused"]) == 1 and EXTRA_OF_MODULE[seen["refused"][0]] == extra and seen["loaded"] == []
+    assert len(seen["refused"]) == 1 and seen["loaded"] == []
+    assert cli.COMMAND_EXTRA.get(command, EXTRA_OF_MODULE[seen["refused"][0]]) == extra
 
 
 def test_replay_runs_without_the_extras_and_skips_only_the_plots(tmp_path: Path) -> None:

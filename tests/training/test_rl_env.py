@@ -108,7 +108,7 @@ def test_driver_reset_rows_equals_a_fresh_driver() -> None:
     x = np.zeros((n, 6))
     x[:, 3] = 12.0
     drv.reset(x, 12.0)
-    obst = Obstacle(np.tile([40.0, 0.5], (n, 1)), np.zeros(n), np.full(n, 8.0), np.full(n, 5.0))
+    obst = Obstacle(np.tile([40.0, 0.5], (n, 1)), np.zeros(n), np.full(n, 8.0), np.full(n, 5.0), np.zeros(n))
     for _ in range(37):  # an odd position in the noise block
         drv.step(x, obst, np.ones(n, dtype=bool), np.full(n, 0.5))
     new = DriverParams(t_m_s=0.6, k_lambda=20.0, sigma_rad=0.01)

@@ -83,7 +83,8 @@ def test_reach_labels_follow_qh_of_the_blended_angle() -> None:
     s[:, F.index("delta_d_rad")] = 0.1
     a = np.array([[1.0], [-0.4], [0.6]])
     u_f = np.array([0.1, -0.2, 0.5 * 0.3 + 0.5 * 0.1])  # gamma 0: the driver's angle whatever the action
-    q = nets.qh(s[:, :8], u_f, np.zeros(3)).astype(np.float64)
+    x = np.column_stack([s[:, :8], np.zeros(3), np.full(3, 0.85)])  # a static obstacle, nominal friction
+    q = nets.qh(x, u_f, np.zeros(3))
     want = -20.0 / (1.0 + np.exp(-q / 2.0))
     np.testing.assert_allclose(reach_labels(nets, cfg, s, a), want, rtol=1e-6)
 

@@ -183,10 +183,14 @@ def main(args: argparse.Namespace) -> int:
 
     log = structlog.get_logger("reachsteer.calibrate")
     models_dir = Path(args.models)
-    manifest = load_manifest(models_dir / MANIFEST_NAME)
-    net = Network("vh", models_dir / manifest.vh.file, manifest.vh)
-    cfg = CalibrationConfig()
-    cal = calibrate(lambda f: net.evaluate(f, VH_FEATURES), cfg)
+    try:
+        manifest = load_manifest(models_dir / MANIFEST_NAME)
+        net = Network("vh", models_dir / manifest.vh.file, manifest.vh)
+        cfg = CalibrationConfig()
+        cal = calibrate(lambda f: net.evaluate(f, VH_FEATURES), cfg)
+    except ValueError as e:  # ManifestError and a V_h that does not rise along the approach
+        log.error("calibrate_failed", error=str(e))
+        return 2
     cal["vh_sha256"] = manifest.vh.sha256
     cal["qh_sha256"] = manifest.qh.sha256
     if not args.no_oracle:

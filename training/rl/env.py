@@ -47,7 +47,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from controller.can.codec import CanCodec
 from controller.authority import AuthorityParams, InterventionTrigger, allocate, blend
-from controller.geometry import POLICY_FEATURES, VH_FEATURES, h_ellipse, vh_features
+from controller.geometry import POLICY_FEATURES, POSE_FEATURES, QH_FEATURES, VH_FEATURES, h_ellipse, vh_features
 from controller.models import load_models
 from controller.resources import models_dir as default_models_dir
 from controller.safety import FaultFlags, Mode, SafetyConfig, SafetyLayer
@@ -60,8 +60,10 @@ F32 = NDArray[np.float32]
 Method = Literal["reach", "state", "potential"]
 DT_S = 0.01  # the controller's loop period (controller.config.LoopConfig.period_s default)
 
-_N_STATE = len(VH_FEATURES)
-_STATE_FEATURES = VH_FEATURES + ("delta_d_rad", "torque_d_nm", "u_m_prev_rad")
+# The cars carry the V_h inputs (VH_FEATURES: pose, obstacle velocity, friction); each network takes
+# its own columns by name. Observations carry the obstacle-frame pose (POSE_FEATURES), as eq 31.
+_N_POSE = len(POSE_FEATURES)
+_STATE_FEATURES = POSE_FEATURES + ("delta_d_rad", "torque_d_nm", "u_m_prev_rad")
 # Observation feature names per method; "reach" is the controller's policy contract.
 OBSERVATION_FEATURES: dict[str, tuple[str, ...]] = {
     "reach": POLICY_FEATURES,
@@ -209,17 +211,14 @@ class _Networks:
         models = load_models(models_dir or default_models_dir(), require_policy=False)
         self._vh, self._qh = models.vh, models.qh
         self.directory = models.directory
+        self.models = models  # the calibrated authority thresholds come with the networks (Models.authority)
 
-    def vh(self, features: F64) -> F32:
-        x = np.ascontiguousarray(features, dtype=np.float32)
-        return self._vh.session.run(None, {self._vh.entry.input_name: x})[0][:, 0]
+    def vh(self, features: F64) -> F64:
+        """V_h of VH_FEATURES rows (an older network takes its subset of the columns)."""
+        return self._vh.evaluate(features, VH_FEATURES)
 
-    def qh(self, features: F64, delta_f_rad: F64, torque_nm: F64) -> F32:
-        x = np.empty((features.shape[0], _N_STATE + 2), dtype=np.float32)
-        x[:, :_N_STATE] = features
-        x[:, _N_STATE] = delta_f_rad
-        x[:, _N_STATE + 1] = torque_nm
-        return self._qh.session.run(None, {self._qh.entry.input_name: x})[0][:, 0]
+    def qh(self, features: F64, delta_f_rad: F64, torque_nm: F64) -> F64:
+        return self._qh.evaluate(np.column_stack([features, delta_f_rad, torque_nm]), QH_FEATURES)
 
 
 class _Cars:
@@ -260,7 +259,10 @@ class _Cars:
         self.u_m_prev = np.zeros(n)
         self.u_d = np.zeros((n, 2))
         self.x_r = np.zeros(n)
-        self.triggers = [InterventionTrigger(config.authority) for _ in range(n)]
+        # the controller's authority: the configuration, with these networks' calibrated thresholds
+        # wherever it sets none (controller.models.Models.authority), as the loop does
+        self.authority: AuthorityParams = self.nets.models.authority(config.authority)
+        self.triggers = [InterventionTrigger(self.authority) for _ in range(n)]
         self.layers: list[SafetyLayer] = [self._new_layer() for _ in range(n)]
         self.ep_return = np.zeros(n)
         self.ep_cars = np.zeros(n, dtype=bool)
@@ -273,7 +275,7 @@ class _Cars:
         self.ep_x_detect = np.full(n, np.nan)  # X at the detection (M.F.D.)
         self.ep_x_max = np.full(n, -np.inf)
         # the pending tick's controller quantities (computed with the observation)
-        self.feats = np.zeros((n, _N_STATE))
+        self.feats = np.zeros((n, len(VH_FEATURES)))
         self.vh = np.zeros(n)
         self.qh_d = np.zeros(n)
         self.caa = np.zeros(n)
@@ -305,6 +307,7 @@ class _Cars:
         x0 = self.scen.initial_state()[rows]
         self.x[rows] = x0
         self.driver.reset_rows(rows, [e.driver for e in eps], [e.driver_seed for e in eps], x0, x0[:, 3])
+        self.driver.friction_mu[rows] = self.scen.mu[rows]  # the driver's V_h is told the episode's friction
         self.tick[rows] = 0
         self.cai_drawn[rows] = [e.cai for e in eps]
         self.detection_vh[rows] = [e.detection_vh for e in eps]
@@ -316,7 +319,7 @@ class _Cars:
         obstacle = self.scen.obstacle(0.0)
         self.x_r[rows] = obstacle.xy_m[rows, 0] + obstacle.a_m[rows]  # X_r: the obstacle's far edge at t = 0
         for i in rows:
-            self.triggers[i] = InterventionTrigger(self.config.authority)
+            self.triggers[i] = InterventionTrigger(self.authority)
             self.layers[i] = self._new_layer()
         for a in (self.ep_return, self.ep_cars, self.ep_collided, self.ep_shield, self.ep_active):
             a[rows] = 0
@@ -332,22 +335,24 @@ class _Cars:
         assert self.scen is not None
         obstacle = self.scen.obstacle(self.tick * DT_S)
         self.feats[rows] = vh_features(self.x[rows], obstacle.xy_m[rows], obstacle.yaw_rad[rows],
-                                       obstacle.a_m[rows], obstacle.b_m[rows])  # fmt: skip
+                                       obstacle.a_m[rows], obstacle.b_m[rows],
+                                       obstacle_vx_mps=np.broadcast_to(obstacle.vx_mps, (self.n,))[rows],
+                                       friction_mu=self.scen.mu[rows])  # fmt: skip
         self.vh[rows] = self.nets.vh(self.feats[rows])
         idx = np.arange(self.n)[rows]
         for i in idx:
             self.intervening[i] = self.triggers[i].update(float(self.vh[i]))
         self.qh_d[rows] = self.nets.qh(self.feats[rows], self.u_d[rows, 0], self.u_d[rows, 1])
-        caa, cai, gamma = allocate(self.vh[rows], self.qh_d[rows], self.config.authority, self.intervening[rows])
+        caa, cai, gamma = allocate(self.vh[rows], self.qh_d[rows], self.authority, self.intervening[rows])
         self.caa[rows], self.cai[rows], self.gamma[rows] = caa, cai, gamma
 
     def observation(self) -> F32:
-        cols = [self.feats]
+        cols = [self.feats[:, :_N_POSE]]
         if self.config.method == "reach":
             cols.append(np.stack([self.vh, self.caa, self.cai, self.gamma], axis=-1))
         cols.append(np.stack([self.u_d[:, 0], self.u_d[:, 1], self.u_m_prev], axis=-1))
         if self.config.method == "potential":
-            cols.append(potential_risk(self.feats)[:, None])
+            cols.append(potential_risk(self.feats[:, :_N_POSE])[:, None])
         return np.concatenate(cols, axis=-1).astype(np.float32)
 
     def step(self, action: NDArray[np.floating]) -> tuple[F64, NDArray[np.bool_], NDArray[np.bool_], RewardTerms]:
@@ -371,7 +376,8 @@ class _Cars:
 
         # the next tick: perception latch, driver, controller inputs
         obstacle = self.scen.obstacle(self.tick * DT_S)
-        self.feats = vh_features(self.x, obstacle.xy_m, obstacle.yaw_rad, obstacle.a_m, obstacle.b_m)
+        self.feats = vh_features(self.x, obstacle.xy_m, obstacle.yaw_rad, obstacle.a_m, obstacle.b_m,
+                                 obstacle_vx_mps=obstacle.vx_mps, friction_mu=self.scen.mu)
         self.vh = self.nets.vh(self.feats).astype(np.float64)
         detected = self.scen.event(self.tick * DT_S, self.x, obstacle) & (self.vh >= self.detection_vh)
         newly = detected & ~self.perceived
@@ -384,7 +390,7 @@ class _Cars:
         for i in range(self.n):
             self.intervening[i] = self.triggers[i].update(float(self.vh[i]))
         self.qh_d = self.nets.qh(self.feats, self.u_d[:, 0], self.u_d[:, 1]).astype(np.float64)
-        self.caa, self.cai, self.gamma = allocate(self.vh, self.qh_d, self.config.authority, self.intervening)
+        self.caa, self.cai, self.gamma = allocate(self.vh, self.qh_d, self.authority, self.intervening)
 
         h = h_ellipse(self.feats[:, 0], self.feats[:, 1], self.feats[:, 6], self.feats[:, 7])
         cars_entry = self.vh > 0.0

@@ -52,16 +52,17 @@ def export_policy_onnx(actor: Actor, scale_rad: float, path: Path) -> float:
 
 def export_policy(actor: Actor, args: Args, out_dir: Path | str, metrics: dict[str, float] | None = None,
                   recipe: str | None = None) -> Path:  # fmt: skip
-    """policy.onnx + manifest.json (with the source folder's V_h and Q_h) into out_dir."""
+    """policy.onnx + manifest.json (with the source folder's V_h, Q_h and calibration) into out_dir."""
     if args.method != "reach":
         raise ValueError(f"only the 'reach' policy takes the controller's POLICY_FEATURES, not {args.method!r}")
     out_dir = Path(out_dir)
     src = Path(args.models_dir) if args.models_dir else shipped_models_dir()
     manifest = load_manifest(src / MANIFEST_NAME)
     out_dir.mkdir(parents=True, exist_ok=True)
-    if out_dir.resolve() != src.resolve():
-        for entry in (manifest.vh, manifest.qh):
-            shutil.copy2(src / entry.file, out_dir / entry.file)
+    if out_dir.resolve() != src.resolve():  # the manifest is copied whole: every file it names goes along
+        files = [manifest.vh.file, manifest.qh.file] + ([manifest.calibration.file] if manifest.calibration else [])
+        for name in files:
+            shutil.copy2(src / name, out_dir / name)
     cfg = env_config(args)
     path = out_dir / POLICY_FILE
     parity = export_policy_onnx(actor, steering_limit_rad(cfg), path)

@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 
 from controller.authority import blend
-from controller.geometry import POLICY_FEATURES, VH_FEATURES
+from controller.geometry import NOMINAL_FRICTION_MU, POLICY_FEATURES, POSE_FEATURES
 from training.rl.env import EnvConfig, ReachSteerVectorEnv, _Networks, steering_limit_rad
 from training.rl.sac import Agent, Args, CriticInit, TrainResult, pretrain_target_critics, train
 
@@ -27,11 +27,16 @@ def make_vector_env(args: Args) -> ReachSteerVectorEnv:
 
 def reach_labels(nets: _Networks, cfg: EnvConfig, states: np.ndarray, actions: np.ndarray) -> np.ndarray:
     """-k_hc * sigmoid((Q_h(x, u_f) - k_sf2) / d0) for eq 31 states and actions in [-1, 1]:
-    x = s[:8], u_f = blend(gamma, a * max_angle, delta_d) (eq 11), the driver's torque."""
+    x = s[:8], u_f = blend(gamma, a * max_angle, delta_d) (eq 11), the driver's torque. The eq 31
+    state carries no obstacle velocity or friction: the labels take a static obstacle at the
+    nominal friction (what the avoidance data of section IV.D is); a network without those inputs
+    ignores them."""
     p = cfg.reward
     u_m = actions[:, 0].astype(np.float64) * steering_limit_rad(cfg)
     u_f = blend(states[:, _COL("gamma")], u_m, states[:, _COL("delta_d_rad")])
-    q = nets.qh(states[:, : len(VH_FEATURES)], u_f, states[:, _COL("torque_d_nm")]).astype(np.float64)
+    n = len(POSE_FEATURES)
+    x = np.column_stack([states[:, :n], np.zeros(len(states)), np.full(len(states), NOMINAL_FRICTION_MU)])
+    q = nets.qh(x, u_f, states[:, _COL("torque_d_nm")])
     return -p.k_hc / (1.0 + np.exp(-(q - p.k_sf2) / p.d0))
 
 
