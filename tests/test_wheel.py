@@ -46,8 +46,8 @@ def test_every_module_of_the_packages_and_nothing_compiled(wheel: zipfile.ZipFil
 def test_the_shared_data_is_the_dbc_and_the_models(wheel: zipfile.ZipFile) -> None:
     share = [p.relative_to("controller/_share") for p in _names(wheel) if p.parts[:2] == ("controller", "_share")]
     assert {p.parts[0] for p in share} == {"dbc", "models"}
-    assert {str(p) for p in share} == {f"dbc/{f.name}" for f in (REPO / "dbc").iterdir()} | {
-        f"models/{f.name}" for f in (REPO / "models").iterdir()}  # fmt: skip
+    shipped = {str(f.relative_to(REPO).as_posix()) for d in ("dbc", "models") for f in (REPO / d).rglob("*") if f.is_file()}
+    assert {str(p.as_posix()) for p in share} == shipped  # every file, candidates' subfolders too
     manifest = json.loads(wheel.read("controller/_share/models/manifest.json"))
     for role in ("vh", "qh"):
         assert wheel.read(f"controller/_share/models/{manifest[role]['file']}")  # the networks it names
