@@ -24,6 +24,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     ),
     "replay": ("tools.replay_cli", "run the controller offline on a recorded bus log and diff its outputs"),
     "demo": ("tools.demo_cli", "simulated sudden obstacle: driver alone vs shared control, with a report"),
+    "evaluate": ("tools.evaluate.cli", "shared-control harness: driver alone vs shared control over many simulated cases"),
 }
 
 
