@@ -28,15 +28,20 @@ class AuthorityParams(BaseModel):
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
-    alpha_caa: float = Field(0.2, gt=0.0, description="eq 8 sensitivity of CAA to V_h [1/value]")
-    c_caa: float = Field(15.0, ge=0.0, description="eq 8 offset: CAA = 1 at V_h = -c_caa")
+    # Defaults on the shipped networks' V_h scale (docs/shared_control.md, "Scale"): the paper's
+    # window [-15, 0] with its trigger at -10 maps to the shipped V_h by V_paper = 2.5 V_h, so
+    # the paper's c_CAA 15 and alpha 0.2 become 6 and 0.5 (CAA 0.5 at the trigger, 0.25 at the
+    # CARS boundary, as in the paper), and the trigger -10 becomes -4.
+    alpha_caa: float = Field(0.5, gt=0.0, description="eq 8 sensitivity of CAA to V_h [1/value]")
+    c_caa: float = Field(6.0, ge=0.0, description="eq 8 offset: CAA = 1 at V_h = -c_caa")
     k_cai1: float = Field(10.0, gt=0.0, description="eq 10 steepness of s_CAI")
     k_cai2: float = Field(0.5, ge=0.0, le=1.0, description="eq 10 CAI at which s_CAI = 0.5")
     k_caa1: float = Field(10.0, gt=0.0, description="eq 10 steepness of s_CAA")
     k_caa2: float = Field(0.5, ge=0.0, le=1.0, description="eq 10 CAA at which s_CAA = 0.5")
     gamma_min: float = Field(0.1, ge=0.0, le=1.0, description="eq 10 floor of the machine weight while intervening")
     vh_activation: float = Field(
-        -10.0, le=0.0, description="V_h above which the machine intervenes (paper Table I triggers at -10)"
+        -4.0, le=0.0, description="V_h above which the machine may intervene (the paper's -10 on the shipped scale: "
+        "above V_h at detection of every on-path obstacle of the standard scenarios, docs/shared_control.md)"
     )
     vh_release_margin: float = Field(
         1.0,
@@ -45,8 +50,19 @@ class AuthorityParams(BaseModel):
         description="hysteresis: an intervention ends only once V_h falls below vh_activation - vh_release_margin "
         "(docs/safety.md: rides through the V_h dips measured on simulated runs, doubled sensor noise included)",
     )
+    qh_driver_engage: float | None = Field(
+        -2.7, le=0.0, description="the machine intervenes only while the driver's own action is not safe by this "
+        "margin, Q_h(x, u_d) > this (None: on V_h alone, as the paper); docs/shared_control.md derives it"
+    )
+    qh_driver_release: float = Field(
+        0.2, ge=0.0, le=5.0, description="hysteresis: the intervention ends once Q_h(x, u_d) <= qh_driver_engage - this"
+    )
+    cai_q_ref: float = Field(
+        -0.3, le=0.0, description="eq 9's reference: the Q_h level taken as the edge of safety (the paper's 0, the "
+        "CARS boundary, lowered by the least-restrictive filter's margin filter.q_margin)"
+    )
     vh_epsilon: float = Field(
-        1e-3, gt=0.0, description="|V_h| below which CAI is taken as 0: the ratio of eq 9 is meaningless at the CARS boundary"
+        1e-3, gt=0.0, description="CAI is 0 where cai_q_ref - Q_best is below this: even the best action keeps no margin"
     )
 
     @model_validator(mode="after")
@@ -117,9 +133,10 @@ def _caa(xp: _Ops, v: Any, p: AuthorityParams) -> Any:
     return 1.0 / (1.0 + p.alpha_caa * xp.maximum(v + p.c_caa, 0.0))
 
 
-def _cai(xp: _Ops, q: Any, v: Any, p: AuthorityParams) -> Any:
-    defined = (v < -p.vh_epsilon) & (q <= 0.0) & xp.isfinite(q)
-    return xp.minimum(xp.maximum(0.0, xp.ratio(q, v, defined)), 1.0)  # the ratio is never NaN
+def _cai(xp: _Ops, q: Any, best: Any, p: AuthorityParams) -> Any:
+    span = p.cai_q_ref - best
+    defined = (span > p.vh_epsilon) & xp.isfinite(q) & xp.isfinite(span)
+    return xp.minimum(xp.maximum(0.0, xp.ratio(p.cai_q_ref - q, span, defined)), 1.0)  # the ratio is never NaN
 
 
 def _sigmoid(xp: _Ops, z: Any) -> Any:
@@ -142,15 +159,31 @@ def caa(vh: ArrayLike, p: AuthorityParams) -> F64:
     return _result(_caa(xp, v, p))
 
 
-def cai(qh_driver: ArrayLike, vh: ArrayLike, p: AuthorityParams) -> F64:
-    """Collision-avoidance insight, eq 9: Q_h(x, u_d) / V_h(x), clipped to [0, 1].
+def cai(qh_driver: ArrayLike, vh: ArrayLike, p: AuthorityParams, *, q_best: ArrayLike | None = None) -> F64:
+    """Collision-avoidance insight, eq 9, with its two references made explicit:
 
-    0 when the driver's action is itself unsafe (Q_h > 0), when the state is in or at the
-    CARS (V_h > -epsilon, where no driver action has insight left), or on non-finite input.
-    Learned networks can give Q_h slightly below V_h (= min Q_h); the ratio then exceeds 1 and is clipped.
+        CAI = (Q_ref - Q_h(x, u_d)) / (Q_ref - Q_best),  clipped to [0, 1]
+
+    The paper's Q_h(x, u_d) / V_h(x) is this with Q_ref = 0 (the CARS boundary) and Q_best =
+    V_h = min_u Q_h: the share of the best achievable margin to the boundary that the driver's
+    action keeps (1: the best action; 0: an action at or past the boundary). Here Q_ref =
+    cai_q_ref, the boundary lowered by the controller's safety margin, and Q_best is the
+    minimum of Q_h over the steering grid when the loop has it (the shipped Q_h's minimum lies
+    up to 1.5 below its V_h, so the paper's ratio would exceed 1 or, near the CARS, divide two
+    numbers near 0). The denominator is then the margin the best steering still has; it
+    stays well away from 0 as V_h crosses 0 (Q_best < V_h there), far from the obstacle it is
+    large and CAI insensitive to u_d (the paper's property). Where even the best action keeps
+    no margin (Q_ref - Q_best < vh_epsilon: deep in the CARS) CAI is 0, as the paper's rule
+    for Q_h(x, u_d) > 0; also on non-finite input.
     """
     xp, (q, v) = _operands(qh_driver, vh)
-    return _result(_cai(xp, q, v, p))
+    return _result(_cai(xp, q, _best(xp, v, q_best), p))
+
+
+def _best(xp: _Ops, v: Any, q_best: ArrayLike | None) -> Any:
+    if q_best is None:
+        return v
+    return q_best if xp is _Floats else np.asarray(q_best, dtype=np.float64)
 
 
 def gamma(cai_value: ArrayLike, caa_value: ArrayLike, p: AuthorityParams) -> F64:
@@ -168,40 +201,52 @@ def blend(gamma_value: ArrayLike, u_m: ArrayLike, u_d: ArrayLike) -> F64:
     return _result(g * m + (1.0 - g) * d)
 
 
-def allocate(vh: ArrayLike, qh_driver: ArrayLike, p: AuthorityParams, intervening: ArrayLike) -> tuple[F64, F64, F64]:
+def allocate(vh: ArrayLike, qh_driver: ArrayLike, p: AuthorityParams, intervening: ArrayLike, *,
+             q_best: ArrayLike | None = None) -> tuple[F64, F64, F64]:
     """(CAA, CAI, gamma) for the current state. gamma follows eq 10 where `intervening` (the
-    trigger's decision, `InterventionTrigger`) and is 0 (the driver alone) elsewhere;
-    non-finite V_h gives gamma 0, the caller's fault handling decides what happens then."""
+    trigger's decision, `InterventionTrigger`) and is 0 (the driver alone) elsewhere, so it
+    falls to 0, not gamma_min, once the intervention is released; non-finite V_h gives gamma 0,
+    the caller's fault handling decides what happens then. q_best: see `cai`."""
     xp, (v, q) = _operands(vh, qh_driver)
     a = _caa(xp, v, p)
-    i = _cai(xp, q, v, p)
+    i = _cai(xp, q, _best(xp, v, q_best), p)
     on = intervening if xp is _Floats else np.asarray(intervening, dtype=bool)
     g = xp.where(xp.isfinite(v) & on, _gamma(xp, i, a, p), 0.0)
     return _result(a), _result(i), _result(g)
 
 
 class InterventionTrigger:
-    """Whether the machine intervenes, with hysteresis: it starts when V_h rises above
-    vh_activation and ends only when V_h falls below vh_activation - vh_release_margin, so
-    V_h wandering around the threshold does not switch the intervention on and off.
+    """Whether the machine intervenes, with hysteresis on both conditions:
+
+    - V_h: it may start when V_h rises above vh_activation and ends when V_h falls below
+      vh_activation - vh_release_margin, so V_h wandering around the threshold does not switch
+      it on and off;
+    - the driver's own action (with qh_driver_engage set): it starts only while Q_h(x, u_d) >
+      qh_driver_engage (the driver's action is unsafe) and ends once Q_h(x, u_d) <=
+      qh_driver_engage - qh_driver_release: a driver whose own steering is safe is left alone,
+      and gamma returns to 0.
 
     `reset` (after a fault, without an obstacle, on a non-finite V_h) forgets a running
-    intervention: the next one needs V_h above vh_activation again.
+    intervention: the next one needs both conditions again.
     """
 
     def __init__(self, p: AuthorityParams) -> None:
         self._enter = p.vh_activation
         self._leave = p.vh_activation - p.vh_release_margin
+        self._q_enter = p.qh_driver_engage
+        self._q_leave = None if p.qh_driver_engage is None else p.qh_driver_engage - p.qh_driver_release
         self.intervening = False
 
-    def update(self, vh: float) -> bool:
-        """This tick's decision from this tick's V_h."""
+    def update(self, vh: float, qh_driver: float = math.nan) -> bool:
+        """This tick's decision from this tick's V_h and Q_h(x, u_d) (NaN: unknown, counts as unsafe)."""
         if not math.isfinite(vh):
             self.intervening = False
         elif self.intervening:
-            self.intervening = not vh < self._leave
+            released = self._q_leave is not None and qh_driver <= self._q_leave  # False for NaN
+            self.intervening = not (vh < self._leave or released)
         else:
-            self.intervening = vh > self._enter
+            unsafe = self._q_enter is None or not qh_driver <= self._q_enter  # NaN: unsafe
+            self.intervening = vh > self._enter and unsafe
         return self.intervening
 
     def reset(self) -> None:

@@ -14,6 +14,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from controller.authority import AuthorityParams
 from controller.can.monitor import MonitorConfig
+from controller.filter import FilterConfig
 from controller.rt import RealtimeConfig
 from controller.safety.config import SafetyConfig
 from controller.validation import first_error
@@ -69,10 +70,11 @@ class LoopConfig(_Section):
 
 class ModelsConfig(_Section):
     dir: Path | None = Field(None, description="folder with manifest.json; default: the installed models/")
-    action_source: Literal["policy", "reachability"] = Field(
+    action_source: Literal["policy", "reachability", "filter"] = Field(
         "policy",
-        description="machine action u_m: the RL policy, or the argmin of Q_h over the steering grid "
-        "(needs no policy; also the fallback when the policy's output is not finite)",
+        description="machine action u_m: the RL policy, the argmin of Q_h over the steering grid "
+        "(needs no policy; also the fallback when the policy's output is not finite), or the "
+        "least-restrictive reachability filter (controller.filter: the safe angle nearest the driver's)",
     )
 
 
@@ -103,6 +105,7 @@ class ControllerConfig(_Section):
     authority: AuthorityParams = AuthorityParams()
     monitor: MonitorConfig = MonitorConfig()
     safety: SafetyConfig = SafetyConfig()
+    filter: FilterConfig = FilterConfig()
     realtime: RealtimeConfig = RealtimeConfig()
     logging: LoggingConfig = LoggingConfig()
     record: RecordConfig | None = None

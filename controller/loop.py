@@ -5,7 +5,7 @@ fixed rate on absolute deadlines of an injected clock.
 One tick: drain the receive queue (`bus.recv(timeout=0)` until empty, in this thread) ->
 input monitor -> obstacle-frame features -> V_h -> intervention trigger (hysteresis) ->
 Q_h(x, u_d) -> CAA, CAI, gamma (eqs 8-10) -> machine action u_m (policy, or argmin of Q_h
-over the steering grid) -> blend (eq 11) -> safety layer (modes and hand-back, CARS shield,
+over the steering grid, or the least-restrictive filter) -> blend (eq 11) -> safety layer (modes and hand-back, CARS shield,
 shaping from the measured angle, final gate) -> send.
 
 Nothing in a tick raises: an exception anywhere makes the command inactive with the
@@ -29,6 +29,7 @@ from controller.can.codec import CanCodec
 from controller.can.errors import RxFault
 from controller.can.monitor import InputMonitor
 from controller.config import ControllerConfig
+from controller.filter import LeastRestrictiveFilter
 from controller.geometry import VH_FEATURES, vh_features
 from controller.logs import EventLog
 from controller.models import Inference, Models
@@ -113,8 +114,9 @@ class Controller:
         self.safety = SafetyLayer.from_config(config.safety, self.period_s)
         self._authority: AuthorityParams = config.authority
         self._trigger = InterventionTrigger(config.authority)  # the one place the intervention decision lives
-        self._use_policy = config.models.action_source == "policy"
-        if self._use_policy and models.policy is None:
+        self._source = config.models.action_source
+        self._filter = LeastRestrictiveFilter(config.filter)
+        if self._source == "policy" and models.policy is None:
             raise ValueError("models.action_source is 'policy' but no policy network is loaded")
         # The reachability action and the policy fallback: the shield's grid argmin, own buffers.
         self._argmin = CarsShield(config.safety.shield.build())
@@ -268,6 +270,7 @@ class Controller:
         s = self.safety.update(
             armed=armed, intervene=intervene, faults=faults, measured_angle_rad=measured,
             vx_mps=vx, target_angle_rad=target, q_h=q_h,
+            driver_angle_rad=driver["delta_d_rad"] if driver is not None else None,
         )
         if s.mode in (Mode.FAULT, Mode.OFF) or not self._obstacle_present:
             # so does the intervention: after a gap it needs V_h above the threshold again; FAULT
@@ -281,13 +284,13 @@ class Controller:
 
     def _reachability(self, now_s: float, pose: Any, motion: Any, driver: Any, measured: float, faults: int):
         """V_h, Q_h(x, u_d), CAA, CAI, gamma and u_m for a described obstacle and valid inputs;
-        steps the intervention trigger with this tick's V_h.
+        steps the intervention trigger with this tick's V_h and Q_h(x, u_d).
 
-        The reachability action (argmin of Q_h over the steering grid) is computed only while
-        the trigger says intervene (u_m is NaN otherwise); its batch also holds Q_h(x, u_d)
-        when u_d lies inside the envelope, and the shield later reuses its grid rows (the
-        Inference keeps them for this tick's state). The policy runs every tick: it needs
-        its own previous action.
+        One Q_h batch over the steering grid per tick (row 0 is u_d clipped into the envelope):
+        its minimum gives CAI (authority.cai), and while intervening the machine
+        action comes from it: the argmin (reachability), or the least-restrictive filter. The
+        shield later reuses its grid rows (the Inference keeps them for this tick's state).
+        The policy runs every tick: it needs its own previous action.
         """
         ox, oy, oyaw, a, b = self._obstacle  # type: ignore[misc]
         vx = motion["vx_mps"]
@@ -297,27 +300,36 @@ class Controller:
         inf = self.inference
         nan = math.nan
         bound = self.safety.envelope.angle_bound_rad(vx)  # None: too fast for any command
-        best = None
+        grid = q = None
         try:
             inf.set_state(state, torque_d)
             vh = inf.vh()
-            intervening = self._trigger.update(vh)
-            if not self._use_policy and bound is not None and intervening:
-                best = self._argmin.least_unsafe(delta_d, bound, inf.qh_grid)
-                if best.error:
+            if bound is not None:
+                got = self._argmin.evaluate(delta_d, bound, inf.qh_grid)
+                if got is None:
                     return vh, nan, nan, nan, nan, nan, faults | _MODEL_ERROR
-            # row 0 of the argmin's batch is u_d clipped into the envelope
-            inside = best is not None and -bound <= delta_d <= bound  # type: ignore[operator]
-            qh_d = best.q_target if inside else inf.qh(delta_d)  # type: ignore[union-attr]
+                grid, q = got
+            # row 0 of the grid batch is u_d clipped into the envelope
+            qh_d = float(q[0]) if q is not None and -bound <= delta_d <= bound else inf.qh(delta_d)  # type: ignore[operator]
         except Exception as e:
             self.events.add("error", "model_error", now_s, error=repr(e))
             return nan, nan, nan, nan, nan, nan, faults | _MODEL_ERROR
         if not (math.isfinite(vh) and math.isfinite(qh_d)):
             return vh, qh_d, nan, nan, nan, nan, faults | _NONFINITE_OUTPUT
-        caa_a, cai_a, gamma_a = allocate(vh, qh_d, self._authority, intervening)
+        intervening = self._trigger.update(vh, qh_d)
+        q_best = float(q[1:].min()) if q is not None else None
+        caa_a, cai_a, gamma_a = allocate(vh, qh_d, self._authority, intervening, q_best=q_best)
         caa, cai, gamma = float(caa_a), float(cai_a), float(gamma_a)
-        if not self._use_policy:
-            u_m = best.target_rad if best is not None else delta_d if intervening else nan
+        if not intervening:
+            self._filter.reset()
+        if self._source == "reachability" or (self._source == "filter" and bound is None):
+            u_m = (self._argmin.pick(q, delta_d).target_rad if intervening and q is not None
+                   else delta_d if intervening else nan)  # fmt: skip
+            return vh, qh_d, caa, cai, gamma, u_m, faults
+        if self._source == "filter":
+            u_m = nan
+            if intervening:
+                u_m = self._filter.step(delta_d, grid, q[1:]).u_m_rad
             return vh, qh_d, caa, cai, gamma, u_m, faults
         u_prev = self._u_m_prev_rad if self._u_m_prev_rad is not None else measured
         try:
@@ -330,10 +342,7 @@ class Controller:
             if bound is None:
                 u_m = delta_d  # the safety layer keeps the command inactive at this speed
             else:
-                best = self._argmin.least_unsafe(delta_d, bound, inf.qh_grid)
-                if best.error:
-                    return vh, qh_d, caa, cai, gamma, nan, faults | _MODEL_ERROR
-                u_m = best.target_rad
+                u_m = self._argmin.pick(q, delta_d).target_rad
         self._u_m_prev_rad = u_m
         return vh, qh_d, caa, cai, gamma, u_m, faults
 

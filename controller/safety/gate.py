@@ -32,22 +32,31 @@ class SafetyGate:
         """The command went inactive: the next active command is checked against the measured angle."""
         self._last_sent_rad = None
 
-    def admissible(self, command_rad: float, vx_mps: float, measured_angle_rad: float) -> bool:
-        """Would the command pass? The rate reference is the last sent command, else the measured angle."""
+    def admissible(self, command_rad: float, vx_mps: float, measured_angle_rad: float,
+                   driver_angle_rad: float | None = None) -> bool:
+        """Would the command pass? The rate reference is the last sent command, else the measured angle.
+        driver_angle_rad: the lateral limit admits up to the driver's own |angle| (Envelope.command_bound_rad)."""
         limits = self._envelope.limits
         ref = self._last_sent_rad if self._last_sent_rad is not None else measured_angle_rad
+        if driver_angle_rad is not None and math.isfinite(driver_angle_rad) and abs(command_rad) <= min(
+            abs(driver_angle_rad), limits.max_angle_rad
+        ) + ANGLE_TOL_RAD:
+            command_lat_rad = 0.0  # within the driver's own angle: his, not the machine's
+        else:
+            command_lat_rad = command_rad
         return (
             math.isfinite(command_rad)
             and math.isfinite(ref)
             and abs(vx_mps) <= limits.max_speed_mps  # False for NaN
             and abs(command_rad) <= limits.max_angle_rad + ANGLE_TOL_RAD
             and abs(command_rad - ref) <= self._envelope.max_step_rad + ANGLE_TOL_RAD
-            and steady_state_lat_accel_mps2(limits, command_rad, vx_mps)
+            and steady_state_lat_accel_mps2(limits, command_lat_rad, vx_mps)
             <= limits.max_lat_accel_mps2 * (1.0 + LAT_ACCEL_RTOL)
         )
 
-    def check(self, command_rad: float, vx_mps: float, measured_angle_rad: float) -> bool:
+    def check(self, command_rad: float, vx_mps: float, measured_angle_rad: float,
+              driver_angle_rad: float | None = None) -> bool:
         """Accept (and remember as last sent) or reject (and forget the last sent)."""
-        ok = self.admissible(command_rad, vx_mps, measured_angle_rad)
+        ok = self.admissible(command_rad, vx_mps, measured_angle_rad, driver_angle_rad)
         self._last_sent_rad = float(command_rad) if ok else None
         return ok

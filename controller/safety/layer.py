@@ -95,6 +95,7 @@ class SafetyLayer:
         vx_mps: float,
         target_angle_rad: float,
         q_h: QhBatch | None = None,
+        driver_angle_rad: float | None = None,
     ) -> SafetyOutput:
         """One tick.
 
@@ -103,7 +104,9 @@ class SafetyLayer:
         deadline, bus). target_angle_rad: the blended u_f front-wheel angle while
         intervening, the driver's angle otherwise (what a hand-back returns to). q_h: Q_h
         at the current state for a batch of angles (required when the shield is enabled,
-        except during a hand-back: without it the shield is skipped there).
+        except during a hand-back: without it the shield is skipped there). driver_angle_rad:
+        the driver's own angle; the shaper and the gate let the command reach it even beyond
+        the lateral-acceleration bound (the envelope bounds the machine's share; None: not).
         """
         flags = int(faults)
         # Checked here too, whatever the service found: a NaN must never reach the shaper as a start.
@@ -141,8 +144,8 @@ class SafetyLayer:
             if flags & (_CONFIG | _MODEL_ERROR):
                 self._modes.force_fault(flags)
             else:
-                command = self._shaper.step(target, vx_mps)
-                if command is None or not self._gate.check(command, vx_mps, measured_angle_rad):
+                command = self._shaper.step(target, vx_mps, driver_angle_rad)
+                if command is None or not self._gate.check(command, vx_mps, measured_angle_rad, driver_angle_rad):
                     command = None
                     flags |= _ENVELOPE_REJECT
                     self._modes.force_fault(FaultFlags.ENVELOPE_REJECT)

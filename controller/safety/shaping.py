@@ -26,7 +26,7 @@ class CommandShaper:
         """Start over from the measured angle; a non-finite measurement leaves no starting point."""
         self._last_rad = float(measured_angle_rad) if math.isfinite(measured_angle_rad) else None
 
-    def step(self, target_angle_rad: float, vx_mps: float) -> float | None:
+    def step(self, target_angle_rad: float, vx_mps: float, driver_angle_rad: float | None = None) -> float | None:
         """The next command, or None when no admissible command exists.
 
         None: no starting point, speed NaN or above the envelope, or the bound has moved
@@ -34,7 +34,8 @@ class CommandShaper:
         interval do not meet). A non-finite target holds the last command.
         """
         last = self._last_rad
-        bound = self._envelope.angle_bound_rad(vx_mps)
+        # widened to the driver's own angle: the envelope bounds the machine's share, not the driver
+        bound = self._envelope.command_bound_rad(vx_mps, driver_angle_rad)
         if last is None or bound is None:
             return None
         step = self._envelope.max_step_rad

@@ -78,11 +78,10 @@ class CarsShield:
         """Rows of the one Q_h call per tick (for pre-allocating the network input)."""
         return self._candidates.shape[0]
 
-    def least_unsafe(self, target_rad: float, bound_rad: float, q_h: QhBatch) -> ShieldResult:
-        """The grid angle with the smallest Q_h (ties: the one nearest target_rad), whatever
-        Q_h(x, target) is: the reachability-optimal action. The same one batched call as
-        `apply` (row 0 is target_rad clipped into the bound, its Q_h is q_target); `replaced`
-        is always False."""
+    def evaluate(self, target_rad: float, bound_rad: float, q_h: QhBatch) -> tuple[NDArray[np.float64], NDArray] | None:
+        """The one batched call: (grid angles over [-bound, bound] ascending, Q_h of [target clipped, grid...]),
+        or None when Q_h raised, had the wrong size or was non-finite. Views of the shield's buffers,
+        valid until the next call."""
         cand = self._candidates
         cand[0] = min(max(target_rad, -bound_rad), bound_rad)  # where the shaper will take it; keeps Q_h in range
         np.multiply(self._unit_grid, bound_rad, out=self._grid)
@@ -90,9 +89,23 @@ class CarsShield:
             q = np.asarray(q_h(self._candidates_view)).reshape(-1)  # float32 from the network: compared as it is
             finite = np.count_nonzero(np.isfinite(q))  # = isfinite.all(), cheaper; raises on a non-numeric result
         except Exception:  # any failure of the model call is a MODEL_ERROR, never a crash
-            return ShieldResult(target_rad, False, True, float("nan"), float("nan"))
+            return None
         if q.shape != cand.shape or finite != q.size:
+            return None
+        return self._grid, q
+
+    def least_unsafe(self, target_rad: float, bound_rad: float, q_h: QhBatch) -> ShieldResult:
+        """The grid angle with the smallest Q_h (ties: the one nearest target_rad), whatever
+        Q_h(x, target) is: the reachability-optimal action. The same one batched call as
+        `apply` (row 0 is target_rad clipped into the bound, its Q_h is q_target); `replaced`
+        is always False."""
+        got = self.evaluate(target_rad, bound_rad, q_h)
+        if got is None:
             return ShieldResult(target_rad, False, True, float("nan"), float("nan"))
+        return self.pick(got[1], target_rad)
+
+    def pick(self, q: NDArray, target_rad: float) -> ShieldResult:
+        """least_unsafe on the Q_h of the last `evaluate` (row 0 the target, then the grid)."""
         grid_q = q[1:]
         i = int(grid_q.argmin())
         q_best = float(grid_q[i])

@@ -34,7 +34,8 @@ def deep_merge(base: dict, over: dict) -> dict:
 
 
 def config(**over: Any):
-    base = {"bus": {"interface": "virtual", "channel": "unused"}, "safety": {"modes": {"recovery_ticks": RECOVERY}}}
+    base = {"bus": {"interface": "virtual", "channel": "unused"}, "safety": {"modes": {"recovery_ticks": RECOVERY}},
+            "authority": om.PAPER_AUTHORITY}
     return parse_config(deep_merge(base, over))
 
 
@@ -72,7 +73,11 @@ def reference(values: dict[str, dict[str, float]], p) -> dict[str, float]:
     d_opt = float(s @ om.W_OPT)
     qh = vh + om.K_DELTA * (drv["delta_d_rad"] - d_opt) ** 2
     caa = 1.0 / (1.0 + p.alpha_caa * max(vh + p.c_caa, 0.0))
-    cai = min(max(qh / vh, 0.0), 1.0) if qh <= 0 and vh < 0 else 0.0
+    # eq 9 with Q_best the minimum of Q_h over the loop's steering grid (authority.cai), the envelope's bound
+    bound = min(0.5, 8.0 * (2.8 / max(abs(mot["vx_mps"]), 2.0) ** 2 + 0.0035))
+    grid = np.linspace(-bound, bound, 41)
+    q_best = vh + om.K_DELTA * float(np.min((grid - d_opt) ** 2))
+    cai = min(max(qh / q_best, 0.0), 1.0) if q_best < -p.vh_epsilon else 0.0
     gamma = max(p.gamma_min, (1 - _sig(p.k_cai1 * (cai - p.k_cai2))) * (1 - _sig(p.k_caa1 * (caa - p.k_caa2))))
     if vh <= p.vh_activation:
         gamma = 0.0
@@ -652,7 +657,9 @@ def test_random_traffic(models, ticks, driver_rad, measured_rad) -> None:
                 r.vehicle.silent = {REQUIRED_INPUTS[r.k % len(REQUIRED_INPUTS)]} if r.k % silent_every == 0 else set()
             out = r.tick(extra=junk)
             if out.active:  # against the inputs the controller had (a random frame may pass every check)
-                assert env.admits_angle(out.command_angle_rad, mon.values("INS_Motion")["vx_mps"])
+                # inside the envelope, widened to the driver's own angle (the envelope bounds the machine's share)
+                bound = env.command_bound_rad(mon.values("INS_Motion")["vx_mps"], mon.values("DRIVER_Input")["delta_d_rad"])
+                assert bound is not None and abs(out.command_angle_rad) <= bound + 1e-9
                 ref = prev if prev is not None else mon.values("SBW_Feedback")["delta_f_actual_rad"]
                 assert abs(out.command_angle_rad - ref) <= MAX_STEP + 1e-9
                 prev = out.command_angle_rad

@@ -162,7 +162,8 @@ def test_event_log_writes_only_on_flush_and_survives_a_broken_sink() -> None:
 def test_faults_and_mode_changes_are_logged_rate_limited_without_per_tick_records(tmp_path: Path) -> None:
     cap = _Capture()
     models = load_models(om.write_default_models(tmp_path), require_policy=True)
-    cfg = parse_config({"bus": {"interface": "virtual"}, "safety": {"modes": {"recovery_ticks": 5}}})
+    cfg = parse_config({"bus": {"interface": "virtual"}, "safety": {"modes": {"recovery_ticks": 5}},
+                        "authority": om.PAPER_AUTHORITY})  # the fixture networks' scale
     rig = Rig(models, cfg, logger=cap)
     try:
         rig.run(20)

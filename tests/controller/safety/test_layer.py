@@ -181,8 +181,8 @@ def test_nonfinite_measured_angle_while_active_drops_the_command() -> None:
 class OvershootingShaper(CommandShaper):
     """A broken shaper: one rate step further than allowed. The gate must catch it."""
 
-    def step(self, target_angle_rad: float, vx_mps: float) -> float | None:
-        command = super().step(target_angle_rad, vx_mps)
+    def step(self, target_angle_rad: float, vx_mps: float, driver_angle_rad: float | None = None) -> float | None:
+        command = super().step(target_angle_rad, vx_mps, driver_angle_rad)
         return None if command is None else command - STEP
 
 

@@ -1,0 +1,142 @@
+"""Least-restrictive reachability filter: the machine action that respects the driver.
+
+Each intervening tick, Q_h(x, u) is known on the shield's steering grid over the envelope's
+angle bound [-B, B] (one batched call; the shield reuses its rows). Between grid points Q_h is
+interpolated linearly, so the safe set S = {u : Q_h(x, u) <= q_margin} has exact edges that
+move continuously with the state. The machine action is
+
+  - u_d itself when u_d (clipped into the envelope) lies in S: nothing to correct;
+  - otherwise the angle of S nearest u_d, on one side of it: the nearest safe angle left of
+    u_d (u > u_d) or right of it (u < u_d). When both exist, the side is the driver's (the
+    side of the Q_h ridge, the worst angle, that his angle lies on, once it is more than
+    driver_side_min_rad off it); before he has chosen, the side with more room (the lower best
+    Q_h). Once chosen the side is held while it has a safe angle: a reversal costs about
+    0.5 s at the rate limit, and a driver who commits late to the other side is one whose
+    insight is low (the blend gives him less weight). It changes only when the held side has
+    no safe angle left and the other side is better by `side_switch_q` (hysteresis);
+  - when S is empty (no angle keeps the margin: at and inside the learned CARS), the edge of
+    the envelope on the chosen side: there the differences in Q_h between angles are below
+    the shipped network's error (its argmin jumps), while full steering away is the escape
+    with the most lateral acceleration the machine may command. The side is the one with the
+    lower best Q_h, with the same hysteresis (the held side stays unless the other is better
+    by side_switch_q); a held side that has lost its safe angles is also kept at its edge.
+
+Planned within the limits rather than clipped by them: the action lies inside the
+envelope's angle bound at this speed by construction, and it moves only continuously (the
+interpolated edge of S follows the state) or to the held side's edge, never across to the
+other side without cause, so the shaper's rate limit is a ramp toward it, never a 0.5 s
+reversal of an argmin that jumped between the bounds. The blend (eq 11) and the shaper
+then take the command there at the rate limit. Pure numpy, a few small arrays per tick.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import numpy as np
+from numpy.typing import NDArray
+from pydantic import BaseModel, ConfigDict, Field
+
+LEFT, RIGHT = 1, -1
+
+
+class FilterConfig(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True, strict=True)
+
+    q_margin: float = Field(
+        -0.3, le=0.0, allow_inf_nan=False,
+        description="the filter's goal is safe with a margin, Q_h(x, u) <= q_margin: deeper than the engagement "
+        "threshold (authority.qh_driver_engage) because Q_h assumes the angle now and the command moves at the "
+        "rate limit (docs/shared_control.md)",
+    )  # fmt: skip
+    q_slack: float = Field(
+        0.3, ge=0.0, allow_inf_nan=False,
+        description="the goal also lies within this of the best Q_h on the grid: safe := Q_h <= min(q_margin, "
+        "Q_best + q_slack). The shipped Q_h is flat in the steering angle away from straight ahead, so an absolute "
+        "margin alone admits angles a few hundredths of a radian off the driver's, too small to clear anything",
+    )  # fmt: skip
+    side_switch_q: float = Field(
+        0.3, ge=0.0, allow_inf_nan=False,
+        description="hysteresis: change side only when the other side's best Q_h is lower by this much",
+    )  # fmt: skip
+    driver_side_min_rad: float = Field(
+        0.01, ge=0.0, le=0.2, description="|u_d| above which the driver has chosen a side (below: the nearer safe angle)"
+    )
+
+
+class FilterResult(NamedTuple):
+    u_m_rad: float  # the machine action: inside [-B, B]
+    side: int  # LEFT, RIGHT or 0 (the driver's own angle is safe)
+    safe: bool  # the goal lies in the safe set
+
+
+def _crossings(g: NDArray[np.float64], q: NDArray[np.float64], m: float) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
+    """Edges of {Q <= m} under linear interpolation: angles where Q crosses m, plus grid points inside."""
+    below = q <= m
+    i = np.flatnonzero(below[1:] != below[:-1])  # segment i..i+1 crosses
+    t = (m - q[i]) / (q[i + 1] - q[i])
+    return g[i] + t * (g[i + 1] - g[i]), below
+
+
+def interpolate(g: NDArray[np.float64], q: NDArray[np.float64], u: float) -> float:
+    return float(np.interp(u, g, q))
+
+
+class LeastRestrictiveFilter:
+    """The filter with its one piece of memory, the held side (`reset` forgets it)."""
+
+    def __init__(self, config: FilterConfig) -> None:
+        self.config = config
+        self.side = 0
+
+    def reset(self) -> None:
+        self.side = 0
+
+    def _threshold(self, q: NDArray[np.float64]) -> float:
+        return min(self.config.q_margin, float(q.min()) + self.config.q_slack)
+
+    def step(self, u_d_rad: float, grid_rad: NDArray[np.float64], q_grid: NDArray[np.floating]) -> FilterResult:
+        """This tick's action. grid_rad: ascending angles spanning [-B, B]; q_grid: Q_h there."""
+        g = grid_rad
+        q = np.asarray(q_grid, dtype=np.float64)
+        lo_b, hi_b = float(g[0]), float(g[-1])
+        u_d = min(max(u_d_rad, lo_b), hi_b)
+        m = self._threshold(q)
+        ridge = float(g[int(np.argmax(q))])  # the worst angle: aimed at the obstacle; the sides lie either side
+        if interpolate(g, q, u_d) <= m:
+            goal, safe = u_d, True
+            side = 0 if abs(u_d - ridge) < self.config.driver_side_min_rad else (LEFT if u_d > ridge else RIGHT)
+            self.side = side or self.side
+        else:
+            edges, below = _crossings(g, q, m)
+            pts = np.concatenate([edges, g[below]])
+            options: dict[int, float] = {}
+            for s_, part in ((LEFT, pts[pts > ridge]), (RIGHT, pts[pts < ridge])):
+                if part.size:
+                    options[s_] = float(part[np.argmin(np.abs(part - u_d))])
+            best = {s_: (float(g[sel][np.argmin(q[sel])]), float(q[sel].min()))
+                    for s_, sel in ((LEFT, g >= ridge), (RIGHT, g <= ridge)) if sel.any()}  # fmt: skip
+            driver_side = LEFT if u_d > ridge else RIGHT
+            committed = abs(u_d - ridge) >= self.config.driver_side_min_rad
+            if options:
+                safe = True
+                if self.side in options:
+                    side = self.side
+                elif committed and driver_side in options:
+                    side = driver_side
+                else:
+                    side = min(options, key=lambda s_: best[s_][1])
+                goal = options[side]
+                # a held side that lost its safe angles is left only for a clear gain
+                if (self.side not in (0, side) and self.side not in options and self.side in best
+                        and best[self.side][1] <= m + self.config.side_switch_q):
+                    side, goal, safe = self.side, hi_b if self.side == LEFT else lo_b, False
+            else:
+                safe = False
+                side = min(best, key=lambda s_: best[s_][1])
+                if self.side in best and best[self.side][1] <= best[side][1] + self.config.side_switch_q:
+                    side = self.side
+                goal = hi_b if side == LEFT else lo_b
+            self.side = side
+        return FilterResult(goal, side, safe)
