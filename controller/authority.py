@@ -50,9 +50,9 @@ class AuthorityParams(BaseModel):
         description="hysteresis: an intervention ends only once V_h falls below vh_activation - vh_release_margin "
         "(docs/safety.md: rides through the V_h dips measured on simulated runs, doubled sensor noise included)",
     )
-    qh_driver_engage: float | None = Field(
-        -2.7, le=0.0, description="the machine intervenes only while the driver's own action is not safe by this "
-        "margin, Q_h(x, u_d) > this (None: on V_h alone, as the paper); docs/shared_control.md derives it"
+    qh_driver_engage: float = Field(
+        -2.7, le=0.0, allow_inf_nan=True, description="the machine intervenes only while the driver's own action is "
+        "not safe by this margin, Q_h(x, u_d) > this (-inf: on V_h alone, as the paper); docs/shared_control.md"
     )
     qh_driver_release: float = Field(
         0.2, ge=0.0, le=5.0, description="hysteresis: the intervention ends once Q_h(x, u_d) <= qh_driver_engage - this"
@@ -221,7 +221,7 @@ class InterventionTrigger:
     - V_h: it may start when V_h rises above vh_activation and ends when V_h falls below
       vh_activation - vh_release_margin, so V_h wandering around the threshold does not switch
       it on and off;
-    - the driver's own action (with qh_driver_engage set): it starts only while Q_h(x, u_d) >
+    - the driver's own action (qh_driver_engage > -inf): it starts only while Q_h(x, u_d) >
       qh_driver_engage (the driver's action is unsafe) and ends once Q_h(x, u_d) <=
       qh_driver_engage - qh_driver_release: a driver whose own steering is safe is left alone,
       and gamma returns to 0.
@@ -234,7 +234,7 @@ class InterventionTrigger:
         self._enter = p.vh_activation
         self._leave = p.vh_activation - p.vh_release_margin
         self._q_enter = p.qh_driver_engage
-        self._q_leave = None if p.qh_driver_engage is None else p.qh_driver_engage - p.qh_driver_release
+        self._q_leave = p.qh_driver_engage - p.qh_driver_release  # -inf: never released by the driver's action
         self.intervening = False
 
     def update(self, vh: float, qh_driver: float = math.nan) -> bool:
@@ -242,10 +242,10 @@ class InterventionTrigger:
         if not math.isfinite(vh):
             self.intervening = False
         elif self.intervening:
-            released = self._q_leave is not None and qh_driver <= self._q_leave  # False for NaN
+            released = qh_driver <= self._q_leave  # False for NaN
             self.intervening = not (vh < self._leave or released)
         else:
-            unsafe = self._q_enter is None or not qh_driver <= self._q_enter  # NaN: unsafe
+            unsafe = not qh_driver <= self._q_enter  # NaN: unsafe
             self.intervening = vh > self._enter and unsafe
         return self.intervening
 

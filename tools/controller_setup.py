@@ -38,7 +38,8 @@ def load_controller(
     """Config (the file, or the defaults) and its models (`models_dir`, else the config's, else models/).
 
     Without a config file the action source is the policy when the manifest lists one, else
-    the reachability argmin; a config file's choice is kept as written.
+    the least-restrictive reachability filter (docs/shared_control.md); a config file's choice
+    is kept as written.
     """
     try:
         config = load_config(config_path) if config_path is not None else parse_config({"bus": _PLACEHOLDER_BUS})
@@ -54,7 +55,7 @@ def load_controller(
     try:
         if config_path is None and load_manifest(manifest_path).policy is None:
             config = config.model_copy(
-                update={"models": config.models.model_copy(update={"action_source": "reachability"})}
+                update={"models": config.models.model_copy(update={"action_source": "filter"})}
             )
         models = load_models(directory, require_policy=config.models.action_source == "policy")
     except ManifestError as e:

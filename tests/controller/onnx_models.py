@@ -8,6 +8,8 @@ The analytic ones let a test predict every output:
 
 from __future__ import annotations
 
+import math
+
 import json
 from pathlib import Path
 from typing import Sequence
@@ -148,4 +150,5 @@ def write_default_models(directory: str | Path, with_policy: bool = True) -> Pat
 # The analytic networks live on the paper's V_h scale (its -10 trigger, c_CAA 15), not the shipped
 # networks' (the defaults): tests of the loop against eqs 8-11 use these authority settings, with
 # the trigger's driver-safety condition off, as in the paper.
-PAPER_AUTHORITY = {"vh_activation": -10.0, "c_caa": 15.0, "alpha_caa": 0.2, "qh_driver_engage": None, "cai_q_ref": 0.0}
+PAPER_AUTHORITY = {"vh_activation": -10.0, "c_caa": 15.0, "alpha_caa": 0.2, "qh_driver_engage": -math.inf,
+                   "cai_q_ref": 0.0}

@@ -13,7 +13,7 @@ finite = st.floats(-1e6, 1e6, allow_nan=False)
 
 
 def test_caa_matches_eq8_in_its_range():
-    for vh in (-15.0, -10.0, -3.0, 0.0, 2.0):
+    for vh in (-P.c_caa, P.vh_activation, -1.0, 0.0, 2.0):
         expected = 1.0 / (1.0 + P.alpha_caa * (vh + P.c_caa))
         assert caa(vh, P) == pytest.approx(expected)
 
@@ -31,15 +31,36 @@ def test_caa_bounded_and_monotone(v1, v2):
     assert 0.0 < a_hi <= a_lo <= 1.0
 
 
-def test_cai_eq9_ratio_and_edges():
-    assert cai(-5.0, -10.0, P) == pytest.approx(0.5)
-    assert cai(-10.0, -10.0, P) == pytest.approx(1.0)
-    assert cai(0.5, -10.0, P) == 0.0  # Q_h > 0: the driver's action leads into collision
-    assert cai(-1.0, 0.0, P) == 0.0  # at the CARS boundary
-    assert cai(-1.0, 2.0, P) == 0.0  # inside the CARS
-    assert cai(-1.0, -P.vh_epsilon / 2, P) == 0.0  # V_h near 0: ratio undefined
-    assert cai(-12.0, -10.0, P) == 1.0  # learned Q slightly below V: clipped
-    assert cai(float("nan"), -10.0, P) == 0.0
+PAPER = AuthorityParams(cai_q_ref=0.0, vh_activation=-10.0, c_caa=15.0, alpha_caa=0.2)
+
+
+def test_cai_is_the_papers_ratio_with_its_references():
+    # Q_ref = 0 and Q_best = V_h: eq 9 as printed
+    assert cai(-5.0, -10.0, PAPER) == pytest.approx(0.5)
+    assert cai(-10.0, -10.0, PAPER) == pytest.approx(1.0)
+    assert cai(0.5, -10.0, PAPER) == 0.0  # Q_h > 0: the driver's action leads into collision
+    assert cai(-1.0, 0.0, PAPER) == 0.0  # at the CARS boundary
+    assert cai(-1.0, 2.0, PAPER) == 0.0  # inside the CARS
+    assert cai(-12.0, -10.0, PAPER) == 1.0  # learned Q slightly below V: clipped
+    assert cai(float("nan"), -10.0, PAPER) == 0.0
+    # the default reference: (Q_ref - Q_d) / (Q_ref - Q_best), Q_ref = cai_q_ref
+    r = P.cai_q_ref
+    assert cai(-5.0, -10.0, P) == pytest.approx((r + 5.0) / (r + 10.0))
+
+
+def test_cai_is_defined_at_and_around_vh_zero_with_the_grid_minimum():
+    """The loop passes Q_best = min over the steering grid, which the shipped Q_h puts below V_h:
+    CAI then stays graded as V_h crosses 0 instead of dividing two numbers near 0."""
+    r = P.cai_q_ref
+    for vh in (-1e-4, 0.0, 1e-4, 0.3):  # at and just inside the learned CARS
+        assert cai(-1.0, vh, P, q_best=-1.5) == pytest.approx((r + 1.0) / (r + 1.5))
+        assert cai(-1.5, vh, P, q_best=-1.5) == pytest.approx(1.0)  # the best action: full insight
+        assert cai(0.2, vh, P, q_best=-1.5) == 0.0  # an action past the margin: none
+    # continuous in Q_best through the point where the paper's ratio breaks down
+    vals = [float(cai(-0.6, 0.0, P, q_best=b)) for b in np.linspace(-0.6, -3.0, 1000)]
+    assert all(abs(a - b) < 0.01 for a, b in zip(vals, vals[1:]))
+    # where even the best action keeps no margin (deep in the CARS): 0, as the paper's Q > 0 rule
+    assert cai(0.5, 1.0, P, q_best=r + P.vh_epsilon / 2) == 0.0
 
 
 @given(finite, finite)
@@ -156,3 +177,30 @@ def test_scalar_calls_give_the_bits_of_the_array_call(pairs):
             for s, a in zip(scalars, arrays):
                 assert np.ndim(s) == 0 and _same_bits(np.float64(s), a[k])
             assert _same_bits(np.float64(blend(float(scalars[2]), q, v)), u_f[k])
+
+
+def test_trigger_leaves_a_driver_whose_own_action_is_safe_alone():
+    trigger = InterventionTrigger(P)
+    vh = P.vh_activation + 1.0
+    q_on, q_off = P.qh_driver_engage, P.qh_driver_engage - P.qh_driver_release
+    assert not trigger.update(vh, q_on - 0.01)  # V_h above the trigger, but the driver's action is safe
+    assert trigger.update(vh, q_on + 0.01)  # unsafe: the machine intervenes
+    assert trigger.update(vh, q_off + 0.01)  # inside the hysteresis band: still intervening
+    assert not trigger.update(vh, q_off - 0.01)  # safe again by the release margin: released
+
+
+def test_gamma_falls_to_zero_not_gamma_min_once_released():
+    trigger = InterventionTrigger(P)
+    vh, q_unsafe = P.vh_activation + 2.0, P.qh_driver_engage + 1.0
+    q_safe = P.qh_driver_engage - P.qh_driver_release - 0.5
+    on = trigger.update(vh, q_unsafe)
+    g_on = allocate(vh, q_unsafe, P, on, q_best=q_unsafe - 3.0)[2]
+    off = trigger.update(vh, q_safe)
+    g_off = allocate(vh, q_safe, P, off, q_best=q_unsafe - 3.0)[2]
+    assert on and g_on >= P.gamma_min > 0.0
+    assert not off and g_off == 0.0
+
+
+def test_paper_trigger_without_the_driver_condition():
+    trigger = InterventionTrigger(PAPER.model_copy(update={"qh_driver_engage": -math.inf}))
+    assert trigger.update(-9.0, -100.0)  # V_h alone decides, however safe the driver's action

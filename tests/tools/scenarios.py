@@ -107,11 +107,16 @@ def steady_models(directory: Path) -> Path:
 
 def controller_raw(models_dir: Path, bus: dict[str, Any]) -> dict[str, Any]:
     """The controller configuration of every scenario (as a TOML-shaped dict)."""
-    # the policy where the models have one (the fixtures); else the reachability argmin, which
-    # needs none (no trained policy is shipped yet)
-    source = "policy" if load_manifest(models_dir / "manifest.json").policy is not None else "reachability"
-    return {"bus": bus, "models": {"dir": str(models_dir), "action_source": source},
-            "safety": {"modes": {"recovery_ticks": RECOVERY_TICKS}}}
+    # the policy where the models have one (the fixtures); else the least-restrictive filter, which
+    # needs none (no trained policy is shipped yet). The fixture networks live on the paper's V_h
+    # scale, the defaults on the shipped networks': fixtures get the paper's authority settings.
+    manifest = load_manifest(models_dir / "manifest.json")
+    source = "policy" if manifest.policy is not None else "filter"
+    raw = {"bus": bus, "models": {"dir": str(models_dir), "action_source": source},
+           "safety": {"modes": {"recovery_ticks": RECOVERY_TICKS}}}
+    if manifest.vh.training.config.get("fixture"):
+        raw["authority"] = dict(om.PAPER_AUTHORITY)
+    return raw
 
 
 # -- checks shared by the in-process and the process runs ------------------------------------

@@ -29,8 +29,14 @@ def models_dir(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="module")
 def report(models_dir: Path, tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("demo") / "report"
-    assert cli.main(["demo", "--models", str(models_dir), "--out", str(out), "--duration", FAST_S, "--quiet"]) == 0
+    work = tmp_path_factory.mktemp("demo")
+    out = work / "report"
+    # the fixture networks live on the paper's V_h scale: the controller gets the paper's authority settings
+    toml = work / "controller.toml"
+    toml.write_text('[bus]\ninterface = "virtual"\nchannel = "unused"\n[authority]\n'
+                    + "".join(f"{k} = {v}\n" for k, v in om.PAPER_AUTHORITY.items()), encoding="utf-8")
+    cfg = ["--config", str(toml)]
+    assert cli.main(["demo", "--models", str(models_dir), "--out", str(out), "--duration", FAST_S, "--quiet", *cfg]) == 0
     return out
 
 
@@ -67,7 +73,7 @@ def test_only_shared_control_intervenes(report: Path) -> None:
 
 
 def test_the_recorded_run_replays_to_the_same_decisions(report: Path, models_dir: Path) -> None:
-    config = parse_config({"bus": {"interface": "virtual"}})  # the demo's controller config: the defaults
+    config = parse_config({"bus": {"interface": "virtual"}, "authority": om.PAPER_AUTHORITY})  # the demo's config
     result = replay_log(report / "shared_control.blf", config, load_models(models_dir, require_policy=True))
     assert result.diff["matched"], result.diff["first_mismatch"]
     live, replayed = read_csv(report / "shared_control_ticks.csv"), result.table.columns()

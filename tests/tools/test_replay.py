@@ -46,7 +46,8 @@ def models(models_dir: Path) -> Models:
 
 @pytest.fixture(scope="module")
 def config() -> ControllerConfig:
-    return parse_config({"bus": {"interface": "virtual", "channel": "unused"}, "safety": {"modes": {"recovery_ticks": RECOVERY}}})
+    return parse_config({"bus": {"interface": "virtual", "channel": "unused"}, "safety": {"modes": {"recovery_ticks": RECOVERY}},
+                         "authority": om.PAPER_AUTHORITY})  # the fixture networks' scale
 
 
 def config_file(tmp_path: Path, models_dir: Path) -> Path:
@@ -59,7 +60,8 @@ def config_file(tmp_path: Path, models_dir: Path) -> Path:
         dir = "{models_dir}"
         [safety.modes]
         recovery_ticks = {RECOVERY}
-        """))
+        [authority]
+        """) + "".join(f"{k} = {v}\n" for k, v in om.PAPER_AUTHORITY.items()))  # the fixture networks' scale
     return path
 
 

@@ -29,4 +29,6 @@ def wilson(successes: int, n: int, z: float = Z95) -> Proportion:
     centre = p + z2 / (2 * n)
     half = z * math.sqrt(p * (1 - p) / n + z2 / (4 * n * n))
     d = 1 + z2 / n
-    return Proportion(successes, n, p, max(0.0, (centre - half) / d), min(1.0, (centre + half) / d))
+    low = 0.0 if successes == 0 else max(0.0, (centre - half) / d)  # exactly 0 / 1 at the edges, not 1 - ulp
+    high = 1.0 if successes == n else min(1.0, (centre + half) / d)
+    return Proportion(successes, n, p, low, high)
