@@ -38,12 +38,11 @@ class SafetyGate:
         driver_angle_rad: the lateral limit admits up to the driver's own |angle| (Envelope.command_bound_rad)."""
         limits = self._envelope.limits
         ref = self._last_sent_rad if self._last_sent_rad is not None else measured_angle_rad
-        if driver_angle_rad is not None and math.isfinite(driver_angle_rad) and abs(command_rad) <= min(
-            abs(driver_angle_rad), limits.max_angle_rad
-        ) + ANGLE_TOL_RAD:
-            command_lat_rad = 0.0  # within the driver's own angle: his, not the machine's
-        else:
-            command_lat_rad = command_rad
+        own = 0.0  # the part of |command| that is the driver's own steering, not the machine's
+        if driver_angle_rad is not None and math.isfinite(driver_angle_rad) and math.isfinite(ref):
+            # up to his angle, or on the way back from it at the rate limit (he unwound faster)
+            own = min(max(abs(driver_angle_rad), abs(ref) - self._envelope.max_step_rad), limits.max_angle_rad)
+        command_lat_rad = 0.0 if abs(command_rad) <= own + ANGLE_TOL_RAD else command_rad
         return (
             math.isfinite(command_rad)
             and math.isfinite(ref)

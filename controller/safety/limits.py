@@ -109,14 +109,21 @@ class Envelope:
             return None
         return min(self.limits.max_angle_rad, lat_accel_angle_limit_rad(self.limits, vx_mps))
 
-    def command_bound_rad(self, vx_mps: float, driver_angle_rad: float | None) -> float | None:
+    def command_bound_rad(self, vx_mps: float, driver_angle_rad: float | None, last_rad: float | None = None) -> float | None:
         """The angle bound of an engaged command: the envelope's, widened to the driver's own |angle|
         (capped at max_angle_rad). The lateral-acceleration limit bounds what the machine adds; the
-        driver's own steering is his (without the controller the steer-by-wire follows it unlimited)."""
+        driver's own steering is his (without the controller the steer-by-wire follows it unlimited).
+        A command left outside the envelope by a driver who unwinds faster than the rate limit may
+        come back one rate step a tick (|last| - max_step): the bound never drops below that."""
         bound = self.angle_bound_rad(vx_mps)
-        if bound is None or driver_angle_rad is None or not abs(driver_angle_rad) > bound:  # NaN: not widened
-            return bound
-        return min(abs(driver_angle_rad), self.limits.max_angle_rad)
+        if bound is None:
+            return None
+        widened = bound
+        if driver_angle_rad is not None and abs(driver_angle_rad) > widened:  # NaN: not widened
+            widened = min(abs(driver_angle_rad), self.limits.max_angle_rad)
+        if last_rad is not None and driver_angle_rad is not None and abs(last_rad) - self.max_step_rad > widened:
+            widened = min(abs(last_rad) - self.max_step_rad, self.limits.max_angle_rad)
+        return widened
 
     def admits_angle(self, angle_rad: float, vx_mps: float) -> bool:
         """The angle lies inside the envelope at this speed (rate not considered)."""

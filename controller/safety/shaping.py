@@ -35,7 +35,7 @@ class CommandShaper:
         """
         last = self._last_rad
         # widened to the driver's own angle: the envelope bounds the machine's share, not the driver
-        bound = self._envelope.command_bound_rad(vx_mps, driver_angle_rad)
+        bound = self._envelope.command_bound_rad(vx_mps, driver_angle_rad, last)
         if last is None or bound is None:
             return None
         step = self._envelope.max_step_rad
