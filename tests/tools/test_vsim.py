@@ -607,10 +607,13 @@ def test_a_high_insight_driver_with_shared_control_avoids_with_little_interventi
 
 @sc.needs_real_models
 def test_a_machine_that_takes_over_fails_the_small_intervention_bound(scenario_models: Path) -> None:
-    """The bound can fail: with gamma_min 0.9, engaged on V_h alone as in the paper (not only while the
-    driver's own action is unsafe), the machine steers (b) nearly alone, and still avoids."""
-    takeover = {"gamma_min": 0.9, "qh_driver_engage": -math.inf}
-    rig = InProcessRig(parse_sim_config(sc.SCENARIO_B), _factory(scenario_models, authority=takeover))
+    """The bound can fail: a machine that takes over (the argmin of Q_h, which ignores the driver, with
+    gamma_min 1, engaged on V_h alone as in the paper rather than only while the driver's own action
+    is unsafe) steers (b) alone, and still avoids."""
+    raw = sc.controller_raw(scenario_models, {"interface": "virtual"})
+    takeover = {**raw.get("authority", {}), "gamma_min": 1.0, "qh_driver_engage": -math.inf}
+    models = {**raw["models"], "action_source": "reachability"}
+    rig = InProcessRig(parse_sim_config(sc.SCENARIO_B), _factory(scenario_models, authority=takeover, models=models))
     with rig:
         s = rig.run().summary
     assert s["outcome"]["collided"] is False

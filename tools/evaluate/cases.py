@@ -87,9 +87,9 @@ class GridSpec(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
 
     sizes_m: tuple[tuple[float, float], ...] = ((8.0, 5.0), (7.0, 5.0), (5.0, 4.0))
-    offsets_frac_b: tuple[float, ...] = Field((0.0, 0.3, -0.3), description="obstacle offset as a fraction of b")
+    offsets_frac_b: tuple[float, ...] = Field((0.0, 0.3), description="obstacle offset as a fraction of b")
     v0_mps: tuple[float, ...] = (10.0, 12.5, 15.0)
-    mu: tuple[float, ...] = (0.75, 0.85)
+    mu: tuple[float, ...] = (0.8,)
     cai: tuple[float, ...] = (0.3, 0.7, 0.9)
     t_m_s: tuple[float, ...] = (0.3, 0.75)
     k_lambda: tuple[float, ...] = (15.0,)
