@@ -193,6 +193,9 @@ def write_report(out_dir: Path, runs: list[DemoRun], config: ControllerConfig, m
         "else the driver's), δ_d the driver's; 0 by construction for the driver alone (docs/vsim.md, Summary). "
         "The engaged share counts ticks with an active command, however little it changed.",
         "",
+        f"Machine action: {config.models.action_source} (docs/shared_control.md); intervention while V_h > "
+        f"{config.authority.vh_activation:g} and Q_h(x, u_d) > {config.authority.qh_driver_engage:g}.",
+        "",
         f"Networks: {models.directory} (" + ", ".join(f"{k} {v[:12]}" for k, v in models.hashes().items()) + ")"
         + (". These are the FIXTURE networks of the tests, not trained ones." if is_fixture(models) else ""),
         "",
