@@ -52,7 +52,8 @@ def main(args: argparse.Namespace) -> int:
     t0, c0 = time.perf_counter(), _cpu_s()
     rows = list(run_cases(cases, cfg, progress=not args.quiet))
     meta = {"label": label, "cases": args.cases, "seed": args.seed, "n": len(cases), "duration_s": args.duration,
-            "workers": args.workers, "wall_s": time.perf_counter() - t0, "cpu_s": _cpu_s() - c0,
+            "workers": args.workers, "wall_s": time.perf_counter() - t0,
+            "cpu_s": _cpu_s() - c0 + sum(r.get("cpu_s", 0.0) for r in rows),
             "load_start": load_start, "load_end": " ".join(f"{x:.2f}" for x in os.getloadavg()),
             "action_sources": list(args.action_source), "models": models.hashes(),
             "authority": config.authority.model_dump()}  # fmt: skip
@@ -66,6 +67,6 @@ def main(args: argparse.Namespace) -> int:
 
 
 def _cpu_s() -> float:
-    """CPU seconds of this process and its finished children (the workers)."""
+    """CPU seconds of this process and its finished children (the workers' own are added per case)."""
     t = os.times()
     return t.user + t.system + t.children_user + t.children_system

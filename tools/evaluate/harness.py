@@ -115,6 +115,9 @@ def arm_metrics(result: Any, vh_fn: Any) -> dict[str, Any]:
 
 def evaluate_case(case: Case, *, limits: Any | None = None) -> dict[str, Any]:
     """Every arm of one case, in this process (the worker's models and config)."""
+    import time
+
+    cpu0 = time.process_time()
     cfg: HarnessConfig = _WORKER["cfg"]
     config, models, vh = _WORKER["config"], _WORKER["models"], _WORKER["vh"]
     row: dict[str, Any] = {"case": case.model_dump(), "factors": case.factors(), "danger": case.danger}
@@ -128,6 +131,7 @@ def evaluate_case(case: Case, *, limits: Any | None = None) -> dict[str, Any]:
     for source in (DRIVER_ALONE, *cfg.action_sources):
         arms[source] = arm_metrics(run_arm(case, source, config, models, cfg.duration_s), vh)
     row["arms"] = arms
+    row["cpu_s"] = time.process_time() - cpu0  # the worker's own CPU time (a forkserver pool's is not our child's)
     return row
 
 
