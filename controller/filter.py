@@ -2,18 +2,20 @@
 
 Each intervening tick, Q_h(x, u) is known on the shield's steering grid over the envelope's
 angle bound [-B, B] (one batched call; the shield reuses its rows). Between grid points Q_h is
-interpolated linearly, so the safe set S = {u : Q_h(x, u) <= q_margin} has exact edges that
-move continuously with the state. The machine action is
+interpolated linearly, so the safe set S = {u : Q_h(x, u) <= m} has exact edges that move
+continuously with the state; m = min(q_margin, Q_best + q_slack), the margin and at most q_slack
+above the best angle's Q_h (the shipped Q_h is flat away from straight ahead, so a margin alone
+admits angles too small to clear anything). The machine action is
 
   - u_d itself when u_d (clipped into the envelope) lies in S: nothing to correct;
-  - otherwise the angle of S nearest u_d, on one side of it: the nearest safe angle left of
-    u_d (u > u_d) or right of it (u < u_d). When both exist, the side is the driver's (the
-    side of the Q_h ridge, the worst angle, that his angle lies on, once it is more than
-    driver_side_min_rad off it); before he has chosen, the side with more room (the lower best
-    Q_h). Once chosen the side is held while it has a safe angle: a reversal costs about
-    0.5 s at the rate limit, and a driver who commits late to the other side is one whose
-    insight is low (the blend gives him less weight). It changes only when the held side has
-    no safe angle left and the other side is better by `side_switch_q` (hysteresis);
+  - otherwise the angle of S nearest u_d on one side of the Q_h ridge (the worst angle, aimed at
+    the obstacle: left of it passes left, right of it passes right). The side: the held one
+    while it has a safe angle (a reversal costs about 0.5 s at the rate limit, and a driver who
+    commits late to the other side is one whose insight is low: the blend gives him less
+    weight); else the driver's (the side his angle lies on, once more than driver_side_min_rad
+    off the ridge); else the side with more room (the lower best Q_h). A held side that has
+    lost its safe angles is kept (at its edge) unless the other side is better by
+    `side_switch_q` (hysteresis);
   - when S is empty (no angle keeps the margin: at and inside the learned CARS), the edge of
     the envelope on the chosen side: there the differences in Q_h between angles are below
     the shipped network's error (its argmin jumps), while full steering away is the escape
@@ -31,7 +33,6 @@ then take the command there at the rate limit. Pure numpy, a few small arrays pe
 
 from __future__ import annotations
 
-import math
 from typing import NamedTuple
 
 import numpy as np

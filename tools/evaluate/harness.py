@@ -21,7 +21,6 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from tools.evaluate.cases import Case
 
-ActionSource = str  # one of controller.config.ModelsConfig's action sources
 DRIVER_ALONE = "driver_alone"
 
 
