@@ -73,7 +73,8 @@ def _config(channel: str, shield_q_margin: float):
     return parse_config({
         "bus": {"interface": "virtual", "channel": channel},
         "safety": {"modes": {"recovery_ticks": 10}, "shield": {"q_margin": shield_q_margin}},
-        "authority": {"vh_activation": -15.0},
+        # always intervening on the random nets: the paper-scale offset, V_h alone decides
+        "authority": {"vh_activation": -15.0, "c_caa": 15.0, "qh_driver_engage": float("-inf")},
     })
 
 

@@ -139,7 +139,8 @@ def _inside(work: Path, seconds: float, flood: bool, rt: bool) -> dict[str, Any]
     controller = {
         "bus": bus, "models": {"dir": str(models)}, "loop": {"own_echo": True},
         "safety": {"modes": {"recovery_ticks": 10}, "shield": {"q_margin": -1e6}},
-        "authority": {"vh_activation": -15.0},
+        # always intervening on the random nets: the paper-scale offset, V_h alone decides
+        "authority": {"vh_activation": -15.0, "c_caa": 15.0, "qh_driver_engage": float("-inf")},
     }  # fmt: skip
     if rt:
         controller["realtime"] = {"sched_fifo_priority": 80, "mlockall": True}  # as deploy/controller.toml
