@@ -267,8 +267,8 @@ def test_calibrated_thresholds_apply_where_the_configuration_sets_none(models_di
     m = load_models(models_dir, require_policy=False)
     p = m.authority(AuthorityParams())
     assert (p.vh_activation, p.c_caa, p.alpha_caa) == (-4.5, 8.7, 0.35)
-    mine = m.authority(AuthorityParams(vh_activation=-7.0))  # the operator's own value wins
-    assert (mine.vh_activation, mine.c_caa) == (-7.0, 8.7)
+    mine = m.authority(AuthorityParams(vh_activation=-5.5))  # the operator's own value wins
+    assert (mine.vh_activation, mine.c_caa) == (-5.5, 8.7)
 
 
 def test_a_calibration_of_another_vh_or_edited_is_refused(models_dir: Path) -> None:

@@ -37,6 +37,7 @@ CASES: dict[str, tuple[list[str], str | None]] = {
     "calibrate": (["--models", "m", "--no-deploy"], "sim"),  # m: a copy of the shipped models (below)
     "train-rl": (["--total-timesteps", "10", "--out-dir", "rl"], "rl"),
     "eval-rl": (["--source", "argmin", "--cars", "1", "--episodes-per-car", "1"], "rl"),
+    "evaluate": (["--out", "ev", "--cases", "sample", "-n", "1", "--workers", "1"], "sim"),
 }
 
 

@@ -10,6 +10,10 @@ import sys
 import time
 from pathlib import Path
 
+# The simulator and plots at import: a missing [sim] extra is named before any work starts.
+import tools.evaluate.report  # noqa: F401  (matplotlib)
+import tools.vsim.rig  # noqa: F401  (numba, through the vehicle model)
+
 EX_CONFIG = 78
 
 

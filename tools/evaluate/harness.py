@@ -43,18 +43,10 @@ _WORKER: dict[str, Any] = {}
 def _init_worker(cfg: HarnessConfig) -> None:
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     from tools.controller_setup import load_controller
+    from tools.replay_plots import network_vh
 
     config, models = load_controller(cfg.controller_config, cfg.models_dir)
-    _WORKER.update(cfg=cfg, config=config, models=models, vh=_vh_batch(models))
-
-
-def _vh_batch(models: Any) -> Any:
-    sess, name = models.vh.session, models.vh.entry.input_name
-
-    def vh(features: np.ndarray) -> np.ndarray:
-        return sess.run(None, {name: features.astype(np.float32)})[0][:, 0].astype(np.float64)
-
-    return vh
+    _WORKER.update(cfg=cfg, config=config, models=models, vh=network_vh(models.vh))
 
 
 def controller_config_for(config: Any, source: str) -> Any:
@@ -78,8 +70,9 @@ def run_arm(case: Case, source: str, config: Any, models: Any, duration_s: float
         return rig.run()
 
 
-def arm_metrics(result: Any, vh_fn: Any) -> dict[str, Any]:
-    """Per-arm numbers of a run (docs/shared_control.md, Metrics)."""
+def arm_metrics(result: Any, vh_fn: Any, friction_mu: float) -> dict[str, Any]:
+    """Per-arm numbers of a run (docs/shared_control.md, Metrics); friction_mu: the case's, the
+    networks' friction input (as the simulated ESC sends it)."""
     from controller.geometry import vh_features
 
     s, tr = result.summary, result.trace
@@ -94,7 +87,10 @@ def arm_metrics(result: Any, vh_fn: Any) -> dict[str, Any]:
     ok = denom > 1e-6
     mnsad_paper = float(np.mean(np.abs(delta_f[eng][ok] - delta_d[eng][ok]) / denom[ok])) if ok.any() else 0.0
     # CARS entries: rising edges of V_h > 0 of the shipped network along the car's own path
-    feats = vh_features(tr.x, tr.obstacle_xy_m, np.zeros(tr.steps), tr.obstacle_a_m, tr.obstacle_b_m)
+    # the obstacle's ground speed along its (lane-aligned) major axis, from its recorded track
+    obstacle_vx = np.gradient(tr.obstacle_xy_m[:, 0], tr.t_s) if tr.steps > 1 else np.zeros(tr.steps)
+    feats = vh_features(tr.x, tr.obstacle_xy_m, np.zeros(tr.steps), tr.obstacle_a_m, tr.obstacle_b_m,
+                        obstacle_vx_mps=obstacle_vx, friction_mu=friction_mu)
     vh = vh_fn(feats[after]) if after.any() else np.zeros(0)
     inside = vh > 0.0
     entries = int(np.count_nonzero(inside[1:] & ~inside[:-1]) + (inside[0] if inside.size else 0))
@@ -128,7 +124,7 @@ def evaluate_case(case: Case, *, limits: Any | None = None) -> dict[str, Any]:
         row["avoidable"] = None
     arms: dict[str, Any] = {}
     for source in (DRIVER_ALONE, *cfg.action_sources):
-        arms[source] = arm_metrics(run_arm(case, source, config, models, cfg.duration_s), vh)
+        arms[source] = arm_metrics(run_arm(case, source, config, models, cfg.duration_s), vh, case.mu)
     row["arms"] = arms
     row["cpu_s"] = time.process_time() - cpu0  # the worker's own CPU time (a forkserver pool's is not our child's)
     return row

@@ -339,12 +339,28 @@ class _Cars:
                                        obstacle_vx_mps=np.broadcast_to(obstacle.vx_mps, (self.n,))[rows],
                                        friction_mu=self.scen.mu[rows])  # fmt: skip
         self.vh[rows] = self.nets.vh(self.feats[rows])
-        idx = np.arange(self.n)[rows]
-        for i in idx:
-            self.intervening[i] = self.triggers[i].update(float(self.vh[i]))
-        self.qh_d[rows] = self.nets.qh(self.feats[rows], self.u_d[rows, 0], self.u_d[rows, 1])
-        caa, cai, gamma = allocate(self.vh[rows], self.qh_d[rows], self.authority, self.intervening[rows])
-        self.caa[rows], self.cai[rows], self.gamma[rows] = caa, cai, gamma
+        self._authority_step(np.arange(self.n)[rows])
+
+    def _authority_step(self, idx: NDArray[np.int64]) -> None:
+        """Q_h(x, u_d), the trigger and (CAA, CAI, gamma) of these cars, as the loop's
+        `_reachability`: one Q_h batch over the shield's steering grid per car (row 0: u_d
+        clipped into the envelope, Q_h(x, u_d) when u_d lies inside it); the grid minimum is
+        CAI's Q_best. A car too fast for any command gets Q_h(x, u_d) alone and Q_best = V_h."""
+        bounds = self.angle_bounds()
+        graded = [int(i) for i in idx if bounds[i] is not None]
+        rows = self.shield_rows(self.u_d[:, 0], bounds, graded)
+        q_best = self.vh[idx].copy()
+        for k, i in enumerate(idx):
+            b = bounds[i]
+            if i in rows and -b <= self.u_d[i, 0] <= b:  # type: ignore[operator]
+                self.qh_d[i] = rows[i][1][0]
+            else:
+                self.qh_d[i] = self.nets.qh(self.feats[i : i + 1], self.u_d[i : i + 1, 0], self.u_d[i : i + 1, 1])[0]
+            if i in rows:
+                q_best[k] = float(rows[i][1][1:].min())
+            self.intervening[i] = self.triggers[i].update(float(self.vh[i]), float(self.qh_d[i]))
+        caa, cai, gamma = allocate(self.vh[idx], self.qh_d[idx], self.authority, self.intervening[idx], q_best=q_best)
+        self.caa[idx], self.cai[idx], self.gamma[idx] = caa, cai, gamma
 
     def observation(self) -> F32:
         cols = [self.feats[:, :_N_POSE]]
@@ -387,10 +403,7 @@ class _Cars:
         self.cai_driver = np.where(self.perceived, self.cai_drawn, 0.0)
         ds = self.driver.step(self.x, obstacle, self.perceived, self.cai_driver)  # V_h from the cache above
         self.u_d = ds.u_d
-        for i in range(self.n):
-            self.intervening[i] = self.triggers[i].update(float(self.vh[i]))
-        self.qh_d = self.nets.qh(self.feats, self.u_d[:, 0], self.u_d[:, 1]).astype(np.float64)
-        self.caa, self.cai, self.gamma = allocate(self.vh, self.qh_d, self.authority, self.intervening)
+        self._authority_step(np.arange(self.n))
 
         h = h_ellipse(self.feats[:, 0], self.feats[:, 1], self.feats[:, 6], self.feats[:, 7])
         cars_entry = self.vh > 0.0
@@ -418,6 +431,7 @@ class _Cars:
             s = self.layers[i].update(
                 armed=True, intervene=bool(self.intervening[i]), faults=0, measured_angle_rad=float(self.measured[i]),
                 vx_mps=float(self.x[i, 3]), target_angle_rad=float(target[i]), q_h=self.qh_fn(i, rows.get(i)),
+                driver_angle_rad=float(delta_d[i]),  # the envelope bounds the machine, not the driver (as the loop)
             )  # fmt: skip
             if s.mode in (Mode.FAULT, Mode.OFF):
                 self.triggers[i].reset()  # as the controller: a new engagement needs V_h above the threshold
