@@ -224,10 +224,9 @@ class Controller:
         """Compute this tick from the inputs received so far. Never raises."""
         try:
             out = self._update(now_s)
+            self._record(out)
         except Exception as e:
-            self.events.add("error", "tick_exception", now_s, error=repr(e))
-            out = self._fail_safe(now_s)
-        self._record(out)
+            out = self._fail_safe(now_s, e)
         return out
 
     def _update(self, now_s: float) -> TickOutput:
@@ -237,7 +236,9 @@ class Controller:
         faults |= self._update_obstacle(now_s)
 
         sbw = self.monitor.values(SBW)
-        measured = sbw["delta_f_actual_rad"] if sbw is not None else math.nan
+        # Only a fresh (valid) feedback is a measured angle: a timed-out one is NaN, so the
+        # layer cannot start from it and an inactive frame carries 0.0, not a stale angle.
+        measured = sbw["delta_f_actual_rad"] if sbw is not None and self.monitor.valid(SBW) else math.nan
         if sbw is not None and sbw["sbw_status"] not in SBW_FOLLOWS:
             faults |= _ACTUATOR_FAULT
         motion, pose, driver = self.monitor.values(MOTION), self.monitor.values(POSE), self.monitor.values(DRIVER)
@@ -337,12 +338,11 @@ class Controller:
         self._u_m_prev_rad = u_m
         return vh, qh_d, caa, cai, gamma, u_m, faults
 
-    def _fail_safe(self, now_s: float) -> TickOutput:
-        """After an unexpected exception: FAULT through the safety layer, else by hand."""
-        try:
-            measured = finite_or_zero(self._measured_angle_rad())
-        except Exception:  # the exception may have come from the monitor itself
-            measured = 0.0
+    def _fail_safe(self, now_s: float, error: Exception) -> TickOutput:
+        """After an unexpected exception: FAULT through the safety layer, else by hand. Never
+        raises: each step that may fail (the monitor, the layer, the logger) is guarded alone."""
+        self._log_quietly("tick_exception", now_s, error=repr(error))
+        measured = self._inactive_angle_rad()
         faults = FaultFlags.INTERNAL_ERROR
         mode = Mode.FAULT
         self._trigger.reset()
@@ -353,9 +353,23 @@ class Controller:
             )
             mode, faults = s.mode, s.faults | faults
         except Exception as e:
-            self.events.add("error", "tick_exception", now_s, key="fail_safe_exception", error=repr(e))
+            self._log_quietly("tick_exception", now_s, key="fail_safe_exception", error=repr(e))
         nan = math.nan
-        return TickOutput(now_s, mode, False, measured, 0.0, nan, nan, nan, nan, nan, nan, faults)
+        out = TickOutput(now_s, mode, False, measured, 0.0, nan, nan, nan, nan, nan, nan, faults)
+        try:
+            self._record(out)
+        except Exception as e:  # the log of the tick failed (a broken monitor report): count it anyway
+            self.ticks += 1
+            self.last_output = out
+            self._log_quietly("tick_exception", now_s, key="record_exception", error=repr(e))
+        return out
+
+    def _log_quietly(self, event: str, now_s: float, **fields: Any) -> None:
+        """An error event that cannot itself raise (the logger may be what is broken)."""
+        try:
+            self.events.add("error", event, now_s, **fields)
+        except Exception:
+            pass  # nothing left to report to; the status frame's INTERNAL_ERROR bit says it
 
     def _record(self, out: TickOutput) -> None:
         self.ticks += 1
@@ -413,13 +427,18 @@ class Controller:
             return self.inactive_command()
 
     def inactive_command(self) -> can.Message:
-        angle = finite_or_zero(self._measured_angle_rad())
-        return self.codec.encode(COMMAND, {"delta_f_cmd_rad": angle, "cmd_active": 0, "gamma": 0.0})
+        return self.codec.encode(COMMAND, {"delta_f_cmd_rad": self._inactive_angle_rad(), "cmd_active": 0, "gamma": 0.0})
 
-    def _measured_angle_rad(self) -> float:
-        """The steer-by-wire's last valid measured angle; NaN before any."""
-        sbw = self.monitor.values(SBW)
-        return sbw["delta_f_actual_rad"] if sbw is not None else math.nan
+    def _inactive_angle_rad(self) -> float:
+        """What an inactive frame carries: the measured angle while the steer-by-wire feedback
+        is valid (fresh), else 0.0 (docs/safety.md). Never raises (the monitor may be broken)."""
+        try:
+            sbw = self.monitor.values(SBW)
+            if sbw is None or not self.monitor.valid(SBW):
+                return 0.0
+            return finite_or_zero(float(sbw["delta_f_actual_rad"]))
+        except Exception:
+            return 0.0
 
     def publish(self, out: TickOutput) -> None:
         """Send this tick's frames; a failing send is SEND_ERROR on the next tick, never a raise."""

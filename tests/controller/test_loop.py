@@ -120,6 +120,25 @@ def test_command_starts_from_the_measured_angle_and_respects_the_rate(rig: Rig) 
     assert all(o.command_angle_rad == -0.05 for o in inactive)  # inactive frames carry the measured angle
 
 
+def test_inactive_frames_carry_the_measured_angle_only_while_it_is_fresh(rig: Rig) -> None:
+    """docs/safety.md: an inactive frame carries the measured angle while the steer-by-wire
+    feedback is valid, 0.0 otherwise (never the last angle of a timed-out feedback)."""
+    rig.vehicle.values["SBW_Feedback"]["delta_f_actual_rad"] = 0.05
+    rig.run(RECOVERY + 3)
+    rig.vehicle.silent = {"SBW_Feedback"}
+    outs = rig.run(10)
+    cmds = rig.decoded("REACHSTEER_Command")[-10:]
+    stale = [(o.faults, c) for o, c in zip(outs, cmds) if not c["cmd_active"]]
+    assert stale and all(o & FaultFlags.INPUT_TIMEOUT for o, _ in stale)
+    assert all(c["delta_f_cmd_rad"] == 0.0 for _, c in stale), stale
+    rig.ctl.stop()  # the final frame too
+    assert rig.decoded("REACHSTEER_Command", rig.collect())[0]["delta_f_cmd_rad"] == 0.0
+    rig.vehicle.silent = set()
+    rig.run(4)  # fresh again (recovery frames), still recovering from the fault: inactive
+    last = rig.decoded("REACHSTEER_Command")[-1]
+    assert last["cmd_active"] == 0 and last["delta_f_cmd_rad"] == pytest.approx(0.05, abs=1e-12)
+
+
 def test_reachability_source_takes_the_argmin_of_qh(models) -> None:
     r = make_rig(models, models={"action_source": "reachability"})
     try:
