@@ -19,6 +19,7 @@ import dataclasses
 import math
 import time
 from collections.abc import Callable
+from enum import IntEnum
 from typing import Any, Protocol
 
 import can
@@ -26,7 +27,7 @@ import numpy as np
 
 from controller.authority import AuthorityParams, InterventionTrigger, allocate, blend
 from controller.can.codec import CanCodec
-from controller.can.errors import RxFault
+from controller.can.errors import DbcContractError, RxFault
 from controller.can.monitor import InputMonitor
 from controller.config import ControllerConfig
 from controller.geometry import VH_FEATURES, vh_features
@@ -39,7 +40,36 @@ POSE, MOTION, DRIVER, SBW = "INS_Pose", "INS_Motion", "DRIVER_Input", "SBW_Feedb
 CENTRE, SHAPE, ARMING = "PERCEPTION_ObstacleCentre", "PERCEPTION_ObstacleShape", "OPERATOR_Arming"
 REQUIRED_INPUTS = (POSE, MOTION, DRIVER, SBW, CENTRE, SHAPE, ARMING)
 COMMAND, STATUS, AUTHORITY = "REACHSTEER_Command", "REACHSTEER_Status", "REACHSTEER_Authority"
-SBW_FOLLOWS = (1, 2)  # DRIVER (accepts commands) and COMMAND; INIT and FAULT cannot follow one
+
+
+class SbwStatus(IntEnum):
+    """SBW_Feedback.sbw_status; checked against the DBC's value table at start-up."""
+
+    INIT = 0
+    DRIVER = 1  # follows the driver, accepts commands
+    COMMAND = 2  # follows the command
+    FAULT = 3
+
+
+SBW_FOLLOWS = (SbwStatus.DRIVER, SbwStatus.COMMAND)  # INIT and FAULT cannot follow a command
+# The DBC value tables the code copies as enums: (message, signal, enum). A mismatch refuses to start.
+VALUE_TABLES: tuple[tuple[str, str, type[IntEnum]], ...] = (
+    ("REACHSTEER_Status", "mode", Mode),
+    ("SBW_Feedback", "sbw_status", SbwStatus),
+)
+
+
+def check_value_tables(codec: CanCodec) -> None:
+    """Each enum the code uses for a DBC signal has exactly the DBC's values and labels."""
+    for message, signal, enum in VALUE_TABLES:
+        dbc = dict(codec.spec(message).signals[signal].choices)
+        code = {int(m): m.name for m in enum}
+        for value in sorted(dbc.keys() | code.keys()):
+            if dbc.get(value) != code.get(value):
+                raise DbcContractError(
+                    f"{message}.{signal}: value {value} is {dbc.get(value)!r} in the DBC's value table but "
+                    f"{code.get(value)!r} in the code ({enum.__module__}.{enum.__name__}); refusing to start"
+                )
 _TIMEOUT_FAULTS = (RxFault.TIMEOUT, RxFault.NO_DATA)
 
 # The tick accumulates fault bits as plain ints: IntFlag arithmetic costs a microsecond an operation.
@@ -109,6 +139,7 @@ class Controller:
         self.clock: Clock = clock or MonotonicClock()
         self.period_s = config.loop.period_s
         self.codec = codec or CanCodec(config.dbc)
+        check_value_tables(self.codec)
         self.monitor = InputMonitor(self.codec, config.monitor, REQUIRED_INPUTS)
         self.safety = SafetyLayer.from_config(config.safety, self.period_s)
         self._authority: AuthorityParams = config.authority

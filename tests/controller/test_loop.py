@@ -760,3 +760,39 @@ def test_update_is_deterministic_without_a_bus(models) -> None:
     a, b = replay(), replay()
     assert a == b
     assert a[-1].mode is Mode.ACTIVE
+
+
+# -- the DBC's value tables against the code's copies ---------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("line", "edited", "table", "value"),
+    [
+        ('VAL_ 176 sbw_status 0 "INIT" 1 "DRIVER" 2 "COMMAND" 3 "FAULT" ;',
+         'VAL_ 176 sbw_status 0 "INIT" 1 "DRIVER" 2 "FAULT" 3 "COMMAND" ;', "SBW_Feedback.sbw_status", 2),
+        ('VAL_ 176 sbw_status 0 "INIT" 1 "DRIVER" 2 "COMMAND" 3 "FAULT" ;',
+         'VAL_ 176 sbw_status 0 "INIT" 1 "DRIVER" 2 "COMMAND" ;', "SBW_Feedback.sbw_status", 3),
+        ('VAL_ 768 mode 0 "OFF" 1 "STANDBY" 2 "ACTIVE" 3 "FAULT" ;',
+         'VAL_ 768 mode 0 "OFF" 1 "ACTIVE" 2 "STANDBY" 3 "FAULT" ;', "REACHSTEER_Status.mode", 1),
+    ],
+)
+def test_a_dbc_value_table_that_differs_from_the_code_refuses_to_start(models, tmp_path: Path, line, edited, table,
+                                                                        value) -> None:
+    from controller.can import DbcContractError
+    from controller.resources import dbc_path
+
+    text = dbc_path().read_text(encoding="cp1252")
+    assert line in text
+    path = tmp_path / "edited.dbc"
+    path.write_text(text.replace(line, edited), encoding="cp1252")
+    with pytest.raises(DbcContractError, match=rf"{table}.*value {value}\b"):
+        Controller(config(dbc=str(path)), models, None, clock=FakeClock())
+
+
+def test_the_shipped_dbc_value_tables_match_the_code(models) -> None:
+    from controller.loop import SBW_FOLLOWS, SbwStatus
+
+    ctl = Controller(config(), models, None, clock=FakeClock())
+    assert dict(ctl.codec.spec("SBW_Feedback").signals["sbw_status"].choices) == {s.value: s.name for s in SbwStatus}
+    assert dict(ctl.codec.spec("REACHSTEER_Status").signals["mode"].choices) == {m.value: m.name for m in Mode}
+    assert set(SBW_FOLLOWS) == {SbwStatus.DRIVER, SbwStatus.COMMAND}
