@@ -40,6 +40,7 @@ POSE, MOTION, DRIVER, SBW = "INS_Pose", "INS_Motion", "DRIVER_Input", "SBW_Feedb
 CENTRE, SHAPE, ARMING = "PERCEPTION_ObstacleCentre", "PERCEPTION_ObstacleShape", "OPERATOR_Arming"
 REQUIRED_INPUTS = (POSE, MOTION, DRIVER, SBW, CENTRE, SHAPE, ARMING)
 COMMAND, STATUS, AUTHORITY = "REACHSTEER_Command", "REACHSTEER_Status", "REACHSTEER_Authority"
+COMMAND_ANGLE = "delta_f_cmd_rad"
 
 
 class SbwStatus(IntEnum):
@@ -119,6 +120,8 @@ class TickOutput:
     u_m_rad: float
     target_angle_rad: float
     faults: FaultFlags
+    # the encoded command frame, its raw angle checked by the wire gate; None after a tick exception
+    frame: can.Message | None = dataclasses.field(default=None, compare=False, repr=False)
 
 
 class Controller:
@@ -141,7 +144,10 @@ class Controller:
         self.codec = codec or CanCodec(config.dbc)
         check_value_tables(self.codec)
         self.monitor = InputMonitor(self.codec, config.monitor, REQUIRED_INPUTS)
-        self.safety = SafetyLayer.from_config(config.safety, self.period_s)
+        self._check_command_range()
+        # commands are shaped on the wire's grid and the encoded raw value is gated (WireGate)
+        self._command_lsb_rad = self.codec.spec(COMMAND).signals[COMMAND_ANGLE].scale
+        self.safety = SafetyLayer.from_config(config.safety, self.period_s, self._command_lsb_rad)
         self._authority: AuthorityParams = config.authority
         self._trigger = InterventionTrigger(config.authority)  # the one place the intervention decision lives
         self._use_policy = config.models.action_source == "policy"
@@ -152,7 +158,6 @@ class Controller:
         self.inference = Inference(models, self._argmin.batch_size)
         if self.safety.shield_batch_size not in (None, self._argmin.batch_size):
             raise ValueError("the shield and the action grid must have the same size")
-        self._check_command_range()
         self.events = EventLog(logger if logger is not None else _NullLogger(), config.logging.rate_limit_s)
 
         self.ticks = 0
@@ -179,7 +184,9 @@ class Controller:
         self.last_output: TickOutput | None = None
 
     def _check_command_range(self) -> None:
-        sig = self.codec.spec(COMMAND).signals["delta_f_cmd_rad"]
+        sig = self.codec.spec(COMMAND).signals[COMMAND_ANGLE]
+        if sig.offset != 0.0:
+            raise ValueError(f"{COMMAND}.{COMMAND_ANGLE}: the wire gate needs offset 0, the DBC has {sig.offset}")
         max_angle = self.config.safety.limits.max_angle_rad
         if not (sig.minimum <= -max_angle and max_angle <= sig.maximum):
             raise ValueError(
@@ -267,9 +274,7 @@ class Controller:
         faults |= self._update_obstacle(now_s)
 
         sbw = self.monitor.values(SBW)
-        # Only a fresh (valid) feedback is a measured angle: a timed-out one is NaN, so the
-        # layer cannot start from it and an inactive frame carries 0.0, not a stale angle.
-        measured = sbw["delta_f_actual_rad"] if sbw is not None and self.monitor.valid(SBW) else math.nan
+        measured = sbw["delta_f_actual_rad"] if sbw is not None else math.nan
         if sbw is not None and sbw["sbw_status"] not in SBW_FOLLOWS:
             faults |= _ACTUATOR_FAULT
         motion, pose, driver = self.monitor.values(MOTION), self.monitor.values(POSE), self.monitor.values(DRIVER)
@@ -301,15 +306,28 @@ class Controller:
             armed=armed, intervene=intervene, faults=faults, measured_angle_rad=measured,
             vx_mps=vx, target_angle_rad=target, q_h=q_h,
         )
-        if s.mode in (Mode.FAULT, Mode.OFF) or not self._obstacle_present:
-            # so does the intervention: after a gap it needs V_h above the threshold again; FAULT
-            # also covers what the safety layer found (shield, shaping, gate) and its recovery,
-            # OFF a disarmed controller (re-arming is a new engagement)
-            self._trigger.reset()
-        return TickOutput(  # gamma 0 while handing back: the machine adds no action of its own
-            now_s, s.mode, s.active, s.command_angle_rad, gamma if s.active and intervene else 0.0,
+        # An inactive frame carries the measured angle only while the feedback is fresh (valid;
+        # an invalid feedback is an input fault, so the layer never commands from it), else 0.0.
+        command_rad = s.command_angle_rad if s.active or self.monitor.valid(SBW) else 0.0
+        out = TickOutput(  # gamma 0 while handing back: the machine adds no action of its own
+            now_s, s.mode, s.active, command_rad, gamma if s.active and intervene else 0.0,
             vh, qh_d, caa, cai, u_m, s.target_angle_rad, s.faults,
         )
+        out.frame = self._command_frame(out)
+        wire = self.codec.unpack(out.frame).raw  # the integers that go on the bus
+        if out.active and not (wire["cmd_active"] == 1 and self.safety.check_wire(wire[COMMAND_ANGLE], vx, measured)):
+            # what would go on the wire breaks a limit: inactive, ENVELOPE_REJECT, FAULT (the layer is there now)
+            out.mode, out.active, out.gamma = Mode.FAULT, False, 0.0
+            out.command_angle_rad = finite_or_zero(measured)  # valid: the tick had no input fault
+            out.faults = FaultFlags(int(out.faults) | int(FaultFlags.ENVELOPE_REJECT))
+            out.frame = self._command_frame(out)
+            self.events.add("error", "wire_gate_reject", now_s, raw=self.codec.unpack(out.frame).raw[COMMAND_ANGLE])
+        if out.mode in (Mode.FAULT, Mode.OFF) or not self._obstacle_present:
+            # so does the intervention: after a gap it needs V_h above the threshold again; FAULT
+            # also covers what the safety layer found (shield, shaping, gates) and its recovery,
+            # OFF a disarmed controller (re-arming is a new engagement)
+            self._trigger.reset()
+        return out
 
     def _reachability(self, now_s: float, pose: Any, motion: Any, driver: Any, measured: float, faults: int):
         """V_h, Q_h(x, u_d), CAA, CAI, gamma and u_m for a described obstacle and valid inputs;
@@ -430,7 +448,9 @@ class Controller:
     def frames(self, out: TickOutput) -> list[can.Message]:
         """Command, status and authority frames of a tick; the command first."""
         enc = self.codec.encode
-        frames = [self._command_frame(out)]
+        # the frame the wire gate checked; an active output without one is never sent as active
+        frames = [out.frame if out.frame is not None else self._command_frame(out) if not out.active
+                  else self.inactive_command()]
         try:
             frames.append(enc(STATUS, {
                 "mode": int(out.mode),
@@ -450,7 +470,7 @@ class Controller:
     def _command_frame(self, out: TickOutput) -> can.Message:
         try:
             return self.codec.encode(COMMAND, {
-                "delta_f_cmd_rad": out.command_angle_rad, "cmd_active": int(out.active), "gamma": out.gamma,
+                COMMAND_ANGLE: out.command_angle_rad, "cmd_active": int(out.active), "gamma": out.gamma,
             })
         except Exception as e:  # cannot happen inside the envelope; if it does, let go
             self._pending |= _INTERNAL_ERROR
@@ -458,7 +478,7 @@ class Controller:
             return self.inactive_command()
 
     def inactive_command(self) -> can.Message:
-        return self.codec.encode(COMMAND, {"delta_f_cmd_rad": self._inactive_angle_rad(), "cmd_active": 0, "gamma": 0.0})
+        return self.codec.encode(COMMAND, {COMMAND_ANGLE: self._inactive_angle_rad(), "cmd_active": 0, "gamma": 0.0})
 
     def _inactive_angle_rad(self) -> float:
         """What an inactive frame carries: the measured angle while the steer-by-wire feedback

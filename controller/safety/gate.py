@@ -1,9 +1,10 @@
-"""The final gate (opendbc safety style): an independent check of the command about to be sent.
+"""The final gates (opendbc safety style): independent checks of the command about to be sent.
 
-It keeps its own record of the last command it let through, shares no state with the
-shaper, and checks the lateral limit in acceleration form (the shaper uses the angle
-form). A violating command is rejected, never clipped: the caller sends an inactive
-command and raises ENVELOPE_REJECT.
+`SafetyGate` checks the float command: it keeps its own record of the last command it let
+through, shares no state with the shaper, and checks the lateral limit in acceleration form
+(the shaper uses the angle form). `WireGate` checks what is actually sent: the raw integer
+of the encoded command frame, against the limits in raw units. A violating command is
+rejected, never clipped: the caller sends an inactive command and raises ENVELOPE_REJECT.
 """
 
 from __future__ import annotations
@@ -16,6 +17,12 @@ from controller.safety.limits import (
     Envelope,
     steady_state_lat_accel_mps2,
 )
+
+# Allowance of the raw-unit limits, in resolution steps (LSB): only the float error of
+# limit / resolution where a limit is an exact multiple of the resolution (0.5 rad / 1e-4 may
+# come out as 4999.999999999999). 1e-6 LSB is 1e-10 rad at the command's 1e-4 rad resolution:
+# a raw value over a limit by one LSB is always rejected.
+WIRE_TOL_LSB = 1e-6
 
 
 class SafetyGate:
@@ -51,3 +58,49 @@ class SafetyGate:
         ok = self.admissible(command_rad, vx_mps, measured_angle_rad)
         self._last_sent_rad = float(command_rad) if ok else None
         return ok
+
+
+class WireGate:
+    """The last check: the raw integer the command frame carries, against the envelope in raw units.
+
+    limits, each in LSB of the command signal (resolution q, offset 0):
+    |raw| <= floor(bound(vx) / q + WIRE_TOL_LSB) (bound: the angle and lateral limits at this
+    speed; none when |vx| > max_speed or NaN), and the step from the last raw value it let
+    through <= floor(max_step / q + WIRE_TOL_LSB); after an inactive tick the step is taken
+    from the measured angle, measured / q, against max_step / q + WIRE_TOL_LSB.
+    """
+
+    def __init__(self, envelope: Envelope, resolution_rad: float) -> None:
+        if not (math.isfinite(resolution_rad) and resolution_rad > 0.0):
+            raise ValueError(f"command resolution must be positive, got {resolution_rad!r}")
+        self._envelope = envelope
+        self._resolution_rad = resolution_rad
+        self._max_step_lsb = envelope.max_step_rad / resolution_rad
+        self._max_step_raw = math.floor(self._max_step_lsb + WIRE_TOL_LSB)
+        self._last_raw: int | None = None
+
+    @property
+    def last_raw(self) -> int | None:
+        """The last accepted raw command; None after a release or a rejection."""
+        return self._last_raw
+
+    def release(self) -> None:
+        """The command went inactive: the next active one is checked against the measured angle."""
+        self._last_raw = None
+
+    def check(self, raw: int, vx_mps: float, measured_angle_rad: float) -> bool:
+        """Accept (and remember) or reject (and forget) the raw command about to be sent."""
+        ok = self._admissible(raw, vx_mps, measured_angle_rad)
+        self._last_raw = raw if ok else None
+        return ok
+
+    def _admissible(self, raw: int, vx_mps: float, measured_angle_rad: float) -> bool:
+        bound = self._envelope.angle_bound_rad(vx_mps)
+        if bound is None or not isinstance(raw, int):
+            return False
+        q = self._resolution_rad
+        if abs(raw) > math.floor(bound / q + WIRE_TOL_LSB):
+            return False
+        if self._last_raw is not None:
+            return abs(raw - self._last_raw) <= self._max_step_raw
+        return abs(raw - measured_angle_rad / q) <= self._max_step_lsb + WIRE_TOL_LSB  # False for NaN

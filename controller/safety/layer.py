@@ -19,7 +19,7 @@ import math
 
 from controller.safety.config import SafetyConfig
 from controller.safety.faults import FaultFlags
-from controller.safety.gate import SafetyGate
+from controller.safety.gate import SafetyGate, WireGate
 from controller.safety.limits import ANGLE_TOL_RAD, Envelope
 from controller.safety.modes import Mode, ModeMachine, ModeParams
 from controller.safety.shaping import CommandShaper
@@ -57,6 +57,7 @@ class SafetyLayer:
         mode_params: ModeParams,
         shield_params: ShieldParams,
         *,
+        resolution_rad: float | None = None,
         shaper: CommandShaper | None = None,
     ) -> None:
         if mode_params.handback_tolerance_rad > envelope.max_step_rad + ANGLE_TOL_RAD:
@@ -68,13 +69,19 @@ class SafetyLayer:
         self._tolerance_rad = mode_params.handback_tolerance_rad
         self._modes = ModeMachine(mode_params)
         self._shield = CarsShield(shield_params) if shield_params.enabled else None
-        self._shaper = shaper if shaper is not None else CommandShaper(envelope)
+        self._shaper = shaper if shaper is not None else CommandShaper(envelope, resolution_rad)
         self._gate = SafetyGate(envelope)
+        # resolution_rad: the wire's (DBC scale of the command signal); commands are shaped on
+        # its grid and the encoded raw value is checked by the wire gate (check_wire).
+        self._wire = WireGate(envelope, resolution_rad) if resolution_rad is not None else None
         self._commanding = False  # the previous tick sent an active command
 
     @classmethod
-    def from_config(cls, config: SafetyConfig, period_s: float) -> SafetyLayer:
-        return cls(Envelope(config.limits.build(), period_s), config.modes.build(), config.shield.build())
+    def from_config(cls, config: SafetyConfig, period_s: float, resolution_rad: float | None = None) -> SafetyLayer:
+        return cls(
+            Envelope(config.limits.build(), period_s), config.modes.build(), config.shield.build(),
+            resolution_rad=resolution_rad,
+        )
 
     @property
     def mode(self) -> Mode:
@@ -153,6 +160,8 @@ class SafetyLayer:
         self._commanding = command is not None
         if command is None:
             self._gate.release()
+            if self._wire is not None:
+                self._wire.release()
             command_out = finite_or_zero(measured_angle_rad)
         else:
             command_out = command
@@ -163,6 +172,21 @@ class SafetyLayer:
             target_angle_rad=float(target),
             faults=FaultFlags(flags | int(self._modes.latched)),
         )
+
+    def check_wire(self, raw: int, vx_mps: float, measured_angle_rad: float) -> bool:
+        """The wire gate on the raw value of this tick's encoded active command. False (reject)
+        also puts the layer in FAULT with ENVELOPE_REJECT and restarts the shaping and both
+        gates from the measured angle: the caller sends an inactive command instead. Without a
+        resolution (no wire gate) nothing can be checked: rejected."""
+        if self._wire is not None and self._wire.check(raw, vx_mps, measured_angle_rad):
+            return True
+        self._modes.force_fault(FaultFlags.ENVELOPE_REJECT)
+        self._shaper.reset(measured_angle_rad)
+        self._gate.release()
+        if self._wire is not None:
+            self._wire.release()
+        self._commanding = False
+        return False
 
     def _at_driver(self, driver_angle_rad: float, bound: float | None) -> bool:
         """The last command lies within the hand-back tolerance of the driver's angle, clipped

@@ -3,6 +3,10 @@
 The shaper's own command starts from the measured angle (steer-by-wire feedback), so
 there is no jump at start, at re-arming or after a restart, and then moves at most one
 rate step per tick toward the target, never outside the speed-dependent angle bound.
+
+Given the wire's resolution (the DBC scale of the command signal), every command lies on
+that grid and the admissible interval is quantised inward first: the encoder then sends
+exactly the value that was shaped and gated, never one rounded outward past a limit.
 """
 
 from __future__ import annotations
@@ -11,10 +15,18 @@ import math
 
 from controller.safety.limits import Envelope
 
+# Inward quantisation allowance in resolution steps: absorbs the float error of limit / resolution
+# (about 1e-12 LSB at these magnitudes) so a limit that is an exact multiple of the resolution
+# stays reachable. Smaller than the wire gate's allowance (WIRE_TOL_LSB), so the gate accepts it.
+QUANT_TOL_LSB = 1e-9
+
 
 class CommandShaper:
-    def __init__(self, envelope: Envelope) -> None:
+    def __init__(self, envelope: Envelope, resolution_rad: float | None = None) -> None:
+        if resolution_rad is not None and not (math.isfinite(resolution_rad) and 0.0 < resolution_rad < envelope.max_step_rad):
+            raise ValueError(f"command resolution {resolution_rad!r} rad must be positive and below one rate step")
         self._envelope = envelope
+        self._resolution_rad = resolution_rad
         self._last_rad: float | None = None
 
     @property
@@ -40,9 +52,17 @@ class CommandShaper:
         step = self._envelope.max_step_rad
         lo = max(last - step, -bound)
         hi = min(last + step, bound)
-        if lo > hi:
-            return None
         target = target_angle_rad if math.isfinite(target_angle_rad) else last
-        command = min(max(float(target), lo), hi)
+        q = self._resolution_rad
+        if q is None:
+            if lo > hi:
+                return None
+            command = min(max(float(target), lo), hi)
+        else:
+            n_lo = math.ceil(lo / q - QUANT_TOL_LSB)
+            n_hi = math.floor(hi / q + QUANT_TOL_LSB)
+            if n_lo > n_hi:  # no grid point inside: also covers lo > hi
+                return None
+            command = min(max(round(float(target) / q), n_lo), n_hi) * q
         self._last_rad = command
         return command

@@ -96,7 +96,7 @@ def test_reaches_active_and_matches_the_reference(rig: Rig) -> None:
     assert out.u_m_rad == pytest.approx(ref["u_m_policy"], abs=1e-6)
     u_f = ref["gamma"] * ref["u_m_policy"] + (1 - ref["gamma"]) * 0.08
     assert out.target_angle_rad == pytest.approx(u_f, abs=2e-5)
-    assert out.command_angle_rad == pytest.approx(out.target_angle_rad, abs=1e-12)  # converged
+    assert out.command_angle_rad == pytest.approx(out.target_angle_rad, abs=0.5e-4)  # converged, on the wire's 1e-4 grid
     # ... and on the bus, through the DBC scaling.
     cmd = rig.decoded("REACHSTEER_Command")[-1]
     assert cmd["cmd_active"] == 1 and cmd["delta_f_cmd_rad"] == pytest.approx(u_f, abs=1e-4)
@@ -137,6 +137,58 @@ def test_inactive_frames_carry_the_measured_angle_only_while_it_is_fresh(rig: Ri
     rig.run(4)  # fresh again (recovery frames), still recovering from the fault: inactive
     last = rig.decoded("REACHSTEER_Command")[-1]
     assert last["cmd_active"] == 0 and last["delta_f_cmd_rad"] == pytest.approx(0.05, abs=1e-12)
+
+
+@pytest.mark.parametrize("vx_mps", [8.3, 11.0, 12.5, 15.0, 23.7])
+def test_the_command_on_the_wire_never_exceeds_the_bound_nor_the_rate(models, vx_mps: float) -> None:
+    """Checked on the raw integer the frame carries: a command riding the bound must not be
+    rounded outward by the encoder (12.5 m/s: bound 0.17136 rad, 1713.6 LSB), nor a rate step
+    rounded to one LSB over 0.008 rad (80 LSB)."""
+    r = make_rig(models)
+    try:
+        r.vehicle.values["INS_Motion"]["vx_mps"] = vx_mps
+        r.vehicle.values["DRIVER_Input"]["delta_d_rad"] = 0.6
+        r.vehicle.values["SBW_Feedback"]["delta_f_actual_rad"] = -0.0123
+        r.ctl.inference.policy = lambda *a: 0.6  # any network output: the gate must hold whatever it is
+        r.run(RECOVERY + 70)
+        bound = r.ctl.safety.envelope.angle_bound_rad(vx_mps)
+        q = r.reader.spec("REACHSTEER_Command").signals["delta_f_cmd_rad"].scale
+        frames = [r.reader.unpack(m).raw for m in r.sent if m.arbitration_id == 0xA0]
+        active = [f["delta_f_cmd_rad"] for f in frames if f["cmd_active"]]
+        assert len(active) > 60 and max(abs(a) for a in active) * q <= bound  # rides the bound
+        assert max(abs(a) for a in active) == math.floor(bound / q + 1e-9)  # and gets there
+        assert abs(active[0] - round(-0.0123 / q)) <= 80  # from the measured angle
+        assert max(abs(b - a) for a, b in zip(active, active[1:])) <= 80
+    finally:
+        r.close()
+
+
+def test_the_wire_gate_rejects_a_command_the_encoder_would_round_past_the_bound(models) -> None:
+    """With the shaper's grid taken away (as a bug would), 0.17136 rad at 12.5 m/s encodes to
+    1714 LSB, over the 1713 the bound allows: the wire gate sends an inactive frame instead,
+    ENVELOPE_REJECT, FAULT, in the same tick and on the status frame."""
+    from controller.safety import CommandShaper
+
+    r = make_rig(models)
+    try:
+        r.vehicle.values["INS_Motion"]["vx_mps"] = 12.5
+        r.vehicle.values["DRIVER_Input"]["delta_d_rad"] = 0.6
+        r.ctl.inference.policy = lambda *a: 0.6
+        r.ctl.safety._shaper = CommandShaper(r.ctl.safety.envelope)  # no grid
+        outs = r.run(RECOVERY + 30)
+        rejected = [i for i, o in enumerate(outs) if o.faults & FaultFlags.ENVELOPE_REJECT]
+        assert rejected, "the encoder's outward rounding went unnoticed"
+        i = rejected[0]
+        assert outs[i].mode is Mode.FAULT and not outs[i].active and outs[i].gamma == 0.0
+        cmds, statuses = r.decoded("REACHSTEER_Command"), r.decoded("REACHSTEER_Status")
+        assert cmds[i]["cmd_active"] == 0 and statuses[i]["mode"] == int(Mode.FAULT)
+        assert statuses[i]["fault_bits"] & int(FaultFlags.ENVELOPE_REJECT)
+        q = r.reader.spec("REACHSTEER_Command").signals["delta_f_cmd_rad"].scale
+        bound = r.ctl.safety.envelope.angle_bound_rad(12.5)
+        assert all(abs(r.reader.unpack(m).raw["delta_f_cmd_rad"]) * q <= bound
+                   for m in r.sent if m.arbitration_id == 0xA0 and r.reader.unpack(m).raw["cmd_active"])
+    finally:
+        r.close()
 
 
 def test_reachability_source_takes_the_argmin_of_qh(models) -> None:

@@ -1,0 +1,184 @@
+"""The command on the wire: shaping on the DBC's grid and the wire gate on the encoded raw value.
+
+The property test runs the safety layer and the real codec on the real DBC: every active
+command's raw integer stays within the angle bound at its speed (exact rational arithmetic,
+the DBC's resolution taken as the decimal it is written as) and within one rate step of the
+previous raw value, or of the measured angle on the first active tick."""
+
+from __future__ import annotations
+
+import math
+from fractions import Fraction
+
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from controller.can import CanCodec
+from controller.safety import CommandShaper, Envelope, FaultFlags, Mode, ModeConfig, SafetyLayer, ShieldParams
+from controller.safety import SteerLimitsConfig
+from controller.safety.gate import WIRE_TOL_LSB, WireGate
+from controller.safety.shaping import QUANT_TOL_LSB
+
+CODEC = CanCodec()
+SIGNAL = CODEC.spec("REACHSTEER_Command").signals["delta_f_cmd_rad"]
+Q = SIGNAL.scale  # 1e-4 rad
+Q_EXACT = Fraction(str(Q))  # the DBC's "0.0001", exactly
+PERIOD_S = 0.01
+ENV = Envelope(SteerLimitsConfig().build(), PERIOD_S)
+STEP_RAW = 80  # 0.8 rad/s x 10 ms / 1e-4 rad
+NO_SHIELD = ShieldParams(enabled=False, q_margin=0.0, grid_points=3)
+
+
+def layer() -> SafetyLayer:
+    return SafetyLayer(ENV, ModeConfig(recovery_ticks=1).build(), NO_SHIELD, resolution_rad=Q)
+
+
+def wire_raw(angle_rad: float) -> int:
+    msg = CODEC.encode("REACHSTEER_Command", {"delta_f_cmd_rad": angle_rad, "cmd_active": 1, "gamma": 0.5})
+    return CODEC.unpack(msg).raw["delta_f_cmd_rad"]
+
+
+tick = st.tuples(
+    st.floats(-0.8, 0.8),  # target
+    st.one_of(st.floats(-45.0, 45.0), st.just(12.5), st.just(6.9), st.sampled_from([math.nan, 40.0, 40.01])),  # vx
+    st.floats(-0.8, 0.8).map(lambda x: round(x / Q) * Q),  # measured angle, on the feedback's 1e-4 grid
+    st.booleans(),  # intervene
+)
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.lists(tick, min_size=1, max_size=80))
+def test_the_raw_value_on_the_wire_never_exceeds_a_limit(ticks) -> None:
+    lay = layer()
+    prev_raw: int | None = None
+    for target, vx, measured, intervene in ticks:
+        s = lay.update(armed=True, intervene=intervene, faults=0, measured_angle_rad=measured, vx_mps=vx,
+                       target_angle_rad=target)
+        if not s.active:
+            prev_raw = None
+            continue
+        raw = wire_raw(s.command_angle_rad)
+        assert lay.check_wire(raw, vx, measured)  # the wire gate never rejects what the shaper produced
+        bound = ENV.angle_bound_rad(vx)
+        assert bound is not None
+        # exact: |raw| * 0.0001 <= bound, with only the shaper's written-down allowance
+        assert abs(raw) * Q_EXACT <= Fraction(bound) + Fraction(QUANT_TOL_LSB) * Q_EXACT
+        if prev_raw is None:
+            assert abs(raw * Q_EXACT - Fraction(measured)) <= Fraction(ENV.max_step_rad) + Fraction(QUANT_TOL_LSB) * Q_EXACT
+        else:
+            assert abs(raw - prev_raw) <= STEP_RAW
+        assert s.command_angle_rad == raw * Q  # the shaped float is the wire value: what was gated is what is sent
+        prev_raw = raw
+
+
+@pytest.mark.parametrize("vx_mps", [12.5, 15.0, 23.7, 8.3])
+def test_riding_the_bound_stays_one_lsb_inside_where_the_encoder_would_round_out(vx_mps: float) -> None:
+    """bound(12.5 m/s) = 0.17136 rad = 1713.6 LSB: the encoder rounds 0.17136 to 1714, so the
+    shaper must stop at 1713."""
+    lay = layer()
+    raws = []
+    for _ in range(80):
+        s = lay.update(armed=True, intervene=True, faults=0, measured_angle_rad=0.0, vx_mps=vx_mps, target_angle_rad=0.6)
+        assert s.active
+        raws.append(wire_raw(s.command_angle_rad))
+        assert lay.check_wire(raws[-1], vx_mps, 0.0)
+    assert raws[-1] == math.floor(ENV.angle_bound_rad(vx_mps) / Q)
+    assert round(ENV.angle_bound_rad(vx_mps) / Q) in (raws[-1], raws[-1] + 1)
+
+
+def test_shaper_without_a_grid_point_in_reach_has_no_command() -> None:
+    """The rate interval and the envelope meet, but narrower than one LSB and between two grid
+    points: [0.17135, 0.17136] at 12.5 m/s. Unquantised it would be a command; on the wire, none."""
+    last = ENV.angle_bound_rad(12.5) + ENV.max_step_rad - 1e-5
+    assert CommandShaper(ENV).step(0.6, 12.5) is None  # no starting point yet
+    free = CommandShaper(ENV)
+    free.reset(last)
+    assert free.step(0.6, 12.5) == pytest.approx(0.17136, abs=1e-12)
+    grid = CommandShaper(ENV, Q)
+    grid.reset(last)
+    assert grid.step(0.6, 12.5) is None
+    grid.reset(0.1793)  # now 0.1713 is in reach: [0.1713, 0.17136]
+    assert grid.step(0.6, 12.5) == 1713 * Q
+
+
+def test_shaper_rejects_a_resolution_it_cannot_shape_with() -> None:
+    for bad in (0.0, -1e-4, math.nan, ENV.max_step_rad):
+        with pytest.raises(ValueError, match="resolution"):
+            CommandShaper(ENV, bad)
+    with pytest.raises(ValueError, match="resolution"):
+        WireGate(ENV, 0.0)
+
+
+# -- the wire gate's limits, each at the limit and one LSB beyond ------------------------------
+
+
+@pytest.mark.parametrize("vx_mps", [0.0, 6.9, 12.5, 15.0, 23.7, 40.0, -12.5])
+def test_wire_gate_angle_limit_is_exact_in_raw_units(vx_mps: float) -> None:
+    limit = math.floor(ENV.angle_bound_rad(vx_mps) / Q + WIRE_TOL_LSB)
+    for sign in (1, -1):
+        gate = WireGate(ENV, Q)
+        measured = sign * limit * Q
+        assert gate.check(sign * limit, vx_mps, measured)
+        gate = WireGate(ENV, Q)
+        assert not gate.check(sign * (limit + 1), vx_mps, measured)
+
+
+def test_wire_gate_angle_limit_at_an_exact_multiple_of_the_resolution() -> None:
+    """max_angle 0.5 rad = 5000 LSB exactly (0.5 / 1e-4 may be 4999.999...): 5000 passes, 5001 not."""
+    gate = WireGate(ENV, Q)
+    assert gate.check(5000, 3.0, 0.5)
+    assert not WireGate(ENV, Q).check(5001, 3.0, 0.5)
+
+
+def test_wire_gate_rate_limit_is_exact_in_raw_units() -> None:
+    gate = WireGate(ENV, Q)
+    assert gate.check(100, 12.5, 0.01)
+    assert gate.last_raw == 100
+    assert gate.check(100 + STEP_RAW, 12.5, 0.01)
+    assert gate.check(100, 12.5, 0.01)  # -80
+    assert not gate.check(100 + STEP_RAW + 1, 12.5, 0.01)
+    assert gate.last_raw is None  # a rejection forgets: the next is checked against the measured angle
+    assert gate.check(round(0.01 / Q) - STEP_RAW, 12.5, 0.01)
+
+
+@pytest.mark.parametrize("measured_rad", [0.0123, -0.05, 0.01235])  # the last one off the command grid
+def test_wire_gate_first_step_is_from_the_measured_angle(measured_rad: float) -> None:
+    lsb = measured_rad / Q
+    for raw, ok in ((math.floor(lsb + STEP_RAW), True), (math.floor(lsb + STEP_RAW) + 1, False),
+                    (math.ceil(lsb - STEP_RAW), True), (math.ceil(lsb - STEP_RAW) - 1, False)):
+        assert WireGate(ENV, Q).check(raw, 12.5, measured_rad) is ok, raw
+    gate = WireGate(ENV, Q)
+    assert gate.check(round(lsb), 12.5, measured_rad)
+    gate.release()
+    assert gate.last_raw is None and not gate.check(round(lsb) + 200, 12.5, measured_rad)
+
+
+@pytest.mark.parametrize("vx_mps", [math.nan, math.inf, 40.0 + 1e-9, -41.0])
+def test_wire_gate_rejects_any_command_at_an_inadmissible_speed(vx_mps: float) -> None:
+    assert not WireGate(ENV, Q).check(0, vx_mps, 0.0)
+
+
+def test_wire_gate_rejects_a_non_integer_or_a_nan_reference() -> None:
+    assert not WireGate(ENV, Q).check(10.0, 12.5, 0.001)  # type: ignore[arg-type]
+    assert not WireGate(ENV, Q).check(0, 12.5, math.nan)
+
+
+def test_a_wire_rejection_is_envelope_reject_and_fault() -> None:
+    lay = SafetyLayer(ENV, ModeConfig(recovery_ticks=2).build(), NO_SHIELD, resolution_rad=Q)
+    lay.update(armed=True, intervene=True, faults=0, measured_angle_rad=0.0, vx_mps=12.5, target_angle_rad=0.1)  # OFF
+    s = lay.update(armed=True, intervene=True, faults=0, measured_angle_rad=0.0, vx_mps=12.5, target_angle_rad=0.1)
+    assert s.active and lay.check_wire(wire_raw(s.command_angle_rad), 12.5, 0.0)
+    s = lay.update(armed=True, intervene=True, faults=0, measured_angle_rad=0.0, vx_mps=12.5, target_angle_rad=0.1)
+    assert s.active
+    assert not lay.check_wire(wire_raw(s.command_angle_rad) + STEP_RAW + 1, 12.5, 0.0)
+    assert lay.mode is Mode.FAULT
+    s = lay.update(armed=True, intervene=True, faults=0, measured_angle_rad=0.0, vx_mps=12.5, target_angle_rad=0.1)
+    assert not s.active and s.faults & FaultFlags.ENVELOPE_REJECT  # latched while recovering
+    assert lay.update(armed=True, intervene=True, faults=0, measured_angle_rad=0.0, vx_mps=12.5,
+                      target_angle_rad=0.1).active  # recovery_ticks = 2: back, from the measured angle
+
+
+def test_a_layer_without_a_resolution_rejects_every_wire_check() -> None:
+    lay = SafetyLayer(ENV, ModeConfig(recovery_ticks=1).build(), NO_SHIELD)
+    assert not lay.check_wire(0, 12.5, 0.0)
