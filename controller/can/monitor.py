@@ -21,9 +21,10 @@ Time is the caller's `now_s` (a monotonic clock), never read here: replay is det
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from types import MappingProxyType
-from typing import Callable, Iterable, Mapping
+from typing import Callable, Iterable, Mapping, NamedTuple
 
 import can
 from pydantic import BaseModel, ConfigDict, Field
@@ -54,6 +55,29 @@ class MonitorConfig(BaseModel):
     min_obstacle_semi_axis_m: float = Field(
         0.1, gt=0.0, description="PERCEPTION_ObstacleShape plausibility: smallest semi-axis b of a valid obstacle"
     )
+    # Rate of change per frame (docs/can.md, "Rate plausibility"): |change| <= rate * dt + allowance,
+    # dt = max(one DBC cycle, time since the message's last accepted frame). The rates are what a
+    # car can do (friction mu <= 1.2 on dry asphalt, 1.2 g = 11.8 m/s^2), with margin; each
+    # allowance covers the sensor noise of two frames (5 sigma of the difference) and the LSB.
+    max_long_accel_mps2: float = Field(15.0, gt=0.0, le=100.0, description="vx: mu 1.2 x g = 11.8 m/s^2, + 25 %")
+    max_lat_vel_rate_mps2: float = Field(
+        30.0, gt=0.0, le=200.0, description="vy: dvy/dt = a_y - vx*r, both terms at most mu*g: 2 x 15 m/s^2"
+    )
+    max_yaw_accel_radps2: float = Field(
+        15.0, gt=0.0, le=200.0, description="yaw rate: 2*mu*g/L (both axles at friction, I_z = m*lf*lr) = 8.4 "
+        "rad/s^2 at L = 2.8 m, + 80 %",
+    )
+    max_yaw_rate_radps: float = Field(2.0, gt=0.0, le=10.0, description="yaw angle: the DBC's yaw-rate range")
+    max_speed_mps: float = Field(45.0, gt=0.0, le=200.0, description="position: |(dx, dy)|, the DBC's vx and vy ranges")
+    max_wheel_angle_rate_radps: float = Field(
+        2.5, gt=0.0, le=50.0, description="measured and driver's front-wheel angle: a 2150 deg/s hand wheel at 15:1 "
+        "(drivers reach 1000-1500 deg/s, rack actuators about 1 rad/s)",
+    )
+    speed_allowance_mps: float = Field(0.3, ge=0.0, le=5.0, description="vx, vy: INS noise 0.04 m/s (1 sigma)")
+    yaw_rate_allowance_radps: float = Field(0.1, ge=0.0, le=1.0, description="yaw rate: noise 0.01 rad/s (1 sigma)")
+    yaw_allowance_rad: float = Field(0.05, ge=0.0, le=1.0, description="yaw: noise 4 mrad (1 sigma)")
+    position_allowance_m: float = Field(0.3, ge=0.0, le=10.0, description="position: noise 0.04 m (1 sigma)")
+    wheel_angle_allowance_rad: float = Field(0.015, ge=0.0, le=0.5, description="angles: noise 2 mrad (1 sigma)")
 
 
 def plausibility_checks(config: MonitorConfig) -> dict[str, Plausibility]:
@@ -77,6 +101,51 @@ def plausibility_checks(config: MonitorConfig) -> dict[str, Plausibility]:
     return {"INS_Motion": ins_motion, "PERCEPTION_ObstacleShape": obstacle_shape}
 
 
+class RateBound(NamedTuple):
+    """|change| <= rate * dt + allowance between two accepted frames of one message."""
+
+    signals: tuple[str, ...]  # one signal, or (x, y): the change of the planar vector
+    rate: float  # per second
+    allowance: float  # per frame, absolute
+    wraps: bool = False  # an angle in [-pi, pi]: the change is wrapped
+
+
+def rate_bounds(config: MonitorConfig) -> dict[str, tuple[RateBound, ...]]:
+    """Per message name: the physical rate bounds of every signal that sets a limit or feeds the
+    networks (speed, yaw rate, pose, the measured and the driver's angle)."""
+    c = config
+    return {
+        "INS_Motion": (
+            RateBound(("vx_mps",), c.max_long_accel_mps2, c.speed_allowance_mps),
+            RateBound(("vy_mps",), c.max_lat_vel_rate_mps2, c.speed_allowance_mps),
+            RateBound(("yaw_rate_radps",), c.max_yaw_accel_radps2, c.yaw_rate_allowance_radps),
+            RateBound(("yaw_rad",), c.max_yaw_rate_radps, c.yaw_allowance_rad, wraps=True),
+        ),
+        "INS_Pose": (RateBound(("x_m", "y_m"), c.max_speed_mps, c.position_allowance_m),),
+        "SBW_Feedback": (RateBound(("delta_f_actual_rad",), c.max_wheel_angle_rate_radps, c.wheel_angle_allowance_rad),),
+        # Not the driver's torque: a pedal request may step from full drive to full brake in one
+        # frame (the simulated driver does), and it sets no limit; its DBC range still applies.
+        "DRIVER_Input": (RateBound(("delta_d_rad",), c.max_wheel_angle_rate_radps, c.wheel_angle_allowance_rad),),
+    }
+
+
+def rate_violation(
+    bounds: tuple[RateBound, ...], values: Mapping[str, float], previous: Mapping[str, float], dt_s: float
+) -> tuple[str, str] | None:
+    """None if every bound holds from `previous` to `values` over dt_s, else (signal, reason)."""
+    for b in bounds:
+        if len(b.signals) == 1:
+            change = abs(values[b.signals[0]] - previous[b.signals[0]])
+            if b.wraps:
+                change = abs((change + math.pi) % (2.0 * math.pi) - math.pi)
+        else:
+            change = math.hypot(*(values[n] - previous[n] for n in b.signals))
+        limit = b.rate * dt_s + b.allowance
+        if not change <= limit:
+            return "/".join(b.signals), f"changed by {change:.6g} in {dt_s * 1e3:.1f} ms, at most {limit:.6g}"
+    return None
+
+
 @dataclass(frozen=True, slots=True)
 class RxStatus:
     """Snapshot of one monitored message, for logs and tests."""
@@ -96,12 +165,18 @@ class _RxState:
     __slots__ = (
         "spec", "timeout_s", "plausible", "valid", "fault", "last_reject", "last_reject_detail", "values",
         "last_accept_s", "deadline_s", "last_counter", "counter_errors", "good_streak", "accepted", "rejected",
+        "rates", "reference",
     )
 
-    def __init__(self, spec: MessageSpec, timeout_s: float, plausible: Plausibility | None) -> None:
+    def __init__(
+        self, spec: MessageSpec, timeout_s: float, plausible: Plausibility | None, rates: tuple[RateBound, ...]
+    ) -> None:
         self.spec = spec
         self.timeout_s = timeout_s
         self.plausible = plausible
+        self.rates = rates
+        # the last accepted values and their time, for the rate bounds; None at start and after a timeout
+        self.reference: tuple[Mapping[str, float], float] | None = None
         self.valid = False
         self.fault = RxFault.NO_DATA
         self.last_reject = RxFault.NONE
@@ -141,12 +216,13 @@ class InputMonitor:
             if codec.node not in spec.receivers:
                 raise ValueError(f"{name} does not list {codec.node} as a receiver in the DBC")
         checks = plausibility_checks(self.config)
+        rates = rate_bounds(self.config)
         self._states: dict[int, _RxState] = {}
         self._by_name: dict[str, _RxState] = {}
         for name in names:
             spec = codec.spec(name)
             timeout_s = spec.cycle_time_s * self.config.timeout_cycles
-            state = _RxState(spec, timeout_s, checks.get(name))
+            state = _RxState(spec, timeout_s, checks.get(name), rates.get(name, ()))
             self._states[spec.frame_id] = state
             self._by_name[name] = state
         self.names: tuple[str, ...] = tuple(names)
@@ -186,6 +262,13 @@ class InputMonitor:
             failed = state.plausible(values)
             if failed is not None:
                 return self._reject(state, RxFault.PLAUSIBILITY, f"{state.spec.name}.{failed[0]}: {failed[1]}")
+        if state.rates and state.reference is not None:
+            previous, previous_s = state.reference
+            # one cycle at least: consecutive counters are samples one cycle apart, however they arrive
+            dt_s = max(state.spec.cycle_time_s, now_s - previous_s)
+            failed = rate_violation(state.rates, values, previous, dt_s)
+            if failed is not None:
+                return self._reject(state, RxFault.PLAUSIBILITY, f"{state.spec.name}.{failed[0]}: {failed[1]}")
         self._accept(state, values, now_s)
         return RxFault.NONE
 
@@ -215,6 +298,7 @@ class InputMonitor:
 
     def _accept(self, state: _RxState, values: dict[str, float], now_s: float) -> None:
         state.values = MappingProxyType(values)
+        state.reference = (state.values, now_s)
         state.last_accept_s = now_s
         state.deadline_s = now_s + state.timeout_s
         state.accepted += 1
@@ -233,6 +317,7 @@ class InputMonitor:
         state.fault = RxFault.TIMEOUT
         state.deadline_s = float("inf")
         state.last_counter = None
+        state.reference = None  # after an outage any value may be true: recovery_frames decide
         state.counter_errors = 0
         state.good_streak = 0
 

@@ -191,6 +191,38 @@ def test_the_wire_gate_rejects_a_command_the_encoder_would_round_past_the_bound(
         r.close()
 
 
+def test_one_spoofed_speed_frame_never_moves_the_envelope(models) -> None:
+    """The fuzz finding of issue 13: an E2E-valid INS_Motion claiming 2.0 m/s, with the right next
+    alive counter, while the car runs at 12.7 m/s and the command rides the bound there. The
+    monitor rejects it (PLAUSIBILITY: no car changes speed by 10.7 m/s in 10 ms), so no active
+    command on the wire leaves the true-speed bound."""
+    from controller.can import RxFault
+
+    r = make_rig(models)
+    try:
+        r.vehicle.values["INS_Motion"]["vx_mps"] = 12.7
+        r.vehicle.values["DRIVER_Input"]["delta_d_rad"] = -0.6
+        r.ctl.inference.policy = lambda *a: -0.6
+        r.run(RECOVERY + 40)  # on the bound by now
+        results = []
+        for spoofs in range(6):
+            spoof = dict(r.vehicle.values["INS_Motion"], vx_mps=2.0)
+            real = r.vehicle.codec._tx_counter["INS_Motion"]  # the counter of this tick's real frame
+            msg = r.vehicle.codec.encode("INS_Motion", spoof, counter=e2e.next_counter(real))  # good CRC
+            r.tick(extra=[msg])  # right after the real frame: the last word before the tick
+            results.append(r.ctl.monitor.status("INS_Motion").last_reject)
+            r.run(10)
+        assert results == [RxFault.PLAUSIBILITY] * 6
+        q = r.reader.spec("REACHSTEER_Command").signals["delta_f_cmd_rad"].scale
+        bound = r.ctl.safety.envelope.angle_bound_rad(12.7)
+        raws = [r.reader.unpack(m).raw for m in r.sent if m.arbitration_id == 0xA0]
+        active = [abs(f["delta_f_cmd_rad"]) * q for f in raws if f["cmd_active"]]
+        assert len(active) > 90 and max(active) <= bound
+        assert max(active) > bound - 1e-4  # it did ride the bound
+    finally:
+        r.close()
+
+
 def test_reachability_source_takes_the_argmin_of_qh(models) -> None:
     r = make_rig(models, models={"action_source": "reachability"})
     try:
@@ -219,7 +251,7 @@ def test_reachability_action_only_while_intervening(models) -> None:
         batch.run = (lambda run, n: lambda: calls.append(n) or run())(batch.run, name)
     try:
         r.vehicle.values["DRIVER_Input"]["delta_d_rad"] = 0.03
-        r.vehicle.values["INS_Pose"]["x_m"] = 110.0  # V_h = 0.5 * -21 + 1.5 - 2 = -11 < -10
+        r.vehicle.values["PERCEPTION_ObstacleCentre"]["obstacle_x_m"] = 141.5  # V_h = 0.5 * -21 + 1.5 - 2 = -11 < -10
         out = r.run(RECOVERY + 3)[-1]
         ref = reference(r.vehicle.values, r.ctl.config.authority)
         assert ref["vh"] < r.ctl.config.authority.vh_activation
@@ -227,7 +259,9 @@ def test_reachability_action_only_while_intervening(models) -> None:
         assert out.qh_driver == pytest.approx(ref["qh"], abs=2e-5) and out.gamma == 0.0
         assert out.target_angle_rad == r.ctl.monitor.values("DRIVER_Input")["delta_d_rad"]  # as decoded
         calls.clear()
-        r.vehicle.values["INS_Pose"]["x_m"] = 120.5
+        r.vehicle.values["PERCEPTION_ObstacleCentre"]["obstacle_x_m"] = 131.0
+        r.run(4)  # the obstacle frames come every 50 ms
+        calls.clear()
         out = r.run(1)[-1]
         ref = reference(r.vehicle.values, r.ctl.config.authority)
         assert out.mode is Mode.ACTIVE and math.isfinite(out.u_m_rad)
@@ -242,11 +276,12 @@ def test_reachability_action_only_while_intervening(models) -> None:
 
 
 def _set_vh(r: Rig, vh: float) -> None:
-    """Move the car along the obstacle's axis to where the fixture's V_h = w_x x_rel + w_v vx + c is `vh`."""
+    """Move the obstacle along its axis to where the fixture's V_h = w_x x_rel + w_v vx + c is `vh`
+    (the obstacle, not the car: a car that jumps metres in one frame is rejected as implausible)."""
     v = r.vehicle.values
     rest = om.W_VH[VH_FEATURES.index("vx_mps")] * v["INS_Motion"]["vx_mps"] + om.C_VH
     x_rel = (vh - rest) / om.W_VH[VH_FEATURES.index("x_rel_m")]
-    v["INS_Pose"]["x_m"] = v["PERCEPTION_ObstacleCentre"]["obstacle_x_m"] + x_rel
+    v["PERCEPTION_ObstacleCentre"]["obstacle_x_m"] = v["INS_Pose"]["x_m"] - x_rel
 
 
 def _switches(outs) -> int:
@@ -344,7 +379,7 @@ def test_after_a_fault_an_intervention_needs_vh_above_the_threshold_again(models
         outs = r.run(RECOVERY + 5)
         assert outs[-1].mode is Mode.STANDBY and outs[-1].gamma == 0.0  # still in the band, but not re-entered
         _set_vh(r, act + 0.5)
-        assert r.run(2)[-1].mode is Mode.ACTIVE
+        assert r.run(6)[-1].mode is Mode.ACTIVE  # the obstacle frame comes every 50 ms
     finally:
         r.close()
 
@@ -378,7 +413,7 @@ def test_a_new_engagement_needs_vh_above_the_threshold(models, event: str) -> No
         assert not any(o.mode is Mode.ACTIVE and not o.faults & FaultFlags.HANDBACK for o in outs)
         assert outs[-1].mode is Mode.STANDBY and not outs[-1].active and outs[-1].vh < act
         _set_vh(r, act + 0.5)
-        assert r.run(2)[-1].mode is Mode.ACTIVE
+        assert r.run(6)[-1].mode is Mode.ACTIVE  # the obstacle frame comes every 50 ms
     finally:
         r.close()
 

@@ -83,9 +83,7 @@ class Rig:
         self.reader = CanCodec()
         self.k = 0
         self.sent: list[can.Message] = []
-        if warm:
-            for m in self.vehicle.warm_up():
-                self.car.send(m)
+        self._warm = warm  # sent before the first tick, with the values a test set after construction
 
     def collect(self) -> list[can.Message]:
         got = []
@@ -95,6 +93,10 @@ class Rig:
         return got
 
     def tick(self, extra: Iterable[can.Message] = ()):
+        if self._warm:
+            self._warm = False
+            for m in self.vehicle.warm_up():
+                self.car.send(m)
         for m in self.vehicle.frames(self.k):
             self.car.send(m)
         for m in extra:

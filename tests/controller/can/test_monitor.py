@@ -49,8 +49,8 @@ def test_valid_after_recovery_frames_at_start():
     assert rig.monitor.values("INS_Pose") is None
     for i in range(3):
         assert not rig.monitor.valid("INS_Pose")
-        assert rig.send("INS_Pose", dt_s=0.01, x_m=float(i)) is RxFault.NONE
-        assert rig.monitor.values("INS_Pose")["x_m"] == pytest.approx(float(i))
+        assert rig.send("INS_Pose", dt_s=0.01, x_m=0.1 * i) is RxFault.NONE
+        assert rig.monitor.values("INS_Pose")["x_m"] == pytest.approx(0.1 * i)
     assert rig.monitor.valid("INS_Pose") and rig.monitor.fault("INS_Pose") is RxFault.NONE
 
 
@@ -345,3 +345,92 @@ def test_end_to_end_over_a_virtual_bus():
     assert all(monitor.valid(n) for n in INPUTS)
     assert monitor.values("PERCEPTION_ObstacleShape")["obstacle_a_m"] == pytest.approx(8.0)
     assert monitor.ignored_count == 12
+
+
+# -- rate plausibility ------------------------------------------------------------------------
+
+from controller.can.monitor import RateBound, rate_bounds, rate_violation  # noqa: E402
+
+
+def test_rate_bounds_cover_every_signal_that_sets_a_limit_or_feeds_the_networks():
+    bounds = rate_bounds(MonitorConfig())
+    covered = {(m, s) for m, bs in bounds.items() for b in bs for s in b.signals}
+    assert covered == {
+        ("INS_Motion", "vx_mps"), ("INS_Motion", "vy_mps"), ("INS_Motion", "yaw_rate_radps"), ("INS_Motion", "yaw_rad"),
+        ("INS_Pose", "x_m"), ("INS_Pose", "y_m"), ("SBW_Feedback", "delta_f_actual_rad"), ("DRIVER_Input", "delta_d_rad"),
+    }
+    codec = CanCodec()
+    assert all(s in codec.spec(m).signals for m, s in covered)
+
+
+@pytest.mark.parametrize("dt_s", [0.01, 0.037])
+def test_rate_bound_at_its_limit_and_one_representable_step_beyond(dt_s: float):
+    b = (RateBound(("v",), 15.0, 0.3),)
+    limit = 15.0 * dt_s + 0.3  # the change from 0.0 is the value itself, exactly
+    for sign in (1.0, -1.0):
+        assert rate_violation(b, {"v": sign * limit}, {"v": 0.0}, dt_s) is None
+        assert rate_violation(b, {"v": sign * math.nextafter(limit, 0.0)}, {"v": 0.0}, dt_s) is None
+        failed = rate_violation(b, {"v": sign * math.nextafter(limit, math.inf)}, {"v": 0.0}, dt_s)
+        assert failed is not None and failed[0] == "v" and "at most" in failed[1]
+    assert rate_violation(b, {"v": math.nan}, {"v": 0.0}, dt_s) is not None
+
+
+def test_planar_and_wrapped_rate_bounds():
+    pos = (RateBound(("x", "y"), 40.0, 0.0),)
+    assert rate_violation(pos, {"x": 0.3, "y": 0.4}, {"x": 0.0, "y": 0.0}, 0.0125) is None  # |(0.3, 0.4)| = 0.5
+    assert rate_violation(pos, {"x": 0.3, "y": 0.4 + 1e-12}, {"x": 0.0, "y": 0.0}, 0.0125) is not None
+    yaw = (RateBound(("yaw",), 2.0, 0.05, wraps=True),)
+    assert rate_violation(yaw, {"yaw": -3.13}, {"yaw": 3.13}, 0.01) is None  # across +-pi: 0.023 rad
+    assert rate_violation(yaw, {"yaw": 0.0}, {"yaw": 3.13}, 0.01) is not None
+    assert rate_violation((RateBound(("yaw",), 2.0, 0.05),), {"yaw": -3.13}, {"yaw": 3.13}, 0.01) is not None
+
+
+def test_a_wild_but_well_formed_frame_is_rejected_and_changes_nothing():
+    rig = Rig()
+    rig.make_valid("INS_Motion")
+    before = rig.monitor.values("INS_Motion")
+    assert rig.send("INS_Motion", dt_s=0.01, vx_mps=2.0) is RxFault.PLAUSIBILITY  # good CRC, next counter
+    st_ = rig.monitor.status("INS_Motion")
+    assert "INS_Motion.vx_mps" in st_.last_reject_detail and rig.monitor.values("INS_Motion") is before
+    assert rig.monitor.valid("INS_Motion")  # one rejected frame does not invalidate the message
+    assert rig.send("INS_Motion", dt_s=0.01) is RxFault.NONE  # the true value again, against the last accepted
+
+
+def test_the_rate_reference_is_the_last_accepted_frame_and_dt_at_least_one_cycle():
+    cfg = MonitorConfig()
+    rig = Rig()
+    rig.make_valid("INS_Motion")
+    vx = NOMINAL["INS_Motion"]["vx_mps"]
+    one = cfg.max_long_accel_mps2 * 0.01 + cfg.speed_allowance_mps  # 0.45 m/s per 10 ms cycle
+    # two frames drained in the same tick (dt 0): still one cycle's change each
+    assert rig.send("INS_Motion", dt_s=0.0, vx_mps=vx + one - 0.011) is RxFault.NONE
+    assert rig.send("INS_Motion", dt_s=0.0, vx_mps=vx + 2 * one - 0.022) is RxFault.NONE
+    assert rig.send("INS_Motion", dt_s=0.01, vx_mps=vx + 3 * one) is RxFault.PLAUSIBILITY  # beyond by 0.022
+    # the rejected frame is no reference: the next change is again against the last accepted value, over the
+    # time since it (here two cycles)
+    assert rig.send("INS_Motion", dt_s=0.01, vx_mps=vx + 2 * one - 0.022 + one + 0.14) is RxFault.NONE
+
+
+def test_after_a_timeout_the_first_frame_may_carry_any_value():
+    rig = Rig()
+    rig.make_valid("INS_Motion")
+    rig.now_s += 1.0
+    rig.monitor.tick(rig.now_s)
+    assert not rig.monitor.valid("INS_Motion")
+    assert rig.send("INS_Motion", dt_s=0.01, vx_mps=2.0) is RxFault.NONE  # no history: recovery frames decide
+    assert rig.send("INS_Motion", dt_s=0.01, vx_mps=15.0) is RxFault.PLAUSIBILITY  # but each after it is checked
+
+
+@pytest.mark.parametrize(("name", "signal", "step"), [
+    ("INS_Motion", "vy_mps", 0.3 + 0.3), ("INS_Motion", "yaw_rate_radps", 0.15 + 0.1), ("INS_Motion", "yaw_rad", 0.02 + 0.05),
+    ("INS_Pose", "x_m", 0.45 + 0.3), ("INS_Pose", "y_m", 0.45 + 0.3),
+    ("SBW_Feedback", "delta_f_actual_rad", 0.025 + 0.015), ("DRIVER_Input", "delta_d_rad", 0.025 + 0.015),
+])
+def test_each_rate_bound_in_the_monitor(name: str, signal: str, step: float):
+    """One cycle's limit with the default config; one LSB-scale margin each side (the values are quantised)."""
+    rig = Rig()
+    rig.make_valid(name)
+    base = NOMINAL[name][signal]
+    assert rig.send(name, dt_s=CYCLE_S[name], **{signal: base + step * 0.99}) is RxFault.NONE
+    assert rig.send(name, dt_s=CYCLE_S[name], **{signal: base}) is RxFault.NONE
+    assert rig.send(name, dt_s=CYCLE_S[name], **{signal: base - step * 1.02}) is RxFault.PLAUSIBILITY
