@@ -824,29 +824,33 @@ def test_stop_sends_a_final_inactive_command_after_active_ones(rig: Rig) -> None
     assert rig.decoded("REACHSTEER_Command", final)[0]["cmd_active"] == 0
 
 
-def test_update_is_deterministic_without_a_bus(models) -> None:
-    """The replay path: receive + update with logged times, twice, gives identical outputs."""
-    vehicle = Vehicle()
-    warm = vehicle.warm_up()
+def test_update_without_a_bus_reproduces_the_live_loop(models) -> None:
+    """The replay path (receive + update at the logged times, no bus) against the live loop on the
+    virtual bus (drain, step, publish) fed the same frames at the same ticks: equal outputs tick by
+    tick; and the last tick, ACTIVE, matches the independent reference of eqs 8-11."""
+    car = Vehicle()
     log: list[tuple[float, list[can.Message]]] = []
     for k in range(RECOVERY + 20):
-        vehicle.values["DRIVER_Input"]["delta_d_rad"] = 0.01 * (k % 7)
-        log.append((k * 0.01, vehicle.frames(k)))
-
-    def replay():
-        ctl = Controller(config(), models, None, clock=FakeClock())
-        for m in warm:
-            ctl.receive(m, 0.0)
-        outs = []
-        for t, frames in log:
-            for m in frames:
-                ctl.receive(m, t)
-            outs.append(ctl.update(t))
-        return outs
-
-    a, b = replay(), replay()
-    assert a == b
-    assert a[-1].mode is Mode.ACTIVE
+        car.values["DRIVER_Input"]["delta_d_rad"] = 0.005 * (k % 7)
+        log.append((k * 0.01, (car.warm_up() if k == 0 else []) + car.frames(k)))
+    live = Rig(models, config(), warm=False)
+    try:
+        live.vehicle.silent = set(REQUIRED_INPUTS)  # only the logged frames go on the bus
+        live_outs = [live.tick(extra=frames) for _, frames in log]
+    finally:
+        live.close()
+    ctl = Controller(config(), models, None, clock=FakeClock())
+    replayed = []
+    for t, frames in log:
+        for m in frames:
+            ctl.receive(m, t)
+        replayed.append(ctl.update(t))
+    assert replayed == live_outs
+    last = replayed[-1]
+    assert last.mode is Mode.ACTIVE
+    ref = reference(car.values, ctl.config.authority)
+    for key in ("vh", "caa", "cai", "gamma"):
+        assert getattr(last, key) == pytest.approx(ref[key], abs=2e-5), key
 
 
 # -- the DBC's value tables against the code's copies ---------------------------------------
@@ -883,3 +887,34 @@ def test_the_shipped_dbc_value_tables_match_the_code(models) -> None:
     assert dict(ctl.codec.spec("SBW_Feedback").signals["sbw_status"].choices) == {s.value: s.name for s in SbwStatus}
     assert dict(ctl.codec.spec("REACHSTEER_Status").signals["mode"].choices) == {m.value: m.name for m in Mode}
     assert set(SBW_FOLLOWS) == {SbwStatus.DRIVER, SbwStatus.COMMAND}
+
+
+def test_a_flooded_bus_cannot_starve_the_loop(models) -> None:
+    """More frames queued than the per-tick cap: each tick drains exactly the cap, says so once
+    in a while (drain_capped), and still computes and sends its frames; the backlog is worked
+    off over the next ticks, and the controller's inputs stay valid behind the flood."""
+    events: list[tuple[str, dict]] = []
+
+    class Log:
+        def __getattr__(self, level):
+            return lambda event, **kw: events.append((event, kw))
+
+    r = Rig(models, config(loop={"max_frames_per_tick": 16}), logger=Log())
+    try:
+        r.run(RECOVERY + 3)
+        junk = [can.Message(arbitration_id=0x5FF, is_extended_id=False, data=bytes(8)) for _ in range(100)]
+        for m in junk:
+            r.car.send(m)
+        before = r.ctl.frames_drained
+        out = r.tick()
+        assert r.ctl.frames_drained - before == 16  # the cap, not the 100 + 5 queued
+        assert len(r.decoded("REACHSTEER_Command")) == RECOVERY + 4  # the tick still sent its command
+        r.ctl.events.flush()
+        assert any(e == "drain_capped" and kw.get("frames") == 16 for e, kw in events)
+        outs = r.run(8)  # 105 frames behind, 16 a tick: the backlog is gone after 7 ticks
+        assert r.car.recv(timeout=0) is None
+        assert all(o.mode in (Mode.ACTIVE, Mode.FAULT) for o in [out, *outs])
+        assert r.run(RECOVERY + 10)[-1].mode is Mode.ACTIVE  # inputs valid again once drained
+        assert r.ctl.frames_drained - before < 16 * (1 + 8 + RECOVERY + 10) + 1
+    finally:
+        r.close()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -157,7 +158,9 @@ def test_wrong_output_shape(models_dir: Path) -> None:
     nodes = [helper.make_node("MatMul", ["x", "w"], ["y"])]
     model = om._model(nodes, [om._const("w", np.ones((n, 2)))], n, None, n_out=2)
     _replace_model(models_dir, "vh", model)
-    _raises(models_dir, "vh.onnx", "vh.output.name")
+    err = _raises(models_dir, "vh.onnx", "vh.output.name")
+    # the probe's shape check, not the name or type checks that share the field label
+    assert re.search(r"returns shape \[\d+, 2\] for \d+ rows, expected \[\d+, 1\]", str(err)), err
 
 
 def test_qh_grid_keeps_its_rows_for_the_state(models_dir: Path) -> None:

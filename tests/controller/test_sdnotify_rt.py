@@ -102,19 +102,67 @@ def test_freeze_gc_disables_collection() -> None:
             gc.enable()
 
 
-def test_mlockall_is_applied_or_refused_with_a_reason() -> None:
-    # In a child: MCL_FUTURE would make every later allocation of the test process count against RLIMIT_MEMLOCK.
+def test_mlockall_is_applied_as_reported() -> None:
+    """The outcome against the kernel's own account (VmLck in /proc): reported applied only if pages
+    are locked, reported refused only if none are. In a child: MCL_FUTURE would make every later
+    allocation of the test process count against RLIMIT_MEMLOCK."""
     import subprocess
     import sys
 
     code = (
         "from controller.rt import RealtimeConfig, apply_realtime\n"
         "(o,) = apply_realtime(RealtimeConfig(mlockall=True))\n"
-        "print(o.applied, o.detail)\n"
+        "lck = [l.split()[1] for l in open('/proc/self/status') if l.startswith('VmLck')][0]\n"
+        "print(o.applied, lck, o.detail)\n"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
                          cwd=Path(__file__).resolve().parents[2]).stdout
-    applied, detail = out.split(" ", 1)
-    assert applied in ("True", "False")
-    if applied == "False":
-        assert "LimitMEMLOCK" in detail
+    applied, locked_kb, detail = out.split(" ", 2)
+    if applied == "True":
+        assert int(locked_kb) > 0, out
+    else:
+        assert applied == "False" and int(locked_kb) == 0 and "LimitMEMLOCK" in detail, out
+
+
+def test_a_refused_mlockall_is_reported_with_the_reason(monkeypatch) -> None:
+    import ctypes
+    import errno
+
+    from controller import rt
+
+    class _Libc:
+        @staticmethod
+        def mlockall(flags: int) -> int:
+            assert flags == 3  # MCL_CURRENT | MCL_FUTURE
+            return -1
+
+    monkeypatch.setattr(rt.ctypes, "CDLL", lambda *a, **k: _Libc())
+    monkeypatch.setattr(ctypes, "get_errno", lambda: errno.ENOMEM)
+    (o,) = apply_realtime(RealtimeConfig(mlockall=True))
+    assert (o.step, o.applied) == ("mlockall", False)
+    assert os.strerror(errno.ENOMEM) in o.detail and "LimitMEMLOCK" in o.detail
+
+
+def test_sched_fifo_is_applied_as_reported() -> None:
+    """Checked against the kernel: applied means SCHED_FIFO at the priority asked for; refused means
+    the kernel refuses the same call made directly (the oracle), and says why."""
+    try:
+        (o,) = apply_realtime(RealtimeConfig(sched_fifo_priority=10))
+        assert o.step == "sched_fifo"
+        if o.applied:
+            assert os.sched_getscheduler(0) == os.SCHED_FIFO and os.sched_getparam(0).sched_priority == 10
+        else:
+            assert os.sched_getscheduler(0) != os.SCHED_FIFO and "CAP_SYS_NICE" in o.detail
+            with pytest.raises(PermissionError):
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10))
+    finally:
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+
+
+def test_a_refused_sched_fifo_is_reported_with_the_reason(monkeypatch) -> None:
+    def refuse(pid, policy, param):
+        raise PermissionError(1, "Operation not permitted")
+
+    monkeypatch.setattr(os, "sched_setscheduler", refuse)
+    (o,) = apply_realtime(RealtimeConfig(sched_fifo_priority=10))
+    assert not o.applied and "Operation not permitted" in o.detail and "CAP_SYS_NICE" in o.detail

@@ -1,5 +1,6 @@
 import math
 import uuid
+from collections import Counter
 
 import can
 import numpy as np
@@ -269,26 +270,75 @@ def test_config_refuses_unknown_fields():
         MonitorConfig(timeout_cycle=3)
 
 
-def _replay(events):
-    rig = Rig()
-    log = []
-    for t, msg in events:
-        log.append(rig.monitor.rx(msg, t))
-        rig.monitor.tick(t)
-    return log, [rig.monitor.status(n) for n in rig.monitor.names]
+class ReferenceMonitor:
+    """The validity rules of docs/can.md for good-CRC, in-range frames, written from the text
+    alone (not from the monitor's code): the independent reference of the replay test below."""
+
+    def __init__(self, config: MonitorConfig) -> None:
+        self.c = config
+        self.s = {n: {"valid": False, "fault": RxFault.NO_DATA, "last": None, "errors": 0, "streak": 0,
+                      "deadline": math.inf, "accepted": 0, "rejected": 0} for n in INPUTS}
+        self.timeouts = 0
+
+    def _timeouts(self, name: str, t: float) -> None:
+        s = self.s[name]
+        if t > s["deadline"]:
+            self.timeouts += 1
+            s.update(valid=False, fault=RxFault.TIMEOUT, deadline=math.inf, last=None, errors=0, streak=0)
+
+    def rx(self, name: str, counter: int, t: float) -> RxFault:
+        self._timeouts(name, t)
+        s = self.s[name]
+        last, s["last"] = s["last"], counter
+        if last is not None and counter != (last + 1) % 16:
+            s["errors"] = min(s["errors"] + 1, self.c.counter_error_limit)
+            if s["errors"] >= self.c.counter_error_limit:
+                s.update(valid=False, fault=RxFault.COUNTER_LIMIT)
+            s["rejected"] += 1
+            s["streak"] = 0
+            return RxFault.COUNTER_REPEAT if counter == last else RxFault.COUNTER_JUMP
+        s["accepted"] += 1
+        s["deadline"] = t + CYCLE_S[name] * self.c.timeout_cycles
+        s["errors"] = max(s["errors"] - 1, 0)
+        if not s["valid"]:
+            s["streak"] += 1
+            if s["streak"] >= self.c.recovery_frames:
+                s.update(valid=True, fault=RxFault.NONE, errors=0)
+        return RxFault.NONE
+
+    def tick(self, t: float) -> None:
+        for name in INPUTS:
+            self._timeouts(name, t)
 
 
-def test_replay_is_deterministic():
+def test_replay_matches_an_independent_reference_of_the_rules():
+    """400 frames at random times (gaps up to 20 ms, so some inputs time out), one in ten with a
+    random counter: the monitor's verdict on every frame and its state after every tick equal the
+    reference's (a rerun of the same code would agree with itself whatever the rules were)."""
     vehicle = CanCodec()
     rng = np.random.default_rng(3)
-    events = []
+    rig = Rig()
+    ref = ReferenceMonitor(rig.config)
     t = 0.0
+    verdicts = Counter()
     for _ in range(400):
         t += float(rng.uniform(0.0, 0.02))
         name = INPUTS[int(rng.integers(len(INPUTS)))]
         counter = int(rng.integers(16)) if rng.random() < 0.1 else None
-        events.append((t, vehicle.encode(name, NOMINAL[name], counter=counter)))
-    assert _replay(events) == _replay(events)
+        msg = vehicle.encode(name, NOMINAL[name], counter=counter)
+        sent = vehicle.decode(msg).counter
+        got = rig.monitor.rx(msg, t)
+        assert got is ref.rx(name, sent, t), (name, t)
+        verdicts[got] += 1
+        rig.monitor.tick(t)
+        ref.tick(t)
+        for n in INPUTS:
+            st_, want = rig.monitor.status(n), ref.s[n]
+            assert (st_.valid, st_.fault, st_.counter_errors, st_.accepted_count, st_.rejected_count) == (
+                want["valid"], want["fault"], want["errors"], want["accepted"], want["rejected"]), (n, t)
+    # the run exercises what it claims to
+    assert verdicts[RxFault.NONE] > 250 and verdicts[RxFault.COUNTER_JUMP] > 10
+    assert ref.timeouts > 20 and any(ref.s[n]["valid"] for n in INPUTS)
 
 
 frame_event = st.one_of(
@@ -434,3 +484,83 @@ def test_each_rate_bound_in_the_monitor(name: str, signal: str, step: float):
     assert rig.send(name, dt_s=CYCLE_S[name], **{signal: base + step * 0.99}) is RxFault.NONE
     assert rig.send(name, dt_s=CYCLE_S[name], **{signal: base}) is RxFault.NONE
     assert rig.send(name, dt_s=CYCLE_S[name], **{signal: base - step * 1.02}) is RxFault.PLAUSIBILITY
+
+
+# -- pinned cases (issue 13: mutants survived them) ------------------------------------------
+
+
+@pytest.mark.parametrize("kind", ["extended", "remote"])
+def test_an_extended_or_remote_frame_with_the_controllers_own_id_is_ignored_not_a_conflict(kind: str):
+    """Only a classic data frame can collide with our own frames; an extended ID 0x0A0 is another ID."""
+    rig = Rig()
+    command = rig.vehicle.encode("REACHSTEER_Command", NOMINAL["REACHSTEER_Command"])
+    msg = (can.Message(arbitration_id=0x0A0, is_extended_id=True, data=command.data) if kind == "extended"
+           else can.Message(arbitration_id=0x0A0, is_extended_id=False, is_remote_frame=True, dlc=8))
+    assert rig.monitor.rx(msg, rig.now_s) is None
+    assert rig.monitor.tx_conflict_count == 0 and rig.monitor.ignored_count == 1
+
+
+def test_recovery_shorter_than_the_counter_error_limit_starts_the_error_count_afresh():
+    """recovery_frames (2) < counter_error_limit (5): after the latch, 2 good frames make the message
+    valid and its error count 0 (accepted frames alone would only have forgiven 2 of the 5), so it
+    takes 5 new errors, not 4, to latch again."""
+    rig = Rig(counter_error_limit=5, recovery_frames=2)
+    rig.make_valid("DRIVER_Input")
+    stuck = rig.vehicle._tx_counter["DRIVER_Input"]
+    rig.send("DRIVER_Input", counter=stuck, dt_s=0.002)
+    for _ in range(5):
+        assert rig.send("DRIVER_Input", counter=stuck, dt_s=0.002) is RxFault.COUNTER_REPEAT
+    assert rig.monitor.fault("DRIVER_Input") is RxFault.COUNTER_LIMIT
+    rig.vehicle._tx_counter["DRIVER_Input"] = (stuck + 1) % 16
+    assert rig.send("DRIVER_Input", dt_s=0.01) is RxFault.NONE and not rig.monitor.valid("DRIVER_Input")
+    assert rig.send("DRIVER_Input", dt_s=0.01) is RxFault.NONE and rig.monitor.valid("DRIVER_Input")
+    assert rig.monitor.status("DRIVER_Input").counter_errors == 0
+    for k in range(4):
+        repeat = (rig.vehicle._tx_counter["DRIVER_Input"] - 1) % 16
+        assert rig.send("DRIVER_Input", counter=repeat, dt_s=0.002) is RxFault.COUNTER_REPEAT
+        assert rig.monitor.valid("DRIVER_Input"), k
+    assert rig.send("DRIVER_Input", counter=repeat, dt_s=0.002) is RxFault.COUNTER_REPEAT
+    assert not rig.monitor.valid("DRIVER_Input")
+
+
+def test_the_counter_error_count_saturates_at_the_limit():
+    rig = Rig(counter_error_limit=3, recovery_frames=3)
+    rig.make_valid("SBW_Feedback")
+    stuck = rig.vehicle._tx_counter["SBW_Feedback"]
+    rig.send("SBW_Feedback", counter=stuck, dt_s=0.002)
+    for _ in range(10):
+        rig.send("SBW_Feedback", counter=stuck, dt_s=0.002)
+    assert rig.monitor.status("SBW_Feedback").counter_errors == 3
+    # saturated: one accepted frame forgives one, so two more good frames leave 1, not 8
+    rig.vehicle._tx_counter["SBW_Feedback"] = (stuck + 1) % 16
+    rig.send("SBW_Feedback", dt_s=0.01)
+    rig.send("SBW_Feedback", dt_s=0.01)
+    assert rig.monitor.status("SBW_Feedback").counter_errors == 1
+
+
+def test_lateral_plausibility_at_its_limit_and_one_representable_step_each_side():
+    from controller.can.monitor import plausibility_checks
+
+    check = plausibility_checks(MonitorConfig(max_lateral_accel_mps2=30.0))["INS_Motion"]
+    base = dict(NOMINAL["INS_Motion"], vx_mps=15.0)
+    assert check(dict(base, yaw_rate_radps=2.0)) is None  # |15 * 2| = 30: on the limit, plausible
+    assert check(dict(base, yaw_rate_radps=-2.0)) is None
+    assert check(dict(base, yaw_rate_radps=math.nextafter(2.0, 0.0))) is None
+    assert check(dict(base, yaw_rate_radps=math.nextafter(2.0, 3.0)))[0] == "yaw_rate_radps"
+    assert check(dict(base, yaw_rate_radps=-math.nextafter(2.0, 3.0))) is not None
+    # and through the monitor, on the DBC's grid: the limit itself passes
+    rig = Rig(max_lateral_accel_mps2=30.0)
+    assert rig.send("INS_Motion", vx_mps=15.0, yaw_rate_radps=2.0) is RxFault.NONE
+    rig = Rig(max_lateral_accel_mps2=math.nextafter(30.0, 0.0))
+    assert rig.send("INS_Motion", vx_mps=15.0, yaw_rate_radps=2.0) is RxFault.PLAUSIBILITY
+
+
+def test_obstacle_semi_axis_at_its_limit():
+    from controller.can.monitor import plausibility_checks
+
+    check = plausibility_checks(MonitorConfig(min_obstacle_semi_axis_m=0.5))["PERCEPTION_ObstacleShape"]
+    ok = dict(NOMINAL["PERCEPTION_ObstacleShape"], obstacle_a_m=2.0)
+    assert check(dict(ok, obstacle_b_m=0.5)) is None
+    assert check(dict(ok, obstacle_b_m=math.nextafter(0.5, 0.0)))[0] == "obstacle_b_m"
+    assert check(dict(ok, obstacle_b_m=2.0)) is None  # a == b
+    assert check(dict(ok, obstacle_b_m=math.nextafter(2.0, 3.0)))[0] == "obstacle_a_m"

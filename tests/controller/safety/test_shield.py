@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import abc
+import math
 
 import numpy as np
 import pytest
@@ -174,3 +175,38 @@ def test_column_output_of_an_onnx_model_is_accepted() -> None:
     result = shield.apply(0.0, BOUND, lambda a: ((a - 0.1) ** 2 + 0.1)[:, None])  # shape [n, 1]
     assert result.replaced and not result.error
     assert result.target_rad == pytest.approx(0.1)
+
+
+@pytest.mark.parametrize("target", [0.08, -0.08, 0.3, -0.3])
+def test_a_two_way_tie_goes_to_the_angle_nearest_the_target(target: float) -> None:
+    """Obstacle dead ahead: Q_h symmetric, its grid minimum a tie at +-0.1 rad (both exactly on the
+    41-point grid over +-0.2). A target of +0.08 must steer to +0.1, never across to -0.1."""
+    shield = CarsShield(ShieldParams(enabled=True, q_margin=0.0, grid_points=N))
+
+    def dead_ahead(angles):  # the minimum only at +-0.1 (both 0.0), everything else above it
+        a = np.abs(np.asarray(angles))
+        return np.where(np.isclose(a, 0.1, atol=1e-12), 0.0, 0.01 + (a - 0.1) ** 2)
+
+    result = shield.apply(target, BOUND, dead_ahead)
+    assert not result.error and result.q_best == 0.0
+    assert result.replaced and result.target_rad == pytest.approx(math.copysign(0.1, target), abs=1e-15)
+    best = shield.least_unsafe(target, BOUND, dead_ahead)
+    assert best.target_rad == pytest.approx(math.copysign(0.1, target), abs=1e-15)
+
+
+@pytest.mark.parametrize("margin", [0.0, -0.5])
+def test_q_h_equal_to_the_margin_keeps_the_target_one_step_above_replaces_it(margin: float) -> None:
+    shield = CarsShield(ShieldParams(enabled=True, q_margin=margin, grid_points=N))
+    target = 0.05
+
+    def q_at(q_target: float):
+        def q_h(angles):
+            out = margin - 1.0 + (np.asarray(angles) + 0.1) ** 2  # the grid safer than the target, best -0.1
+            out[0] = q_target
+            return out
+        return q_h
+
+    assert not shield.apply(target, BOUND, q_at(margin)).replaced
+    assert not shield.apply(target, BOUND, q_at(math.nextafter(margin, -math.inf))).replaced
+    above = shield.apply(target, BOUND, q_at(math.nextafter(margin, math.inf)))
+    assert above.replaced and above.target_rad == pytest.approx(-0.1, abs=1e-15)

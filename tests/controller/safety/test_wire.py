@@ -182,3 +182,64 @@ def test_a_wire_rejection_is_envelope_reject_and_fault() -> None:
 def test_a_layer_without_a_resolution_rejects_every_wire_check() -> None:
     lay = SafetyLayer(ENV, ModeConfig(recovery_ticks=1).build(), NO_SHIELD)
     assert not lay.check_wire(0, 12.5, 0.0)
+
+
+def _speed_where_bound_lsb_is(target_lsb: float) -> float:
+    """Bisection on vx (the bound falls with speed above 6.9 m/s) for bound(vx) / q = target."""
+    lo, hi = 8.0, 39.0
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        if ENV.angle_bound_rad(mid) / Q > target_lsb:
+            lo = mid
+        else:
+            hi = mid
+    return lo
+
+
+@pytest.mark.parametrize(("below_lsb", "accepted"), [(0.5e-6, True), (1.5e-6, False)])
+def test_wire_gate_allowance_is_exactly_the_documented_one(below_lsb: float, accepted: bool) -> None:
+    """bound(vx) / q just below an integer n: n passes within WIRE_TOL_LSB (1e-6 LSB), not beyond it."""
+    assert WIRE_TOL_LSB == 1e-6
+    n = 1700
+    vx = _speed_where_bound_lsb_is(n - below_lsb)
+    assert ENV.angle_bound_rad(vx) / Q == pytest.approx(n - below_lsb, abs=2e-8)
+    assert WireGate(ENV, Q).check(n, vx, n * Q) is accepted
+
+
+@pytest.mark.parametrize(("below_lsb", "reached"), [(0.5e-9, True), (1.5e-9, False)])
+def test_inward_quantisation_allowance_is_exactly_the_documented_one(below_lsb: float, reached: bool) -> None:
+    """bound(vx) / q just below an integer n: the shaper stops at n within QUANT_TOL_LSB (1e-9 LSB),
+    at n - 1 beyond it."""
+    assert QUANT_TOL_LSB == 1e-9
+    n = 1700
+    vx = _speed_where_bound_lsb_is(n - below_lsb)
+    assert ENV.angle_bound_rad(vx) / Q == pytest.approx(n - below_lsb, abs=2e-10)
+    shaper = CommandShaper(ENV, Q)
+    shaper.reset((n - 10) * Q)
+    assert shaper.step(0.6, vx) == (n if reached else n - 1) * Q
+
+
+def test_wire_gate_rate_limit_holds_in_both_directions() -> None:
+    gate = WireGate(ENV, Q)
+    assert gate.check(180, 12.5, 0.018)
+    assert not gate.check(180 - STEP_RAW - 1, 12.5, 0.018)  # -81 LSB
+    gate = WireGate(ENV, Q)
+    assert gate.check(180, 12.5, 0.018) and gate.check(180 - STEP_RAW, 12.5, 0.018)
+
+
+def test_wire_gate_first_step_at_exactly_the_limit_plus_allowance() -> None:
+    """A measured angle for which |raw - measured / q| is exactly max_step / q + WIRE_TOL_LSB (found
+    by a search over representable angles): accepted; one representable angle farther: rejected."""
+    limit = ENV.max_step_rad / Q + WIRE_TOL_LSB
+    raw = 80
+    m = (raw - limit) * Q
+    while raw - m / Q < limit:
+        m = math.nextafter(m, 0.0)
+    while raw - m / Q > limit:
+        m = math.nextafter(m, -1.0)
+    assert raw - m / Q == limit
+    assert WireGate(ENV, Q).check(raw, 12.5, m)
+    farther = m
+    while raw - farther / Q == limit:
+        farther = math.nextafter(farther, -1.0)
+    assert not WireGate(ENV, Q).check(raw, 12.5, farther)
