@@ -223,7 +223,66 @@ def test_out_of_range_raw_value_with_good_crc(codec, name, signal, raw):
         codec.decode(with_raw(name, {signal: raw}))
 
 
+def _corrupt(name: str, raw: dict[str, int], counter: int, how: str, pick: int) -> tuple[can.Message, type | None]:
+    """A valid frame of `name`, then one corruption; the expected exception (None: decodes)."""
+    m = DB.get_message_by_name(name)
+    data = bytearray(assemble(name, raw, counter))
+    if how == "none":
+        return can.Message(arbitration_id=m.frame_id, is_extended_id=False, data=data), None
+    if how == "bit":  # one flipped bit anywhere: CRC-8 detects every single-bit error
+        data[pick % 8] ^= 1 << (pick // 8 % 8)
+        return can.Message(arbitration_id=m.frame_id, is_extended_id=False, data=data), CrcError
+    if how == "other_id":  # an intact frame under another message's ID: its data ID differs
+        other = [x for x in DB.messages if x.frame_id != m.frame_id][pick % (len(DB.messages) - 1)]
+        return can.Message(arbitration_id=other.frame_id, is_extended_id=False, data=data), CrcError
+    if how == "short":
+        n = pick % 8
+        return can.Message(arbitration_id=m.frame_id, is_extended_id=False, data=data[:n], dlc=n), DlcError
+    if how == "extended":
+        return can.Message(arbitration_id=m.frame_id, is_extended_id=True, data=data), FrameTypeError
+    if how == "remote":
+        return can.Message(arbitration_id=m.frame_id, is_extended_id=False, is_remote_frame=True, dlc=8), FrameTypeError
+    # "range": one signal's raw value just beyond its DBC range (or an undefined enum value), CRC right
+    sigs = [x for x in PAYLOAD[name] if _beyond(x) is not None]
+    if not sigs:
+        return can.Message(arbitration_id=m.frame_id, is_extended_id=False, data=data), None
+    sig = sigs[pick % len(sigs)]
+    bad = dict(raw, **{sig.name: _beyond(sig)})
+    return can.Message(arbitration_id=m.frame_id, is_extended_id=False, data=assemble(name, bad, counter)), SignalRangeError
+
+
+def _beyond(s) -> int | None:
+    """A raw value that fits the signal's bits but not its range or value table; None if none exists."""
+    lo_bits = -(1 << (s.length - 1)) if s.is_signed else 0
+    hi_bits = (1 << (s.length - 1)) - 1 if s.is_signed else (1 << s.length) - 1
+    if s.choices:
+        free = [v for v in range(lo_bits, hi_bits + 1) if v not in s.choices]
+        return free[0] if free else None
+    lo, hi = raw_limits(s)
+    return hi + 1 if hi < hi_bits else lo - 1 if lo > lo_bits else None
+
+
 @settings(max_examples=500, deadline=None)
+@given(
+    st.sampled_from(NAMES).flatmap(lambda n: st.tuples(st.just(n), raw_strategy(n), st.integers(0, 15))),
+    st.sampled_from(["none", "bit", "other_id", "short", "extended", "remote", "range"]),
+    st.integers(0, 63),
+)
+def test_valid_frames_corrupted_one_way_fail_exactly_that_check(case, how, pick):
+    """Valid frames, then one corruption each: the decode fails with the check's own error (or
+    decodes to the encoded values when untouched), so every example reaches an assertion."""
+    name, raw, counter = case
+    msg, expected = _corrupt(name, raw, counter, how, pick)
+    if expected is None:
+        decoded = SHARED.decode(msg)
+        assert decoded.name == name and decoded.counter == counter
+        assert decoded.values == pytest.approx(physical(name, raw), abs=1e-9)
+        return
+    with pytest.raises(expected):
+        SHARED.decode(msg)
+
+
+@settings(max_examples=300, deadline=None)
 @given(
     st.one_of(st.integers(0, 0x7FF), st.sampled_from([0x0A0, 0x0B0, 0x110, 0x111, 0x120, 0x130, 0x131, 0x140, 0x300, 0x301])),
     st.binary(max_size=8),
@@ -231,18 +290,16 @@ def test_out_of_range_raw_value_with_good_crc(codec, name, signal, raw):
     st.booleans(),
 )
 def test_random_frames_raise_only_contract_errors(arbitration_id, data, extended, remote):
-    codec = SHARED
+    """Arbitrary bytes (almost never a matching CRC): only contract errors, never another exception."""
     msg = can.Message(arbitration_id=arbitration_id, is_extended_id=extended, is_remote_frame=remote, data=data)
     try:
-        decoded = codec.decode(msg)
+        decoded = SHARED.decode(msg)
     except (CanFrameError, UnknownFrameError):
         return
-    # accepted: a classic data frame whose CRC matched and whose values are in range
+    # the rare accepted one: a classic data frame whose CRC matched and whose values are in range
     assert not extended and not remote and len(data) == 8
-    spec = codec.lookup(arbitration_id)
-    for name, value in decoded.values.items():
-        s = spec.signals[name]
-        assert s.minimum - 1e-9 <= value <= s.maximum + 1e-9
+    spec = SHARED.lookup(arbitration_id)
+    assert all(spec.signals[k].minimum - 1e-9 <= v <= spec.signals[k].maximum + 1e-9 for k, v in decoded.values.items())
 
 
 @given(st.sampled_from(NAMES), st.lists(st.tuples(st.binary(min_size=8, max_size=8), st.booleans()), min_size=1, max_size=30))
