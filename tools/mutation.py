@@ -80,6 +80,7 @@ class Mutant:
     operator: str  # CMP, NEG, DROP, OFF, CONST, MINMAX, ARITH
     change: str  # what changes, in source terms
     id: str = ""  # stable across unrelated edits: file:where:operator:change, #k when repeated
+    scope: str = "function"  # function, class (a class attribute) or module (a module constant)
 
 
 # -- generation -----------------------------------------------------------------------------
@@ -107,7 +108,8 @@ class _Sites(ast.NodeVisitor):
     def __init__(self, source_lines: list[str]) -> None:
         self.lines = source_lines
         self.scope: list[str] = []
-        self.sites: list[tuple[ast.AST, str, str, Any, str]] = []
+        self.kinds: list[str] = []  # "function" / "class" per scope level
+        self.sites: list[tuple[ast.AST, str, str, Any, str, str]] = []
         self._skip_depth = 0
 
     def _where(self) -> str:
@@ -120,23 +122,28 @@ class _Sites(ast.NodeVisitor):
     def add(self, node: ast.AST, operator: str, change: str, make: Any) -> None:
         if self._skip_depth or self._pragma(node):
             return
-        self.sites.append((node, operator, change, make, self._where()))
+        kind = "function" if "function" in self.kinds else "class" if self.kinds else "module"
+        self.sites.append((node, operator, change, make, self._where(), kind))
 
     # scopes and skipped regions
     def visit_FunctionDef(self, node: ast.FunctionDef) -> None:
         self.scope.append(node.name)
+        self.kinds.append("function")
         for d in node.args.defaults + node.args.kw_defaults:
             if d is not None:
                 self.visit(d)
         self._body(node.body)
         self.scope.pop()
+        self.kinds.pop()
 
     visit_AsyncFunctionDef = visit_FunctionDef  # type: ignore[assignment]
 
     def visit_ClassDef(self, node: ast.ClassDef) -> None:
         self.scope.append(node.name)
+        self.kinds.append("class")
         self._body(node.body, drop=False)
         self.scope.pop()
+        self.kinds.pop()
 
     def visit_Module(self, node: ast.Module) -> None:
         self._body(node.body, drop=False)
@@ -270,7 +277,7 @@ def _with_op(node: ast.Compare, i: int, new: type) -> ast.Compare:
     return out
 
 
-def _sites(path: Path) -> tuple[ast.Module, list[tuple[ast.AST, str, str, Any, str]]]:
+def _sites(path: Path) -> tuple[ast.Module, list[tuple[ast.AST, str, str, Any, str, str]]]:
     source = path.read_text(encoding="utf-8")
     tree = ast.parse(source, filename=str(path))
     visitor = _Sites(source.splitlines())
@@ -283,19 +290,19 @@ def generate(path: Path, rel: str) -> list[Mutant]:
     _, sites = _sites(path)
     seen: Counter[str] = Counter()
     out = []
-    for index, (node, operator, change, _, where) in enumerate(sites):
+    for index, (node, operator, change, _, where, kind) in enumerate(sites):
         key = f"{rel}:{where}:{operator}:{change}"
         seen[key] += 1
         mid = key if seen[key] == 1 else f"{key}#{seen[key]}"
         out.append(Mutant(rel, index, node.lineno, getattr(node, "end_lineno", node.lineno) or node.lineno, where,
-                          operator, change, mid))
+                          operator, change, mid, kind))
     return out
 
 
 def mutated_code(path: Path, index: int) -> Any:
     """The compiled module with mutant `index` applied (line numbers as in the file)."""
     tree, sites = _sites(path)
-    node, _, _, make, _ = sites[index]
+    node, _, _, make, _, _ = sites[index]
     replacement = make(node)
     ast.copy_location(replacement, node)
     _Replace(node, replacement).visit(tree)
@@ -533,7 +540,7 @@ class Result:
     status: str  # killed, survived, timeout, no_tests
     seconds: float
     tests: int
-    path: str = "fast"  # fast (code swap in a fork) or slow (fresh interpreter)
+    path: str = "fast"  # fast (code swap in a fork), fresh (fork before the project is imported) or slow
 
 
 _UNPATCHABLE_EXIT = 97
@@ -629,6 +636,51 @@ def _kill(handle: Any) -> None:
         handle.wait()
 
 
+def run_fresh(mutants: list[Mutant], cov: Coverage, config: Config, jobs: int, progress: bool = True) -> list[Result]:
+    """Class-attribute mutants (a code swap cannot express them): each in a child forked from this
+    process before it imported the project, the mutated module in place, pytest on its tests."""
+    from tqdm import tqdm
+
+    assert not any(n == "controller" or n.startswith("controller.") for n in sys.modules), "project imported"
+    import pytest  # noqa: F401  (shared by the children)
+
+    _hypothesis_profile()
+    results: list[Result] = []
+    queue = [(m, cov.tests_for(m)) for m in mutants]
+    running: dict[int, tuple[Mutant, float, int]] = {}
+    bar = tqdm(total=len(queue), desc="class-attribute mutants", unit="mutant", disable=not progress, file=sys.stderr)
+    while queue or running:
+        while queue and len(running) < jobs:
+            m, tests = queue.pop(0)
+            if not tests:
+                results.append(Result(m, "no_tests", 0.0, 0, "fresh"))
+                bar.update()
+                continue
+            sys.stdout.flush()
+            sys.stderr.flush()
+            pid = os.fork()
+            if pid == 0:
+                try:
+                    os._exit(_slow_child_main(m.file, m.index, tests))
+                except BaseException:  # noqa: BLE001
+                    os._exit(3)
+            running[pid] = (m, time.monotonic(), len(tests))
+        time.sleep(0.002)
+        for pid, (m, t0, n) in list(running.items()):
+            code = _poll(pid)
+            elapsed = time.monotonic() - t0
+            if code is None and elapsed <= config.timeout_s:
+                continue
+            del running[pid]
+            if code is None:
+                _kill(pid)
+            status = "timeout" if code is None else "survived" if code == 0 else "killed"
+            results.append(Result(m, status, elapsed, n, "fresh"))
+            bar.update()
+    bar.close()
+    return results
+
+
 def run_all(mutants: list[Mutant], cov: Coverage, config: Config, jobs: int, progress: bool = True) -> list[Result]:
     """Collect the configured tests once in this process, then run every mutant."""
     import pytest
@@ -700,12 +752,13 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory(prefix="mutation-") as tmp:
         cov = coverage_map(config, tuple(files), args.jobs, Path(tmp))
     t_cov = time.monotonic() - t0
-    results = run_all(mutants, cov, config, args.jobs)
+    results = run_fresh([m for m in mutants if m.scope == "class"], cov, config, args.jobs)
+    results += run_all([m for m in mutants if m.scope != "class"], cov, config, args.jobs)
     wall = time.monotonic() - t0
     summary = summarise(results, dataclasses.replace(config, files=tuple(files)))
     summary |= {"wall_s": round(wall, 1), "coverage_run_s": round(t_cov, 1), "jobs": args.jobs,
                 "operators": dict(Counter(m.operator for m in mutants)),
-                "slow_path": sum(r.path == "slow" for r in results)}
+                "paths": dict(Counter(r.path for r in results))}
     if args.report:
         args.report.write_text(json.dumps(summary | {"results": [dataclasses.asdict(r.mutant) | {
             "status": r.status, "seconds": round(r.seconds, 2), "tests": r.tests, "path": r.path} for r in results]},
