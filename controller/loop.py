@@ -146,8 +146,8 @@ class Controller:
         self.monitor = InputMonitor(self.codec, config.monitor, REQUIRED_INPUTS)
         self._check_command_range()
         # commands are shaped on the wire's grid and the encoded raw value is gated (WireGate)
-        self._command_lsb_rad = self.codec.spec(COMMAND).signals[COMMAND_ANGLE].scale
-        self.safety = SafetyLayer.from_config(config.safety, self.period_s, self._command_lsb_rad)
+        command_lsb_rad = self.codec.spec(COMMAND).signals[COMMAND_ANGLE].scale
+        self.safety = SafetyLayer.from_config(config.safety, self.period_s, command_lsb_rad)
         self._authority: AuthorityParams = config.authority
         self._trigger = InterventionTrigger(config.authority)  # the one place the intervention decision lives
         self._use_policy = config.models.action_source == "policy"

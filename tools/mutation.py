@@ -17,8 +17,9 @@ operator set:
 - ARITH + <-> - (binary)
 
 Not mutated: docstrings and other strings, imports, annotations, `__all__`/`__slots__`, the
-arguments of pydantic `Field(...)` (configuration defaults and validation bounds) and lines
-marked `# pragma: no mutate`.
+arguments of pydantic `Field(...)` (configuration defaults and validation bounds), the members
+of enumerations (contract values: Mode and SbwStatus are checked against the DBC at start-up,
+the fault bits against docs/safety.md by a test) and lines marked `# pragma: no mutate`.
 
 Each mutant runs against only the tests whose coverage reaches the mutated lines (per-test
 coverage contexts of one run of the configured tests), fastest first and as many as fit
@@ -68,6 +69,7 @@ _CMP_TEXT = {
     ast.Is: "is", ast.IsNot: "is not", ast.In: "in", ast.NotIn: "not in",
 }
 _SKIP_NAMES = {"__all__", "__slots__"}
+_ENUM_BASES = {"Enum", "IntEnum", "IntFlag", "Flag", "StrEnum"}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -80,7 +82,7 @@ class Mutant:
     operator: str  # CMP, NEG, DROP, OFF, CONST, MINMAX, ARITH
     change: str  # what changes, in source terms
     id: str = ""  # stable across unrelated edits: file:where:operator:change, #k when repeated
-    scope: str = "function"  # function, class (a class attribute) or module (a module constant)
+    scope: str = "function"  # function, import (a function the import runs), class (attribute), module (constant)
 
 
 # -- generation -----------------------------------------------------------------------------
@@ -139,6 +141,8 @@ class _Sites(ast.NodeVisitor):
     visit_AsyncFunctionDef = visit_FunctionDef  # type: ignore[assignment]
 
     def visit_ClassDef(self, node: ast.ClassDef) -> None:
+        if any(isinstance(b, ast.Name) and b.id in _ENUM_BASES for b in node.bases):
+            return  # enumeration values: contract data (checked against the DBC and the docs), not logic
         self.scope.append(node.name)
         self.kinds.append("class")
         self._body(node.body, drop=False)
@@ -285,15 +289,28 @@ def _sites(path: Path) -> tuple[ast.Module, list[tuple[ast.AST, str, str, Any, s
     return tree, visitor.sites
 
 
+def _import_time_names(tree: ast.Module) -> set[str]:
+    """Names the module's own top-level code uses while it is imported (a table built by a
+    function): a mutant in such a function changes what was built, which a code swap cannot."""
+    names: set[str] = set()
+    for stmt in tree.body:
+        if not isinstance(stmt, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef, ast.Import, ast.ImportFrom)):
+            names |= {n.id for n in ast.walk(stmt) if isinstance(n, ast.Name)}
+    return names
+
+
 def generate(path: Path, rel: str) -> list[Mutant]:
     """Every mutant of one file, in a fixed order, each with a stable id."""
-    _, sites = _sites(path)
+    tree, sites = _sites(path)
+    at_import = _import_time_names(tree)
     seen: Counter[str] = Counter()
     out = []
     for index, (node, operator, change, _, where, kind) in enumerate(sites):
         key = f"{rel}:{where}:{operator}:{change}"
         seen[key] += 1
         mid = key if seen[key] == 1 else f"{key}#{seen[key]}"
+        if kind == "function" and where.split(".")[0] in at_import:
+            kind = "import"
         out.append(Mutant(rel, index, node.lineno, getattr(node, "end_lineno", node.lineno) or node.lineno, where,
                           operator, change, mid, kind))
     return out
@@ -360,6 +377,16 @@ class Coverage:
     durations_s: dict[str, float]  # test node id -> its run time in the coverage run
 
     budget_s: float = math.inf  # of the coverage run's test time per mutant
+    _reach_cache: dict[str, dict[str, int]] = dataclasses.field(default_factory=dict)
+
+    def _reach(self, file: str) -> dict[str, int]:
+        """Per test, how many lines of `file` it executes."""
+        if file not in self._reach_cache:
+            count: Counter[str] = Counter()
+            for tests in self.lines[file].values():
+                count.update(tests)
+            self._reach_cache[file] = dict(count)
+        return self._reach_cache[file]
 
     def tests_for(self, m: Mutant) -> list[str]:
         """The tests that reach the mutant's lines, fastest first, as many as fit the budget (at
@@ -367,9 +394,12 @@ class Coverage:
         is reached by every test of its file."""
         by_line = self.lines[m.file]
         tests = set().union(*(by_line.get(line, set()) for line in range(m.line, m.end_line + 1)))
-        if not tests and any(line in by_line for line in range(m.line, m.end_line + 1)):
-            tests = set().union(*by_line.values())
-        ordered = sorted(tests, key=lambda t: (self.durations_s.get(t, 1.0), t))
+        if not tests:  # executed only at import (or the file has no test-time lines): its file's tests
+            tests = set().union(*by_line.values()) or set(self.durations_s)
+        # the most specific tests first (those reaching the fewest lines of the file: the unit
+        # tests of this code), then the fastest
+        reach = self._reach(m.file)
+        ordered = sorted(tests, key=lambda t: (reach.get(t, 0) > 40, self.durations_s.get(t, 1.0), t))
         chosen, spent = [], 0.0
         for t in ordered:
             spent += self.durations_s.get(t, 1.0)
@@ -752,8 +782,9 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory(prefix="mutation-") as tmp:
         cov = coverage_map(config, tuple(files), args.jobs, Path(tmp))
     t_cov = time.monotonic() - t0
-    results = run_fresh([m for m in mutants if m.scope == "class"], cov, config, args.jobs)
-    results += run_all([m for m in mutants if m.scope != "class"], cov, config, args.jobs)
+    fresh = ("class", "import")
+    results = run_fresh([m for m in mutants if m.scope in fresh], cov, config, args.jobs)
+    results += run_all([m for m in mutants if m.scope not in fresh], cov, config, args.jobs)
     wall = time.monotonic() - t0
     summary = summarise(results, dataclasses.replace(config, files=tuple(files)))
     summary |= {"wall_s": round(wall, 1), "coverage_run_s": round(t_cov, 1), "jobs": args.jobs,

@@ -31,7 +31,6 @@ _INPUT_INVALID = int(FaultFlags.INPUT_INVALID)
 _CONFIG = int(FaultFlags.CONFIG)
 _MODEL_ERROR = int(FaultFlags.MODEL_ERROR)
 _SHIELD_ACTIVE = int(FaultFlags.SHIELD_ACTIVE)
-_ENVELOPE_REJECT = int(FaultFlags.ENVELOPE_REJECT)
 _ENGAGE_BLOCKED = int(FaultFlags.ENGAGE_BLOCKED)
 _HANDBACK = int(FaultFlags.HANDBACK)
 
@@ -150,10 +149,9 @@ class SafetyLayer:
             else:
                 command = self._shaper.step(target, vx_mps)
                 if command is None or not self._gate.check(command, vx_mps, measured_angle_rad):
+                    # latched into the output; the next active tick restarts from the measured angle
                     command = None
-                    flags |= _ENVELOPE_REJECT
                     self._modes.force_fault(FaultFlags.ENVELOPE_REJECT)
-                    self._shaper.reset(measured_angle_rad)
         elif mode is Mode.STANDBY and intervene:
             flags |= _ENGAGE_BLOCKED  # armed and healthy: only the envelope kept it out of ACTIVE
 
@@ -175,16 +173,14 @@ class SafetyLayer:
 
     def check_wire(self, raw: int, vx_mps: float, measured_angle_rad: float) -> bool:
         """The wire gate on the raw value of this tick's encoded active command. False (reject)
-        also puts the layer in FAULT with ENVELOPE_REJECT and restarts the shaping and both
-        gates from the measured angle: the caller sends an inactive command instead. Without a
-        resolution (no wire gate) nothing can be checked: rejected."""
+        also puts the layer in FAULT with ENVELOPE_REJECT; the tick counts as inactive, so the
+        next active one restarts the shaping and both gates from the measured angle (the wire
+        gate forgot its reference itself). The caller sends an inactive command instead.
+        Without a resolution (no wire gate) nothing can be checked: rejected."""
         if self._wire is not None and self._wire.check(raw, vx_mps, measured_angle_rad):
             return True
         self._modes.force_fault(FaultFlags.ENVELOPE_REJECT)
-        self._shaper.reset(measured_angle_rad)
         self._gate.release()
-        if self._wire is not None:
-            self._wire.release()
         self._commanding = False
         return False
 

@@ -107,11 +107,9 @@ class ModeMachine:
         return new
 
     def force_fault(self, faults: FaultFlags | int) -> Mode:
-        """Enter FAULT now (also for a fault found later in the tick, such as a gate rejection)."""
-        if self.mode is not Mode.FAULT:
-            self.latched = FaultFlags.NONE
+        """Enter FAULT now (also for a fault found later in the tick, such as a gate rejection).
+        The latched bits start empty: step() clears them on every tick outside FAULT."""
         self.latched |= fault_bits(faults)
         self.mode = Mode.FAULT
         self.healthy_ticks = 0
-        self.handback_ticks = 0
         return Mode.FAULT

@@ -156,3 +156,23 @@ def test_scalar_calls_give_the_bits_of_the_array_call(pairs):
             for s, a in zip(scalars, arrays):
                 assert np.ndim(s) == 0 and _same_bits(np.float64(s), a[k])
             assert _same_bits(np.float64(blend(float(scalars[2]), q, v)), u_f[k])
+
+
+def test_activation_threshold_may_sit_exactly_at_minus_c_caa():
+    AuthorityParams(vh_activation=-P.c_caa)
+    with pytest.raises(ValidationError):
+        AuthorityParams(vh_activation=math.nextafter(-P.c_caa, -math.inf))
+
+
+def test_cai_is_zero_with_vh_exactly_at_minus_epsilon():
+    v = -P.vh_epsilon
+    assert cai(-0.5 * P.vh_epsilon, v, P) == 0.0  # |V_h| not beyond epsilon: undefined, 0
+    assert cai(-0.5 * P.vh_epsilon, math.nextafter(v, -1.0), P) == pytest.approx(0.5)
+
+
+def test_float_maximum_and_minimum_pick_as_numpy_on_signed_zeros():
+    from controller.authority import _Floats
+
+    for a, b in ((0.0, -0.0), (-0.0, 0.0)):
+        assert math.copysign(1.0, _Floats.maximum(a, b)) == math.copysign(1.0, float(np.maximum(a, b)))
+        assert math.copysign(1.0, _Floats.minimum(a, b)) == math.copysign(1.0, float(np.minimum(a, b)))

@@ -67,3 +67,35 @@ def test_counter_wraps_mod_16():
 def test_data_id_must_be_16_bit(bad):
     with pytest.raises(ValueError, match="16-bit"):
         e2e.crc_start(bad)
+
+
+def test_crc_start_accepts_exactly_the_16_bit_data_ids():
+    import pytest as _pytest
+
+    from controller.can.e2e import crc_start
+
+    assert crc_start(0) == crc8_update_reference(b"\x00\x00") and crc_start(0xFFFF) == crc8_update_reference(b"\xff\xff")
+    for bad in (-1, 0x10000):
+        with _pytest.raises(ValueError, match="16-bit"):
+            crc_start(bad)
+
+
+def crc8_update_reference(data: bytes) -> int:
+    """The un-finalised register after `data` from init 0xFF, bit by bit (independent of the table)."""
+    crc = 0xFF
+    for byte in data:
+        crc ^= byte
+        for _ in range(8):
+            crc = ((crc << 1) ^ 0x1D) & 0xFF if crc & 0x80 else (crc << 1) & 0xFF
+    return crc
+
+
+def test_the_crc_table_is_the_bitwise_polynomial_division():
+    from controller.can import e2e as e
+
+    for byte in range(256):
+        reg = byte
+        for _ in range(8):
+            reg = ((reg << 1) ^ 0x1D) & 0xFF if reg & 0x80 else (reg << 1) & 0xFF
+        assert e._TABLE[byte] == reg
+    assert len(e._TABLE) == 256 and len(e._PAIRS) == 65536

@@ -564,3 +564,38 @@ def test_obstacle_semi_axis_at_its_limit():
     assert check(dict(ok, obstacle_b_m=math.nextafter(0.5, 0.0)))[0] == "obstacle_b_m"
     assert check(dict(ok, obstacle_b_m=2.0)) is None  # a == b
     assert check(dict(ok, obstacle_b_m=math.nextafter(2.0, 3.0)))[0] == "obstacle_a_m"
+
+
+def test_yaw_rate_bound_wraps_at_pi_in_the_monitor():
+    rig = Rig()
+    rig.make_valid("INS_Motion")
+    assert rig.send("INS_Motion", dt_s=0.01, yaw_rad=3.13) is RxFault.PLAUSIBILITY  # from 0.05: a jump
+    rig = Rig()
+    for yaw in (3.10, 3.13, -3.13, -3.10):  # across +-pi: 0.03, 0.023, 0.03 rad
+        assert rig.send("INS_Motion", dt_s=0.01, yaw_rad=yaw) is RxFault.NONE, yaw
+    assert rig.send("INS_Motion", dt_s=0.01, yaw_rad=0.1) is RxFault.PLAUSIBILITY  # 3.2 rad: wrapped 3.08
+
+
+def test_after_a_timeout_the_rate_history_is_forgotten_even_just_after_it():
+    """Just past the 50 ms timeout the bound from the old value would still bite (0.06 s: 1.2 m/s);
+    after a timeout there is no reference at all."""
+    rig = Rig()
+    rig.make_valid("INS_Motion")
+    rig.now_s += 0.06
+    rig.monitor.tick(rig.now_s)
+    assert rig.monitor.fault("INS_Motion") is RxFault.TIMEOUT
+    assert rig.send("INS_Motion", dt_s=0.0, vx_mps=2.0) is RxFault.NONE
+
+
+def test_a_timed_out_message_keeps_the_counter_of_a_rejected_frame_until_one_is_accepted():
+    """After a timeout, a good-CRC frame rejected for its range still starts the counter sequence;
+    a later frame that jumps from it is a counter error (the timeout is not applied twice)."""
+    rig = Rig()
+    rig.make_valid("SBW_Feedback")
+    rig.now_s += 0.2
+    rig.monitor.tick(rig.now_s)
+    assert rig.monitor.fault("SBW_Feedback") is RxFault.TIMEOUT
+    assert rig.monitor.rx(with_raw("SBW_Feedback", {"sbw_status": 7}, counter=5), rig.now_s) is RxFault.RANGE
+    rig.now_s += 0.01
+    rig.monitor.tick(rig.now_s)
+    assert rig.send("SBW_Feedback", counter=9) is RxFault.COUNTER_JUMP
