@@ -396,10 +396,12 @@ class Coverage:
         tests = set().union(*(by_line.get(line, set()) for line in range(m.line, m.end_line + 1)))
         if not tests:  # executed only at import (or the file has no test-time lines): its file's tests
             tests = set().union(*by_line.values()) or set(self.durations_s)
-        # the most specific tests first (those reaching the fewest lines of the file: the unit
-        # tests of this code), then the fastest
+        # first the tests named after the mutated class or function (wire_gate for WireGate), then
+        # the most specific ones (reaching the fewest lines of the file: its unit tests), fastest first
         reach = self._reach(m.file)
-        ordered = sorted(tests, key=lambda t: (reach.get(t, 0) > 40, self.durations_s.get(t, 1.0), t))
+        names = {_norm(part) for part in m.where.split(".") if part != "<module>" and len(_norm(part)) > 3}
+        ordered = sorted(tests, key=lambda t: (not any(n in _norm(t) for n in names), reach.get(t, 0) > 40,
+                                               self.durations_s.get(t, 1.0), t))
         chosen, spent = [], 0.0
         for t in ordered:
             spent += self.durations_s.get(t, 1.0)
@@ -407,6 +409,10 @@ class Coverage:
                 break
             chosen.append(t)
         return chosen
+
+
+def _norm(name: str) -> str:
+    return name.replace("_", "").lower()
 
 
 def coverage_map(config: Config, files: tuple[str, ...], jobs: int, workdir: Path) -> Coverage:

@@ -90,7 +90,7 @@ def crc8_update_reference(data: bytes) -> int:
     return crc
 
 
-def test_the_crc_table_is_the_bitwise_polynomial_division():
+def test_crc8_table_is_the_bitwise_polynomial_division():
     from controller.can import e2e as e
 
     for byte in range(256):

@@ -24,7 +24,8 @@ ENV = Envelope(SteerLimitsConfig().build(), 0.01)
 NO_SHIELD = ShieldParams(enabled=False, q_margin=0.0, grid_points=3)
 
 
-@pytest.mark.parametrize("cls", [SafetyConfig, SteerLimitsConfig, ModeConfig, ShieldConfig, MonitorConfig, AuthorityParams])
+@pytest.mark.parametrize("cls", [SafetyConfig, SteerLimitsConfig, ModeConfig, ShieldConfig, MonitorConfig, AuthorityParams],
+                         ids=lambda c: c.__name__)
 def test_configuration_objects_are_frozen(cls: type[BaseModel]) -> None:
     cfg = cls()
     name = next(iter(cls.model_fields))
@@ -35,7 +36,7 @@ def test_configuration_objects_are_frozen(cls: type[BaseModel]) -> None:
 @pytest.mark.parametrize(("cls", "field", "value"), [
     (SteerLimitsConfig, "max_angle_rad", "0.5"), (ModeConfig, "recovery_ticks", 2.0), (ShieldConfig, "enabled", 1),
     (SafetyConfig, "modes", {"recovery_ticks": "3"}),
-])
+], ids=["SteerLimitsConfig", "ModeConfig", "ShieldConfig", "SafetyConfig"])
 def test_configuration_objects_are_strict(cls: type[BaseModel], field: str, value: object) -> None:
     """No coercion: a string or a float where the field wants a number or an int is a mistake."""
     with pytest.raises(ValidationError):
@@ -104,7 +105,7 @@ def test_latched_faults_are_cleared_once_recovered() -> None:
     assert _tick(lay, 0.0).faults == FaultFlags.SEND_ERROR
 
 
-def test_a_handback_at_an_inadmissible_speed_is_an_envelope_reject() -> None:
+def test_at_driver_never_holds_at_an_inadmissible_speed_so_the_handback_faults() -> None:
     """No command is admissible above max_speed: a running hand-back there cannot go on (and
     must not pass for 'handed back'): FAULT with ENVELOPE_REJECT."""
     lay = _layer()
