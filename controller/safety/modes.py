@@ -112,4 +112,5 @@ class ModeMachine:
         self.latched |= fault_bits(faults)
         self.mode = Mode.FAULT
         self.healthy_ticks = 0
+        self.handback_ticks = 0  # a fault ends a running hand-back at once
         return Mode.FAULT

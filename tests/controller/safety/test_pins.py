@@ -157,3 +157,14 @@ def test_speed_range_must_be_ordered_even_when_equal() -> None:
     with pytest.raises(ValidationError, match="must be below"):
         SteerLimitsConfig(min_speed_for_lat_limit_mps=20.0, max_speed_mps=20.0)
     SteerLimitsConfig(min_speed_for_lat_limit_mps=math.nextafter(20.0, 0.0), max_speed_mps=20.0)
+
+
+def test_force_fault_ends_a_running_handback_at_once() -> None:
+    from controller.safety import ModeMachine
+
+    machine = ModeMachine(ModeConfig(recovery_ticks=1).build())
+    machine.step(armed=True, intervene=True, faults=0, engage_ok=True, at_driver=False)
+    machine.step(armed=True, intervene=False, faults=0, engage_ok=True, at_driver=False)
+    assert machine.mode is Mode.ACTIVE and machine.handing_back
+    machine.force_fault(FaultFlags.ENVELOPE_REJECT)
+    assert machine.mode is Mode.FAULT and not machine.handing_back and machine.handback_ticks == 0
