@@ -19,6 +19,7 @@ import dataclasses
 import math
 import time
 from collections.abc import Callable
+from enum import IntEnum
 from typing import Any, Protocol
 
 import can
@@ -26,7 +27,7 @@ import numpy as np
 
 from controller.authority import AuthorityParams, InterventionTrigger, allocate, blend
 from controller.can.codec import CanCodec
-from controller.can.errors import RxFault
+from controller.can.errors import DbcContractError, RxFault
 from controller.can.monitor import InputMonitor
 from controller.config import ControllerConfig
 from controller.filter import LeastRestrictiveFilter
@@ -44,7 +45,37 @@ REQUIRED_INPUTS = (POSE, MOTION, DRIVER, SBW, CENTRE, SHAPE, ARMING)  # also OBS
 # used; once seen it is monitored like any other input (a lost estimator is a fault).
 MONITORED_INPUTS = (*REQUIRED_INPUTS, OBSTACLE_MOTION, FRICTION)
 COMMAND, STATUS, AUTHORITY = "REACHSTEER_Command", "REACHSTEER_Status", "REACHSTEER_Authority"
-SBW_FOLLOWS = (1, 2)  # DRIVER (accepts commands) and COMMAND; INIT and FAULT cannot follow one
+COMMAND_ANGLE = "delta_f_cmd_rad"
+
+
+class SbwStatus(IntEnum):
+    """SBW_Feedback.sbw_status; checked against the DBC's value table at start-up."""
+
+    INIT = 0
+    DRIVER = 1  # follows the driver, accepts commands
+    COMMAND = 2  # follows the command
+    FAULT = 3
+
+
+SBW_FOLLOWS = (SbwStatus.DRIVER, SbwStatus.COMMAND)  # INIT and FAULT cannot follow a command
+# The DBC value tables the code copies as enums: (message, signal, enum). A mismatch refuses to start.
+VALUE_TABLES: tuple[tuple[str, str, type[IntEnum]], ...] = (
+    ("REACHSTEER_Status", "mode", Mode),
+    ("SBW_Feedback", "sbw_status", SbwStatus),
+)
+
+
+def check_value_tables(codec: CanCodec) -> None:
+    """Each enum the code uses for a DBC signal has exactly the DBC's values and labels."""
+    for message, signal, enum in VALUE_TABLES:
+        dbc = dict(codec.spec(message).signals[signal].choices)
+        code = {int(m): m.name for m in enum}
+        for value in sorted(dbc.keys() | code.keys()):
+            if dbc.get(value) != code.get(value):
+                raise DbcContractError(
+                    f"{message}.{signal}: value {value} is {dbc.get(value)!r} in the DBC's value table but "
+                    f"{code.get(value)!r} in the code ({enum.__module__}.{enum.__name__}); refusing to start"
+                )
 _TIMEOUT_FAULTS = (RxFault.TIMEOUT, RxFault.NO_DATA)
 
 # The tick accumulates fault bits as plain ints: IntFlag arithmetic costs a microsecond an operation.
@@ -94,6 +125,8 @@ class TickOutput:
     u_m_rad: float
     target_angle_rad: float
     faults: FaultFlags
+    # the encoded command frame, its raw angle checked by the wire gate; None after a tick exception
+    frame: can.Message | None = dataclasses.field(default=None, compare=False, repr=False)
 
 
 class Controller:
@@ -114,11 +147,15 @@ class Controller:
         self.clock: Clock = clock or MonotonicClock()
         self.period_s = config.loop.period_s
         self.codec = codec or CanCodec(config.dbc)
+        check_value_tables(self.codec)
         self.monitor = InputMonitor(self.codec, config.monitor, MONITORED_INPUTS)
+        self._check_command_range()
         moving = models.uses("obstacle_vx_mps") or models.uses("obstacle_vy_mps")
         self._required = (*REQUIRED_INPUTS, OBSTACLE_MOTION) if moving else REQUIRED_INPUTS
         self._uses_friction = models.uses("friction_mu")
-        self.safety = SafetyLayer.from_config(config.safety, self.period_s)
+        # commands are shaped on the wire's grid and the encoded raw value is gated (WireGate)
+        command_lsb_rad = self.codec.spec(COMMAND).signals[COMMAND_ANGLE].scale
+        self.safety = SafetyLayer.from_config(config.safety, self.period_s, command_lsb_rad)
         # the calibrated thresholds of the loaded networks where the configuration sets none (docs/reachability.md)
         self._authority: AuthorityParams = models.authority(config.authority)
         self._trigger = InterventionTrigger(self._authority)  # the one place the intervention decision lives
@@ -131,7 +168,6 @@ class Controller:
         self.inference = Inference(models, self._argmin.batch_size)
         if self.safety.shield_batch_size not in (None, self._argmin.batch_size):
             raise ValueError("the shield and the action grid must have the same size")
-        self._check_command_range()
         self.events = EventLog(logger if logger is not None else _NullLogger(), config.logging.rate_limit_s)
 
         self.ticks = 0
@@ -159,7 +195,9 @@ class Controller:
         self.last_output: TickOutput | None = None
 
     def _check_command_range(self) -> None:
-        sig = self.codec.spec(COMMAND).signals["delta_f_cmd_rad"]
+        sig = self.codec.spec(COMMAND).signals[COMMAND_ANGLE]
+        if sig.offset != 0.0:
+            raise ValueError(f"{COMMAND}.{COMMAND_ANGLE}: the wire gate needs offset 0, the DBC has {sig.offset}")
         max_angle = self.config.safety.limits.max_angle_rad
         if not (sig.minimum <= -max_angle and max_angle <= sig.maximum):
             raise ValueError(
@@ -248,10 +286,9 @@ class Controller:
         """Compute this tick from the inputs received so far. Never raises."""
         try:
             out = self._update(now_s)
+            self._record(out)
         except Exception as e:
-            self.events.add("error", "tick_exception", now_s, error=repr(e))
-            out = self._fail_safe(now_s)
-        self._record(out)
+            out = self._fail_safe(now_s, e)
         return out
 
     def _update(self, now_s: float) -> TickOutput:
@@ -294,15 +331,28 @@ class Controller:
             vx_mps=vx, target_angle_rad=target, q_h=q_h,
             driver_angle_rad=driver["delta_d_rad"] if driver is not None else None,
         )
-        if s.mode in (Mode.FAULT, Mode.OFF) or not self._obstacle_present:
-            # so does the intervention: after a gap it needs V_h above the threshold again; FAULT
-            # also covers what the safety layer found (shield, shaping, gate) and its recovery,
-            # OFF a disarmed controller (re-arming is a new engagement)
-            self._trigger.reset()
-        return TickOutput(  # gamma 0 while handing back: the machine adds no action of its own
-            now_s, s.mode, s.active, s.command_angle_rad, gamma if s.active and intervene else 0.0,
+        # An inactive frame carries the measured angle only while the feedback is fresh (valid;
+        # an invalid feedback is an input fault, so the layer never commands from it), else 0.0.
+        command_rad = s.command_angle_rad if s.active or self.monitor.valid(SBW) else 0.0
+        out = TickOutput(  # gamma 0 while handing back: the machine adds no action of its own
+            now_s, s.mode, s.active, command_rad, gamma if s.active and intervene else 0.0,
             vh, qh_d, caa, cai, u_m, s.target_angle_rad, s.faults,
         )
+        out.frame = self._command_frame(out)
+        wire = self.codec.unpack(out.frame).raw  # the integers that go on the bus
+        if out.active and not (wire["cmd_active"] == 1 and self.safety.check_wire(wire[COMMAND_ANGLE], vx, measured)):
+            # what would go on the wire breaks a limit: inactive, ENVELOPE_REJECT, FAULT (the layer is there now)
+            out.mode, out.active, out.gamma = Mode.FAULT, False, 0.0
+            out.command_angle_rad = finite_or_zero(measured)  # valid: the tick had no input fault
+            out.faults = FaultFlags(int(out.faults) | int(FaultFlags.ENVELOPE_REJECT))
+            out.frame = self._command_frame(out)
+            self.events.add("error", "wire_gate_reject", now_s, raw=self.codec.unpack(out.frame).raw[COMMAND_ANGLE])
+        if out.mode in (Mode.FAULT, Mode.OFF) or not self._obstacle_present:
+            # so does the intervention: after a gap it needs V_h above the threshold again; FAULT
+            # also covers what the safety layer found (shield, shaping, gates) and its recovery,
+            # OFF a disarmed controller (re-arming is a new engagement)
+            self._trigger.reset()
+        return out
 
     def _reachability(self, now_s: float, pose: Any, motion: Any, driver: Any, measured: float, faults: int):
         """V_h, Q_h(x, u_d), CAA, CAI, gamma and u_m for a described obstacle and valid inputs;
@@ -368,12 +418,11 @@ class Controller:
         self._u_m_prev_rad = u_m
         return vh, qh_d, caa, cai, gamma, u_m, faults
 
-    def _fail_safe(self, now_s: float) -> TickOutput:
-        """After an unexpected exception: FAULT through the safety layer, else by hand."""
-        try:
-            measured = finite_or_zero(self._measured_angle_rad())
-        except Exception:  # the exception may have come from the monitor itself
-            measured = 0.0
+    def _fail_safe(self, now_s: float, error: Exception) -> TickOutput:
+        """After an unexpected exception: FAULT through the safety layer, else by hand. Never
+        raises: each step that may fail (the monitor, the layer, the logger) is guarded alone."""
+        self._log_quietly("tick_exception", now_s, error=repr(error))
+        measured = self._inactive_angle_rad()
         faults = FaultFlags.INTERNAL_ERROR
         mode = Mode.FAULT
         self._trigger.reset()
@@ -384,9 +433,23 @@ class Controller:
             )
             mode, faults = s.mode, s.faults | faults
         except Exception as e:
-            self.events.add("error", "tick_exception", now_s, key="fail_safe_exception", error=repr(e))
+            self._log_quietly("tick_exception", now_s, key="fail_safe_exception", error=repr(e))
         nan = math.nan
-        return TickOutput(now_s, mode, False, measured, 0.0, nan, nan, nan, nan, nan, nan, faults)
+        out = TickOutput(now_s, mode, False, measured, 0.0, nan, nan, nan, nan, nan, nan, faults)
+        try:
+            self._record(out)
+        except Exception as e:  # the log of the tick failed (a broken monitor report): count it anyway
+            self.ticks += 1
+            self.last_output = out
+            self._log_quietly("tick_exception", now_s, key="record_exception", error=repr(e))
+        return out
+
+    def _log_quietly(self, event: str, now_s: float, **fields: Any) -> None:
+        """An error event that cannot itself raise (the logger may be what is broken)."""
+        try:
+            self.events.add("error", event, now_s, **fields)
+        except Exception:
+            pass  # nothing left to report to; the status frame's INTERNAL_ERROR bit says it
 
     def _record(self, out: TickOutput) -> None:
         self.ticks += 1
@@ -416,7 +479,9 @@ class Controller:
     def frames(self, out: TickOutput) -> list[can.Message]:
         """Command, status and authority frames of a tick; the command first."""
         enc = self.codec.encode
-        frames = [self._command_frame(out)]
+        # the frame the wire gate checked; an active output without one is never sent as active
+        frames = [out.frame if out.frame is not None else self._command_frame(out) if not out.active
+                  else self.inactive_command()]
         try:
             frames.append(enc(STATUS, {
                 "mode": int(out.mode),
@@ -436,7 +501,7 @@ class Controller:
     def _command_frame(self, out: TickOutput) -> can.Message:
         try:
             return self.codec.encode(COMMAND, {
-                "delta_f_cmd_rad": out.command_angle_rad, "cmd_active": int(out.active), "gamma": out.gamma,
+                COMMAND_ANGLE: out.command_angle_rad, "cmd_active": int(out.active), "gamma": out.gamma,
             })
         except Exception as e:  # cannot happen inside the envelope; if it does, let go
             self._pending |= _INTERNAL_ERROR
@@ -444,13 +509,18 @@ class Controller:
             return self.inactive_command()
 
     def inactive_command(self) -> can.Message:
-        angle = finite_or_zero(self._measured_angle_rad())
-        return self.codec.encode(COMMAND, {"delta_f_cmd_rad": angle, "cmd_active": 0, "gamma": 0.0})
+        return self.codec.encode(COMMAND, {COMMAND_ANGLE: self._inactive_angle_rad(), "cmd_active": 0, "gamma": 0.0})
 
-    def _measured_angle_rad(self) -> float:
-        """The steer-by-wire's last valid measured angle; NaN before any."""
-        sbw = self.monitor.values(SBW)
-        return sbw["delta_f_actual_rad"] if sbw is not None else math.nan
+    def _inactive_angle_rad(self) -> float:
+        """What an inactive frame carries: the measured angle while the steer-by-wire feedback
+        is valid (fresh), else 0.0 (docs/safety.md). Never raises (the monitor may be broken)."""
+        try:
+            sbw = self.monitor.values(SBW)
+            if sbw is None or not self.monitor.valid(SBW):
+                return 0.0
+            return finite_or_zero(float(sbw["delta_f_actual_rad"]))
+        except Exception:
+            return 0.0
 
     def publish(self, out: TickOutput) -> None:
         """Send this tick's frames; a failing send is SEND_ERROR on the next tick, never a raise."""

@@ -204,3 +204,23 @@ def test_gamma_falls_to_zero_not_gamma_min_once_released():
 def test_paper_trigger_without_the_driver_condition():
     trigger = InterventionTrigger(PAPER.model_copy(update={"qh_driver_engage": -math.inf}))
     assert trigger.update(-9.0, -100.0)  # V_h alone decides, however safe the driver's action
+
+
+def test_activation_threshold_may_sit_exactly_at_minus_c_caa():
+    AuthorityParams(vh_activation=-P.c_caa)
+    with pytest.raises(ValidationError):
+        AuthorityParams(vh_activation=math.nextafter(-P.c_caa, -math.inf))
+
+
+def test_cai_is_zero_with_vh_exactly_at_minus_epsilon():
+    v = -P.vh_epsilon
+    assert cai(-0.5 * P.vh_epsilon, v, P) == 0.0  # |V_h| not beyond epsilon: undefined, 0
+    assert cai(-0.5 * P.vh_epsilon, math.nextafter(v, -1.0), P) == pytest.approx(0.5)
+
+
+def test_float_maximum_and_minimum_pick_as_numpy_on_signed_zeros():
+    from controller.authority import _Floats
+
+    for a, b in ((0.0, -0.0), (-0.0, 0.0)):
+        assert math.copysign(1.0, _Floats.maximum(a, b)) == math.copysign(1.0, float(np.maximum(a, b)))
+        assert math.copysign(1.0, _Floats.minimum(a, b)) == math.copysign(1.0, float(np.minimum(a, b)))

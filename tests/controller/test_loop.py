@@ -101,7 +101,7 @@ def test_reaches_active_and_matches_the_reference(rig: Rig) -> None:
     assert out.u_m_rad == pytest.approx(ref["u_m_policy"], abs=1e-6)
     u_f = ref["gamma"] * ref["u_m_policy"] + (1 - ref["gamma"]) * 0.08
     assert out.target_angle_rad == pytest.approx(u_f, abs=2e-5)
-    assert out.command_angle_rad == pytest.approx(out.target_angle_rad, abs=1e-12)  # converged
+    assert out.command_angle_rad == pytest.approx(out.target_angle_rad, abs=0.5e-4)  # converged, on the wire's 1e-4 grid
     # ... and on the bus, through the DBC scaling.
     cmd = rig.decoded("REACHSTEER_Command")[-1]
     assert cmd["cmd_active"] == 1 and cmd["delta_f_cmd_rad"] == pytest.approx(u_f, abs=1e-4)
@@ -123,6 +123,109 @@ def test_command_starts_from_the_measured_angle_and_respects_the_rate(rig: Rig) 
     assert np.all(np.abs(steps) <= MAX_STEP + 1e-12) and steps.max() > MAX_STEP * 0.99
     inactive = [o for o in outs if not o.active]
     assert all(o.command_angle_rad == -0.05 for o in inactive)  # inactive frames carry the measured angle
+
+
+def test_inactive_frames_carry_the_measured_angle_only_while_it_is_fresh(rig: Rig) -> None:
+    """docs/safety.md: an inactive frame carries the measured angle while the steer-by-wire
+    feedback is valid, 0.0 otherwise (never the last angle of a timed-out feedback)."""
+    rig.vehicle.values["SBW_Feedback"]["delta_f_actual_rad"] = 0.05
+    rig.run(RECOVERY + 3)
+    rig.vehicle.silent = {"SBW_Feedback"}
+    outs = rig.run(10)
+    cmds = rig.decoded("REACHSTEER_Command")[-10:]
+    stale = [(o.faults, c) for o, c in zip(outs, cmds) if not c["cmd_active"]]
+    assert stale and all(o & FaultFlags.INPUT_TIMEOUT for o, _ in stale)
+    assert all(c["delta_f_cmd_rad"] == 0.0 for _, c in stale), stale
+    rig.ctl.stop()  # the final frame too
+    assert rig.decoded("REACHSTEER_Command", rig.collect())[0]["delta_f_cmd_rad"] == 0.0
+    rig.vehicle.silent = set()
+    rig.run(4)  # fresh again (recovery frames), still recovering from the fault: inactive
+    last = rig.decoded("REACHSTEER_Command")[-1]
+    assert last["cmd_active"] == 0 and last["delta_f_cmd_rad"] == pytest.approx(0.05, abs=1e-12)
+
+
+@pytest.mark.parametrize("vx_mps", [8.3, 11.0, 12.5, 15.0, 23.7])
+def test_the_command_on_the_wire_never_exceeds_the_bound_nor_the_rate(models, vx_mps: float) -> None:
+    """Checked on the raw integer the frame carries: a command riding the bound must not be
+    rounded outward by the encoder (12.5 m/s: bound 0.17136 rad, 1713.6 LSB), nor a rate step
+    rounded to one LSB over 0.008 rad (80 LSB)."""
+    r = make_rig(models)
+    try:
+        r.vehicle.values["INS_Motion"]["vx_mps"] = vx_mps
+        r.vehicle.values["DRIVER_Input"]["delta_d_rad"] = 0.6
+        r.vehicle.values["SBW_Feedback"]["delta_f_actual_rad"] = -0.0123
+        r.ctl.inference.policy = lambda *a: 0.6  # any network output: the gate must hold whatever it is
+        r.run(RECOVERY + 70)
+        bound = r.ctl.safety.envelope.angle_bound_rad(vx_mps)
+        q = r.reader.spec("REACHSTEER_Command").signals["delta_f_cmd_rad"].scale
+        frames = [r.reader.unpack(m).raw for m in r.sent if m.arbitration_id == 0xA0]
+        active = [f["delta_f_cmd_rad"] for f in frames if f["cmd_active"]]
+        assert len(active) > 60 and max(abs(a) for a in active) * q <= bound  # rides the bound
+        assert max(abs(a) for a in active) == math.floor(bound / q + 1e-9)  # and gets there
+        assert abs(active[0] - round(-0.0123 / q)) <= 80  # from the measured angle
+        assert max(abs(b - a) for a, b in zip(active, active[1:])) <= 80
+    finally:
+        r.close()
+
+
+def test_the_wire_gate_rejects_a_command_the_encoder_would_round_past_the_bound(models) -> None:
+    """With the shaper's grid taken away (as a bug would), 0.17136 rad at 12.5 m/s encodes to
+    1714 LSB, over the 1713 the bound allows: the wire gate sends an inactive frame instead,
+    ENVELOPE_REJECT, FAULT, in the same tick and on the status frame."""
+    from controller.safety import CommandShaper
+
+    r = make_rig(models)
+    try:
+        r.vehicle.values["INS_Motion"]["vx_mps"] = 12.5
+        r.vehicle.values["DRIVER_Input"]["delta_d_rad"] = 0.6
+        r.ctl.inference.policy = lambda *a: 0.6
+        r.ctl.safety._shaper = CommandShaper(r.ctl.safety.envelope)  # no grid
+        outs = r.run(RECOVERY + 30)
+        rejected = [i for i, o in enumerate(outs) if o.faults & FaultFlags.ENVELOPE_REJECT]
+        assert rejected, "the encoder's outward rounding went unnoticed"
+        i = rejected[0]
+        assert outs[i].mode is Mode.FAULT and not outs[i].active and outs[i].gamma == 0.0
+        cmds, statuses = r.decoded("REACHSTEER_Command"), r.decoded("REACHSTEER_Status")
+        assert cmds[i]["cmd_active"] == 0 and statuses[i]["mode"] == int(Mode.FAULT)
+        assert statuses[i]["fault_bits"] & int(FaultFlags.ENVELOPE_REJECT)
+        q = r.reader.spec("REACHSTEER_Command").signals["delta_f_cmd_rad"].scale
+        bound = r.ctl.safety.envelope.angle_bound_rad(12.5)
+        assert all(abs(r.reader.unpack(m).raw["delta_f_cmd_rad"]) * q <= bound
+                   for m in r.sent if m.arbitration_id == 0xA0 and r.reader.unpack(m).raw["cmd_active"])
+    finally:
+        r.close()
+
+
+def test_one_spoofed_speed_frame_never_moves_the_envelope(models) -> None:
+    """The fuzz finding of issue 13: an E2E-valid INS_Motion claiming 2.0 m/s, with the right next
+    alive counter, while the car runs at 12.7 m/s and the command rides the bound there. The
+    monitor rejects it (PLAUSIBILITY: no car changes speed by 10.7 m/s in 10 ms), so no active
+    command on the wire leaves the true-speed bound."""
+    from controller.can import RxFault
+
+    r = make_rig(models)
+    try:
+        r.vehicle.values["INS_Motion"]["vx_mps"] = 12.7
+        r.vehicle.values["DRIVER_Input"]["delta_d_rad"] = -0.6
+        r.ctl.inference.policy = lambda *a: -0.6
+        r.run(RECOVERY + 40)  # on the bound by now
+        results = []
+        for spoofs in range(6):
+            spoof = dict(r.vehicle.values["INS_Motion"], vx_mps=2.0)
+            real = r.vehicle.codec._tx_counter["INS_Motion"]  # the counter of this tick's real frame
+            msg = r.vehicle.codec.encode("INS_Motion", spoof, counter=e2e.next_counter(real))  # good CRC
+            r.tick(extra=[msg])  # right after the real frame: the last word before the tick
+            results.append(r.ctl.monitor.status("INS_Motion").last_reject)
+            r.run(10)
+        assert results == [RxFault.PLAUSIBILITY] * 6
+        q = r.reader.spec("REACHSTEER_Command").signals["delta_f_cmd_rad"].scale
+        bound = r.ctl.safety.envelope.angle_bound_rad(12.7)
+        raws = [r.reader.unpack(m).raw for m in r.sent if m.arbitration_id == 0xA0]
+        active = [abs(f["delta_f_cmd_rad"]) * q for f in raws if f["cmd_active"]]
+        assert len(active) > 90 and max(active) <= bound
+        assert max(active) > bound - 1e-4  # it did ride the bound
+    finally:
+        r.close()
 
 
 def test_reachability_source_takes_the_argmin_of_qh(models) -> None:
@@ -153,7 +256,7 @@ def test_reachability_action_only_while_intervening(models) -> None:
         batch.run = (lambda run, n: lambda: calls.append(n) or run())(batch.run, name)
     try:
         r.vehicle.values["DRIVER_Input"]["delta_d_rad"] = 0.03
-        r.vehicle.values["INS_Pose"]["x_m"] = 110.0  # V_h = 0.5 * -21 + 1.5 - 2 = -11 < -10
+        r.vehicle.values["PERCEPTION_ObstacleCentre"]["obstacle_x_m"] = 141.5  # V_h = 0.5 * -21 + 1.5 - 2 = -11 < -10
         out = r.run(RECOVERY + 3)[-1]
         ref = reference(r.vehicle.values, r.ctl.config.authority)
         assert ref["vh"] < r.ctl.config.authority.vh_activation
@@ -161,7 +264,9 @@ def test_reachability_action_only_while_intervening(models) -> None:
         assert out.qh_driver == pytest.approx(ref["qh"], abs=2e-5) and out.gamma == 0.0
         assert out.target_angle_rad == r.ctl.monitor.values("DRIVER_Input")["delta_d_rad"]  # as decoded
         calls.clear()
-        r.vehicle.values["INS_Pose"]["x_m"] = 120.5
+        r.vehicle.values["PERCEPTION_ObstacleCentre"]["obstacle_x_m"] = 131.0
+        r.run(4)  # the obstacle frames come every 50 ms
+        calls.clear()
         out = r.run(1)[-1]
         ref = reference(r.vehicle.values, r.ctl.config.authority)
         assert out.mode is Mode.ACTIVE and math.isfinite(out.u_m_rad)
@@ -176,11 +281,12 @@ def test_reachability_action_only_while_intervening(models) -> None:
 
 
 def _set_vh(r: Rig, vh: float) -> None:
-    """Move the car along the obstacle's axis to where the fixture's V_h = w_x x_rel + w_v vx + c is `vh`."""
+    """Move the obstacle along its axis to where the fixture's V_h = w_x x_rel + w_v vx + c is `vh`
+    (the obstacle, not the car: a car that jumps metres in one frame is rejected as implausible)."""
     v = r.vehicle.values
     rest = om.W_VH[VH_FEATURES.index("vx_mps")] * v["INS_Motion"]["vx_mps"] + om.C_VH
     x_rel = (vh - rest) / om.W_VH[VH_FEATURES.index("x_rel_m")]
-    v["INS_Pose"]["x_m"] = v["PERCEPTION_ObstacleCentre"]["obstacle_x_m"] + x_rel
+    v["PERCEPTION_ObstacleCentre"]["obstacle_x_m"] = v["INS_Pose"]["x_m"] - x_rel
 
 
 def _switches(outs) -> int:
@@ -278,7 +384,7 @@ def test_after_a_fault_an_intervention_needs_vh_above_the_threshold_again(models
         outs = r.run(RECOVERY + 5)
         assert outs[-1].mode is Mode.STANDBY and outs[-1].gamma == 0.0  # still in the band, but not re-entered
         _set_vh(r, act + 0.5)
-        assert r.run(2)[-1].mode is Mode.ACTIVE
+        assert r.run(6)[-1].mode is Mode.ACTIVE  # the obstacle frame comes every 50 ms
     finally:
         r.close()
 
@@ -312,7 +418,7 @@ def test_a_new_engagement_needs_vh_above_the_threshold(models, event: str) -> No
         assert not any(o.mode is Mode.ACTIVE and not o.faults & FaultFlags.HANDBACK for o in outs)
         assert outs[-1].mode is Mode.STANDBY and not outs[-1].active and outs[-1].vh < act
         _set_vh(r, act + 0.5)
-        assert r.run(2)[-1].mode is Mode.ACTIVE
+        assert r.run(6)[-1].mode is Mode.ACTIVE  # the obstacle frame comes every 50 ms
     finally:
         r.close()
 
@@ -725,29 +831,33 @@ def test_stop_sends_a_final_inactive_command_after_active_ones(rig: Rig) -> None
     assert rig.decoded("REACHSTEER_Command", final)[0]["cmd_active"] == 0
 
 
-def test_update_is_deterministic_without_a_bus(models) -> None:
-    """The replay path: receive + update with logged times, twice, gives identical outputs."""
-    vehicle = Vehicle()
-    warm = vehicle.warm_up()
+def test_update_without_a_bus_reproduces_the_live_loop(models) -> None:
+    """The replay path (receive + update at the logged times, no bus) against the live loop on the
+    virtual bus (drain, step, publish) fed the same frames at the same ticks: equal outputs tick by
+    tick; and the last tick, ACTIVE, matches the independent reference of eqs 8-11."""
+    car = Vehicle()
     log: list[tuple[float, list[can.Message]]] = []
     for k in range(RECOVERY + 20):
-        vehicle.values["DRIVER_Input"]["delta_d_rad"] = 0.01 * (k % 7)
-        log.append((k * 0.01, vehicle.frames(k)))
-
-    def replay():
-        ctl = Controller(config(), models, None, clock=FakeClock())
-        for m in warm:
-            ctl.receive(m, 0.0)
-        outs = []
-        for t, frames in log:
-            for m in frames:
-                ctl.receive(m, t)
-            outs.append(ctl.update(t))
-        return outs
-
-    a, b = replay(), replay()
-    assert a == b
-    assert a[-1].mode is Mode.ACTIVE
+        car.values["DRIVER_Input"]["delta_d_rad"] = 0.005 * (k % 7)
+        log.append((k * 0.01, (car.warm_up() if k == 0 else []) + car.frames(k)))
+    live = Rig(models, config(), warm=False)
+    try:
+        live.vehicle.silent = set(REQUIRED_INPUTS)  # only the logged frames go on the bus
+        live_outs = [live.tick(extra=frames) for _, frames in log]
+    finally:
+        live.close()
+    ctl = Controller(config(), models, None, clock=FakeClock())
+    replayed = []
+    for t, frames in log:
+        for m in frames:
+            ctl.receive(m, t)
+        replayed.append(ctl.update(t))
+    assert replayed == live_outs
+    last = replayed[-1]
+    assert last.mode is Mode.ACTIVE
+    ref = reference(car.values, ctl.config.authority)
+    for key in ("vh", "caa", "cai", "gamma"):
+        assert getattr(last, key) == pytest.approx(ref[key], abs=2e-5), key
 
 
 # -- obstacle velocity and friction as network inputs (issue 10) ----------------------------
@@ -826,5 +936,72 @@ def test_a_motion_frame_of_another_obstacle_is_inconsistent(moving_models) -> No
         r.vehicle.values["PERCEPTION_ObstacleMotion"]["obstacle_id"] = 9
         outs = r.run(40)
         assert outs[-1].faults & FaultFlags.INPUT_INVALID
+    finally:
+        r.close()
+
+
+# -- the DBC's value tables against the code's copies ---------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("line", "edited", "table", "value"),
+    [
+        ('VAL_ 176 sbw_status 0 "INIT" 1 "DRIVER" 2 "COMMAND" 3 "FAULT" ;',
+         'VAL_ 176 sbw_status 0 "INIT" 1 "DRIVER" 2 "FAULT" 3 "COMMAND" ;', "SBW_Feedback.sbw_status", 2),
+        ('VAL_ 176 sbw_status 0 "INIT" 1 "DRIVER" 2 "COMMAND" 3 "FAULT" ;',
+         'VAL_ 176 sbw_status 0 "INIT" 1 "DRIVER" 2 "COMMAND" ;', "SBW_Feedback.sbw_status", 3),
+        ('VAL_ 768 mode 0 "OFF" 1 "STANDBY" 2 "ACTIVE" 3 "FAULT" ;',
+         'VAL_ 768 mode 0 "OFF" 1 "ACTIVE" 2 "STANDBY" 3 "FAULT" ;', "REACHSTEER_Status.mode", 1),
+    ],
+)
+def test_a_dbc_value_table_that_differs_from_the_code_refuses_to_start(models, tmp_path: Path, line, edited, table,
+                                                                        value) -> None:
+    from controller.can import DbcContractError
+    from controller.resources import dbc_path
+
+    text = dbc_path().read_text(encoding="cp1252")
+    assert line in text
+    path = tmp_path / "edited.dbc"
+    path.write_text(text.replace(line, edited), encoding="cp1252")
+    with pytest.raises(DbcContractError, match=rf"{table}.*value {value}\b"):
+        Controller(config(dbc=str(path)), models, None, clock=FakeClock())
+
+
+def test_the_shipped_dbc_value_tables_match_the_code(models) -> None:
+    from controller.loop import SBW_FOLLOWS, SbwStatus
+
+    ctl = Controller(config(), models, None, clock=FakeClock())
+    assert dict(ctl.codec.spec("SBW_Feedback").signals["sbw_status"].choices) == {s.value: s.name for s in SbwStatus}
+    assert dict(ctl.codec.spec("REACHSTEER_Status").signals["mode"].choices) == {m.value: m.name for m in Mode}
+    assert set(SBW_FOLLOWS) == {SbwStatus.DRIVER, SbwStatus.COMMAND}
+
+
+def test_a_flooded_bus_cannot_starve_the_loop(models) -> None:
+    """More frames queued than the per-tick cap: each tick drains exactly the cap, says so once
+    in a while (drain_capped), and still computes and sends its frames; the backlog is worked
+    off over the next ticks, and the controller's inputs stay valid behind the flood."""
+    events: list[tuple[str, dict]] = []
+
+    class Log:
+        def __getattr__(self, level):
+            return lambda event, **kw: events.append((event, kw))
+
+    r = Rig(models, config(loop={"max_frames_per_tick": 16}), logger=Log())
+    try:
+        r.run(RECOVERY + 3)
+        junk = [can.Message(arbitration_id=0x5FF, is_extended_id=False, data=bytes(8)) for _ in range(100)]
+        for m in junk:
+            r.car.send(m)
+        before = r.ctl.frames_drained
+        out = r.tick()
+        assert r.ctl.frames_drained - before == 16  # the cap, not the 100 + 5 queued
+        assert len(r.decoded("REACHSTEER_Command")) == RECOVERY + 4  # the tick still sent its command
+        r.ctl.events.flush()
+        assert any(e == "drain_capped" and kw.get("frames") == 16 for e, kw in events)
+        outs = r.run(8)  # 105 frames behind, 16 a tick: the backlog is gone after 7 ticks
+        assert r.car.recv(timeout=0) is None
+        assert all(o.mode in (Mode.ACTIVE, Mode.FAULT) for o in [out, *outs])
+        assert r.run(RECOVERY + 10)[-1].mode is Mode.ACTIVE  # inputs valid again once drained
+        assert r.ctl.frames_drained - before < 16 * (1 + 8 + RECOVERY + 10) + 1
     finally:
         r.close()
