@@ -10,11 +10,17 @@ the controller configuration, and the tick source the replay must pick.
 
 Run it again only when a deliberate change alters the controller's outputs (the regression
 test then fails on purpose), and say why in the commit.
+
+A reference must not bake a defect in: after the start-up (the ticks before the first one out of
+FAULT, while the inputs arrive and the actuator starts following) a case may show FAULT only with
+the bits its scenario injects (CASES[...]["faults"]). Any other bit fails the run loudly and
+nothing in --out is changed (every case is first generated into a scratch folder).
 """
 
 from __future__ import annotations
 
 import argparse
+import csv
 import gzip
 import json
 import shutil
@@ -29,6 +35,7 @@ from controller.config import parse_config  # noqa: E402
 from controller.loop import Controller  # noqa: E402
 from controller.models import load_models  # noqa: E402
 from controller.recorder import BusRecorder  # noqa: E402
+from controller.safety import INFORMATIONAL, FaultFlags  # noqa: E402
 from tools.replay import replay_log  # noqa: E402
 from tools.vsim.config import parse_sim_config  # noqa: E402
 from tools.vsim.rig import InProcessRig  # noqa: E402
@@ -56,11 +63,13 @@ CASES: dict[str, dict[str, Any]] = {
         "file": "steady_actuator_fault.asc", "models": "steady", "recorder": "sim",
         "sim": {**sc.STEADY, "duration_s": 2.6, "faults": [sc.fault("actuator")]},
         "what": "steady intervention; the steer-by-wire reports FAULT at 1.6 s for 0.3 s: FAULT, then recovery",
+        "faults": {"ACTUATOR_FAULT"},
     },
     "steady_restart": {
         "file": "steady_restart.blf", "models": "steady", "recorder": "sim", "restart_s": (1.5, 1.8),
         "sim": sc.STEADY,
         "what": "steady intervention; the controller is stopped at 1.5 s and started again at 1.8 s",
+        "faults": {"INPUT_TIMEOUT"},  # the controller's own inputs are stale when it starts again
     },
     "steady_controller_recording": {
         "file": "steady_controller_recording.log", "models": "steady", "recorder": "controller",
@@ -71,7 +80,26 @@ CASES: dict[str, dict[str, Any]] = {
 }
 
 
-def generate(name: str, case: dict[str, Any], out: Path, work: Path) -> dict[str, Any]:
+_INFO_NAMES = {f.name for f in FaultFlags if f & INFORMATIONAL}
+
+
+def unexpected_faults(csv_path: Path, allowed: set[str]) -> list[str]:
+    """'t_s MODE BITS' for each tick after the start-up in FAULT with a bit outside `allowed`
+    (informational bits aside): a fault the case does not inject."""
+    found: list[str] = []
+    started = False
+    with open(csv_path, newline="") as f:
+        for row in csv.DictReader(f):
+            started = started or row["mode_name"] != "FAULT"
+            if not started or row["mode_name"] != "FAULT":
+                continue
+            names = {n for n in (row["fault_names"] or "").split("|") if n}
+            if names - allowed - _INFO_NAMES:
+                found.append(f"t={float(row['t_s']):.2f}s FAULT {row['fault_names']}")
+    return found
+
+
+def generate(name: str, case: dict[str, Any], out: Path, work: Path) -> tuple[dict[str, Any], list[str]]:
     models_dir = FIXTURES[case["models"]](work / f"models-{case['models']}")
     raw = sc.controller_raw(models_dir, {"interface": "virtual"})
     config = parse_config(raw)
@@ -110,6 +138,7 @@ def generate(name: str, case: dict[str, Any], out: Path, work: Path) -> dict[str
     if diff is not None and not diff["matched"]:
         raise SystemExit(f"{name}: the replay does not reproduce the recording: {diff['first_mismatch']['text']}")
     csv_path = result.table.write_csv(work / f"{name}.csv")
+    problems = unexpected_faults(csv_path, case.get("faults", set()))
     expected = out / f"{name}.expected.csv.gz"
     with open(csv_path, "rb") as src, open(expected, "wb") as raw_out:
         with gzip.GzipFile(filename="", mode="wb", fileobj=raw_out, mtime=0) as gz:  # byte-stable
@@ -121,7 +150,7 @@ def generate(name: str, case: dict[str, Any], out: Path, work: Path) -> dict[str
         "models_sha256": models.hashes(), "controller_config": {k: v for k, v in raw.items() if k not in ("bus", "models")},
         "ticks_from": result.summary["ticks_from"], "ticks": len(result.table),
         "diff_ticks": None if diff is None else diff["compared_ticks"], "frames": result.summary["frames"],
-    }  # fmt: skip
+    }, problems  # fmt: skip
 
 
 def main() -> int:
@@ -132,9 +161,24 @@ def main() -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     index_path = args.out / "references.json"
     index = json.loads(index_path.read_text()) if index_path.is_file() else {}
+    bad: dict[str, list[str]] = {}
     with tempfile.TemporaryDirectory() as tmp:
-        for name in args.case or sorted(CASES):
-            index[name] = generate(name, CASES[name], args.out, Path(tmp))
+        stage = Path(tmp) / "out"  # nothing reaches --out unless every case is clean
+        stage.mkdir()
+        names = args.case or sorted(CASES)
+        for name in names:
+            index[name], problems = generate(name, CASES[name], stage, Path(tmp))
+            if problems:
+                bad[name] = problems
+        if bad:
+            for name, problems in bad.items():
+                print(f"{name}: FAULT the scenario does not inject in {len(problems)} ticks, first "
+                      f"{problems[0]}, last {problems[-1]}", file=sys.stderr)  # fmt: skip
+            print(f"references NOT written ({args.out} unchanged)", file=sys.stderr)
+            return 1
+        for name in names:
+            for key in ("log", "expected"):
+                shutil.copyfile(stage / index[name][key], args.out / index[name][key])
     index_path.write_text(json.dumps(dict(sorted(index.items())), indent=2) + "\n")
     return 0
 
