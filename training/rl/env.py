@@ -11,7 +11,8 @@ one batch for all cars) -> intervention trigger (`authority.InterventionTrigger`
 Q_h(x, u_d) (ONNX, batched) -> CAA, CAI, gamma (`authority.allocate`, eqs 8-10) -> observation
 (eq 31) -> the agent's u_m -> blend (`authority.blend`, eq 11) -> safety layer
 (`controller.safety.SafetyLayer`: modes, hand-back, CARS shield with batched Q_h, shaping from
-the measured angle, final gate) -> the command, or the driver's angle when the command is
+the measured angle on the DBC command grid, final gate, then the wire gate on the raw value the
+codec would send, as the loop) -> the command, or the driver's angle when the command is
 inactive (the steer-by-wire follows the driver) -> vehicle step.
 
 Decision rate: the controller's 100 Hz (dt 0.01 s), no action repeat: the controller runs the
@@ -241,7 +242,11 @@ class _Cars:
         self.rngs: list[np.random.Generator] = [np.random.default_rng() for _ in range(n)]
         self.episodes: list[Episode | None] = [None] * n
         first = draw_episode(np.random.default_rng(0), r)
-        torque = CanCodec().spec("DRIVER_Input").signals["torque_d_nm"]
+        codec = CanCodec()
+        torque = codec.spec("DRIVER_Input").signals["torque_d_nm"]
+        # The command signal of the CAN contract: the loop's safety layer shapes on its grid and
+        # the wire gate checks the raw value that would go on the bus; the env does the same.
+        self._command = codec.spec("REACHSTEER_Command").signals["delta_f_cmd_rad"]
         # The driver cannot demand more than the CAN contract carries (as tools/vsim): the car and
         # the controller's Q_h get the same torque.
         limits = (max(-self.vp.max_brake_torque_nm, torque.minimum), min(self.vp.max_drive_torque_nm, torque.maximum))
@@ -284,7 +289,7 @@ class _Cars:
         self.intervening = np.zeros(n, dtype=bool)
 
     def _new_layer(self) -> SafetyLayer:
-        layer = SafetyLayer.from_config(self.config.safety, DT_S)
+        layer = SafetyLayer.from_config(self.config.safety, DT_S, self._command.scale)
         for _ in range(self._recovery_ticks):  # armed and healthy before the episode (see module doc)
             layer.update(armed=True, intervene=False, faults=0, measured_angle_rad=0.0, vx_mps=10.0,
                          target_angle_rad=0.0, q_h=None)  # fmt: skip
@@ -433,13 +438,21 @@ class _Cars:
                 vx_mps=float(self.x[i, 3]), target_angle_rad=float(target[i]), q_h=self.qh_fn(i, rows.get(i)),
                 driver_angle_rad=float(delta_d[i]),  # the envelope bounds the machine, not the driver (as the loop)
             )  # fmt: skip
-            if s.mode in (Mode.FAULT, Mode.OFF):
+            active, mode = s.active, s.mode
+            if active and not self.layers[i].check_wire(self._raw_command(s.command_angle_rad), float(self.x[i, 3]),
+                                                         float(self.measured[i])):  # fmt: skip
+                active, mode = False, Mode.FAULT  # as the loop: inactive, ENVELOPE_REJECT, FAULT
+            if mode in (Mode.FAULT, Mode.OFF):
                 self.triggers[i].reset()  # as the controller: a new engagement needs V_h above the threshold
-            if s.active:
+            if active:
                 applied[i] = s.command_angle_rad
                 self.ep_active[i] += 1
                 self.ep_shield[i] += int(bool(s.faults & FaultFlags.SHIELD_ACTIVE))
         return applied
+
+    def _raw_command(self, angle_rad: float) -> int:
+        """The raw value the codec would put on the wire for this command angle (its rounding)."""
+        return round((angle_rad - self._command.offset) / self._command.scale)
 
     def angle_bounds(self) -> list[float | None]:
         """The envelope's angle bound of each car at its speed (None: no command admissible)."""
