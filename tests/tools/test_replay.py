@@ -436,3 +436,17 @@ def test_reference_log_gives_its_expected_outputs(name: str, fixture_models, tmp
             np.testing.assert_array_equal(got[column], want[column], err_msg=column)
         else:  # float32 networks may round differently on another CPU; decisions above are exact
             np.testing.assert_allclose(got[column], want[column], rtol=1e-6, atol=1e-9, err_msg=column)
+
+
+def test_the_reference_script_refuses_a_fault_its_scenario_does_not_inject(tmp_path: Path) -> None:
+    """benchmarks/make_replay_refs.py must not bake a defect into a reference: after the start-up
+    only the injected bits may come with FAULT (informational bits aside)."""
+    spec = importlib.util.spec_from_file_location("make_replay_refs", Path(__file__).parents[2] / "benchmarks" / "make_replay_refs.py")
+    refs = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(refs)  # type: ignore[union-attr]
+    rows = [("0.00", "FAULT", "INPUT_TIMEOUT|ACTUATOR_FAULT"), ("0.01", "STANDBY", ""), ("0.02", "ACTIVE", "SHIELD_ACTIVE"),
+            ("0.03", "FAULT", "ACTUATOR_FAULT|SHIELD_ACTIVE"), ("0.04", "FAULT", "ENVELOPE_REJECT")]  # fmt: skip
+    path = tmp_path / "ticks.csv"
+    path.write_text("t_s,mode_name,fault_names\n" + "".join(f"{t},{m},{f}\n" for t, m, f in rows))
+    assert refs.unexpected_faults(path, {"ACTUATOR_FAULT"}) == ["t=0.04s FAULT ENVELOPE_REJECT"]
+    assert refs.unexpected_faults(path, set()) == ["t=0.03s FAULT ACTUATOR_FAULT|SHIELD_ACTIVE", "t=0.04s FAULT ENVELOPE_REJECT"]
