@@ -326,10 +326,10 @@ class Controller:
         else:
             self._u_m_prev_rad = None  # the machine action's history restarts after a gap
 
+        driver_angle = driver["delta_d_rad"] if driver is not None else None
         s = self.safety.update(
             armed=armed, intervene=intervene, faults=faults, measured_angle_rad=measured,
-            vx_mps=vx, target_angle_rad=target, q_h=q_h,
-            driver_angle_rad=driver["delta_d_rad"] if driver is not None else None,
+            vx_mps=vx, target_angle_rad=target, q_h=q_h, driver_angle_rad=driver_angle,
         )
         # An inactive frame carries the measured angle only while the feedback is fresh (valid;
         # an invalid feedback is an input fault, so the layer never commands from it), else 0.0.
@@ -340,7 +340,7 @@ class Controller:
         )
         out.frame = self._command_frame(out)
         wire = self.codec.unpack(out.frame).raw  # the integers that go on the bus
-        if out.active and not (wire["cmd_active"] == 1 and self.safety.check_wire(wire[COMMAND_ANGLE], vx, measured)):
+        if out.active and not (wire["cmd_active"] == 1 and self.safety.check_wire(wire[COMMAND_ANGLE], vx, measured, driver_angle)):
             # what would go on the wire breaks a limit: inactive, ENVELOPE_REJECT, FAULT (the layer is there now)
             out.mode, out.active, out.gamma = Mode.FAULT, False, 0.0
             out.command_angle_rad = finite_or_zero(measured)  # valid: the tick had no input fault

@@ -72,8 +72,10 @@ class WireGate:
     """The last check: the raw integer the command frame carries, against the envelope in raw units.
 
     limits, each in LSB of the command signal (resolution q, offset 0):
-    |raw| <= floor(bound(vx) / q + WIRE_TOL_LSB) (bound: the angle and lateral limits at this
-    speed; none when |vx| > max_speed or NaN), and the step from the last raw value it let
+    |raw| <= floor(bound / q + WIRE_TOL_LSB), bound = Envelope.command_bound_rad(vx, driver angle,
+    reference), the same widened bound the shaper used (the angle and lateral limits at this speed,
+    widened to the driver's own |angle| and to |reference| - one rate step on the way back from it,
+    capped at max_angle; none when |vx| > max_speed or NaN), and the step from the last raw value it let
     through <= floor(max_step / q + WIRE_TOL_LSB); after an inactive tick the step is taken
     from the measured angle, measured / q, against max_step / q + WIRE_TOL_LSB.
     """
@@ -96,17 +98,20 @@ class WireGate:
         """The command went inactive: the next active one is checked against the measured angle."""
         self._last_raw = None
 
-    def check(self, raw: int, vx_mps: float, measured_angle_rad: float) -> bool:
-        """Accept (and remember) or reject (and forget) the raw command about to be sent."""
-        ok = self._admissible(raw, vx_mps, measured_angle_rad)
+    def check(self, raw: int, vx_mps: float, measured_angle_rad: float, driver_angle_rad: float | None = None) -> bool:
+        """Accept (and remember) or reject (and forget) the raw command about to be sent.
+        driver_angle_rad: the bound widens to the driver's own |angle| (the machine-share envelope)."""
+        ok = self._admissible(raw, vx_mps, measured_angle_rad, driver_angle_rad)
         self._last_raw = raw if ok else None
         return ok
 
-    def _admissible(self, raw: int, vx_mps: float, measured_angle_rad: float) -> bool:
-        bound = self._envelope.angle_bound_rad(vx_mps)
+    def _admissible(self, raw: int, vx_mps: float, measured_angle_rad: float, driver_angle_rad: float | None) -> bool:
+        q = self._resolution_rad
+        # the rate reference in rad: the last raw value let through, else the measured angle (as the shaper's reset)
+        ref_rad = self._last_raw * q if self._last_raw is not None else measured_angle_rad
+        bound = self._envelope.command_bound_rad(vx_mps, driver_angle_rad, ref_rad)
         if bound is None or not isinstance(raw, int):
             return False
-        q = self._resolution_rad
         if abs(raw) > math.floor(bound / q + WIRE_TOL_LSB):
             return False
         if self._last_raw is not None:

@@ -174,13 +174,14 @@ class SafetyLayer:
             faults=FaultFlags(flags | int(self._modes.latched)),
         )
 
-    def check_wire(self, raw: int, vx_mps: float, measured_angle_rad: float) -> bool:
+    def check_wire(self, raw: int, vx_mps: float, measured_angle_rad: float, driver_angle_rad: float | None = None) -> bool:
         """The wire gate on the raw value of this tick's encoded active command. False (reject)
         also puts the layer in FAULT with ENVELOPE_REJECT; the tick counts as inactive, so the
         next active one restarts the shaping and both gates from the measured angle (the wire
         gate forgot its reference itself). The caller sends an inactive command instead.
-        Without a resolution (no wire gate) nothing can be checked: rejected."""
-        if self._wire is not None and self._wire.check(raw, vx_mps, measured_angle_rad):
+        Without a resolution (no wire gate) nothing can be checked: rejected. driver_angle_rad: the
+        one given to this tick's update (the wire limit widens to it as the shaper's did)."""
+        if self._wire is not None and self._wire.check(raw, vx_mps, measured_angle_rad, driver_angle_rad):
             return True
         self._modes.force_fault(FaultFlags.ENVELOPE_REJECT)
         self._gate.release()

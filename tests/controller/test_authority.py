@@ -212,10 +212,29 @@ def test_activation_threshold_may_sit_exactly_at_minus_c_caa():
         AuthorityParams(vh_activation=math.nextafter(-P.c_caa, -math.inf))
 
 
-def test_cai_is_zero_with_vh_exactly_at_minus_epsilon():
-    v = -P.vh_epsilon
-    assert cai(-0.5 * P.vh_epsilon, v, P) == 0.0  # |V_h| not beyond epsilon: undefined, 0
-    assert cai(-0.5 * P.vh_epsilon, math.nextafter(v, -1.0), P) == pytest.approx(0.5)
+@pytest.mark.parametrize("params", [
+    P.model_copy(update={"cai_q_ref": -0.25, "vh_epsilon": 2.0**-10}),  # the margin exact in binary
+    P,  # the shipped values: the switch lies between two adjacent floats of Q_best
+])
+def test_cai_switches_to_defined_exactly_beyond_a_margin_of_epsilon(params):
+    """CAI = (Q_ref - Q_d) / (Q_ref - Q_best) is defined only where the best action's margin
+    Q_ref - Q_best exceeds vh_epsilon (strictly); at (or below) vh_epsilon it is 0. Q_best is
+    V_h without a grid minimum, or the given q_best."""
+    best = params.cai_q_ref - params.vh_epsilon
+    while params.cai_q_ref - best > params.vh_epsilon:  # the last float whose margin is not beyond epsilon
+        best = math.nextafter(best, math.inf)
+    while params.cai_q_ref - math.nextafter(best, -math.inf) <= params.vh_epsilon:
+        best = math.nextafter(best, -math.inf)
+    inside = math.nextafter(best, -math.inf)  # the next float down: the margin just beyond epsilon
+    assert params.cai_q_ref - best <= params.vh_epsilon < params.cai_q_ref - inside
+    if params is not P:
+        assert params.cai_q_ref - best == params.vh_epsilon  # exactly at epsilon: not defined
+    q_d = params.cai_q_ref - 0.5 * params.vh_epsilon  # half the margin kept: 0.5 where defined
+    assert cai(q_d, best, params) == 0.0  # Q_best = V_h
+    assert cai(q_d, inside, params) == pytest.approx(0.5)
+    assert cai(q_d, 0.0, params, q_best=best) == 0.0  # Q_best from the grid, V_h irrelevant
+    assert cai(q_d, 0.0, params, q_best=inside) == pytest.approx(0.5)
+    assert cai(np.array([q_d, q_d]), np.array([best, inside]), params).tolist() == [0.0, pytest.approx(0.5)]
 
 
 def test_float_maximum_and_minimum_pick_as_numpy_on_signed_zeros():

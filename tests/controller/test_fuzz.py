@@ -113,6 +113,7 @@ def _fuzz(models, seed: int) -> dict:  # noqa: F811
     r.ctl.inference.policy = lambda *a: float(rng.choice([0.8, -0.8])) if rng.random() < 0.3 else nets_policy(*a)
     counters: dict[int, int] = {}
     vx_history: list[float] = []
+    driver_history: list[float] = []
     prev_raw: int | None = None
     faults: list[dict] = []
     fault: dict | None = None
@@ -128,6 +129,7 @@ def _fuzz(models, seed: int) -> dict:  # noqa: F811
             v["DRIVER_Input"]["delta_d_rad"] = round(0.25 * math.sin(3.1 * t_drive), 4)
             v["INS_Pose"]["x_m"] = round(120.5 + 0.0 * t_drive, 2)
             vx_history.append(v["INS_Motion"]["vx_mps"])
+            driver_history.append(v["DRIVER_Input"]["delta_d_rad"])
             last = r.ctl.last_output
             if last is not None and last.active:  # the steer-by-wire follows an active command
                 v["SBW_Feedback"]["delta_f_actual_rad"] = round(last.command_angle_rad, 4)
@@ -181,8 +183,13 @@ def _fuzz(models, seed: int) -> dict:  # noqa: F811
             if raw["cmd_active"]:
                 stats["active_ticks"] += 1
                 window = vx_history[-(TIMEOUT_CYCLES + 2):]  # speeds the car had within the input timeout
-                bound = max(env.angle_bound_rad(x) for x in window)
-                assert abs(raw["delta_f_cmd_rad"]) * q <= bound + 1e-12, (k, raw, window)
+                drivers = driver_history[-(TIMEOUT_CYCLES + 2):]  # and the driver's angles
+                # the machine-share envelope (docs/shared_control.md): the lateral bound, widened to the
+                # driver's own |angle| (capped at max_angle) and, on the way back, to |last| - one rate step
+                bound = max(max(env.angle_bound_rad(x) for x in window),
+                            min(max(abs(d) for d in drivers), env.limits.max_angle_rad),
+                            abs(prev_raw) * q - env.max_step_rad if prev_raw is not None else 0.0)
+                assert abs(raw["delta_f_cmd_rad"]) * q <= bound + 1e-12, (k, raw, window, drivers)
                 if prev_raw is not None:
                     assert abs(raw["delta_f_cmd_rad"] - prev_raw) <= 80, (k, raw, prev_raw)
                 prev_raw = raw["delta_f_cmd_rad"]

@@ -144,19 +144,27 @@ def test_inactive_frames_carry_the_measured_angle_only_while_it_is_fresh(rig: Ri
     assert last["cmd_active"] == 0 and last["delta_f_cmd_rad"] == pytest.approx(0.05, abs=1e-12)
 
 
+@pytest.mark.parametrize("driver", ["beyond", "inside"])
 @pytest.mark.parametrize("vx_mps", [8.3, 11.0, 12.5, 15.0, 23.7])
-def test_the_command_on_the_wire_never_exceeds_the_bound_nor_the_rate(models, vx_mps: float) -> None:
+def test_the_command_on_the_wire_never_exceeds_the_bound_nor_the_rate(models, vx_mps: float, driver: str) -> None:
     """Checked on the raw integer the frame carries: a command riding the bound must not be
     rounded outward by the encoder (12.5 m/s: bound 0.17136 rad, 1713.6 LSB), nor a rate step
-    rounded to one LSB over 0.008 rad (80 LSB)."""
+    rounded to one LSB over 0.008 rad (80 LSB). The bound is the machine-share envelope
+    (docs/shared_control.md, Envelope): the lateral bound widened to the driver's own |angle|,
+    capped at max_angle (driver at 0.6 rad: max_angle; 5 mrad inside the lateral bound: not widened,
+    the machine's share takes the command to the lateral bound itself)."""
     r = make_rig(models)
     try:
+        lateral = r.ctl.safety.envelope.angle_bound_rad(vx_mps)
+        driver_rad = 0.6 if driver == "beyond" else lateral - 0.005
         r.vehicle.values["INS_Motion"]["vx_mps"] = vx_mps
-        r.vehicle.values["DRIVER_Input"]["delta_d_rad"] = 0.6
+        r.vehicle.values["DRIVER_Input"]["delta_d_rad"] = driver_rad
         r.vehicle.values["SBW_Feedback"]["delta_f_actual_rad"] = -0.0123
         r.ctl.inference.policy = lambda *a: 0.6  # any network output: the gate must hold whatever it is
         r.run(RECOVERY + 70)
-        bound = r.ctl.safety.envelope.angle_bound_rad(vx_mps)
+        env = r.ctl.safety.envelope
+        bound = max(lateral, min(driver_rad, env.limits.max_angle_rad))
+        assert env.command_bound_rad(vx_mps, driver_rad) == bound
         q = r.reader.spec("REACHSTEER_Command").signals["delta_f_cmd_rad"].scale
         frames = [r.reader.unpack(m).raw for m in r.sent if m.arbitration_id == 0xA0]
         active = [f["delta_f_cmd_rad"] for f in frames if f["cmd_active"]]
@@ -177,7 +185,8 @@ def test_the_wire_gate_rejects_a_command_the_encoder_would_round_past_the_bound(
     r = make_rig(models)
     try:
         r.vehicle.values["INS_Motion"]["vx_mps"] = 12.5
-        r.vehicle.values["DRIVER_Input"]["delta_d_rad"] = 0.6
+        # the driver inside the lateral bound (0.16 < 0.17136 rad): no widening, the machine rides the bound
+        r.vehicle.values["DRIVER_Input"]["delta_d_rad"] = 0.16
         r.ctl.inference.policy = lambda *a: 0.6
         r.ctl.safety._shaper = CommandShaper(r.ctl.safety.envelope)  # no grid
         outs = r.run(RECOVERY + 30)
@@ -200,13 +209,14 @@ def test_one_spoofed_speed_frame_never_moves_the_envelope(models) -> None:
     """The fuzz finding of issue 13: an E2E-valid INS_Motion claiming 2.0 m/s, with the right next
     alive counter, while the car runs at 12.7 m/s and the command rides the bound there. The
     monitor rejects it (PLAUSIBILITY: no car changes speed by 10.7 m/s in 10 ms), so no active
-    command on the wire leaves the true-speed bound."""
+    command on the wire leaves the true-speed bound (the driver inside it: nothing widens it)."""
     from controller.can import RxFault
 
     r = make_rig(models)
     try:
         r.vehicle.values["INS_Motion"]["vx_mps"] = 12.7
-        r.vehicle.values["DRIVER_Input"]["delta_d_rad"] = -0.6
+        # the driver 5 mrad inside the lateral bound: no widening to his angle, the machine rides the bound
+        r.vehicle.values["DRIVER_Input"]["delta_d_rad"] = -(r.ctl.safety.envelope.angle_bound_rad(12.7) - 0.005)
         r.ctl.inference.policy = lambda *a: -0.6
         r.run(RECOVERY + 40)  # on the bound by now
         results = []
