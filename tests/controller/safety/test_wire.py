@@ -44,6 +44,7 @@ tick = st.tuples(
     st.one_of(st.floats(-45.0, 45.0), st.just(12.5), st.just(6.9), st.sampled_from([math.nan, 40.0, 40.01])),  # vx
     st.floats(-0.8, 0.8).map(lambda x: round(x / Q) * Q),  # measured angle, on the feedback's 1e-4 grid
     st.booleans(),  # intervene
+    st.one_of(st.none(), st.just(math.nan), st.floats(-0.8, 0.8)),  # the driver's angle (widens the bound)
 )
 
 
@@ -52,16 +53,21 @@ tick = st.tuples(
 def test_the_raw_value_on_the_wire_never_exceeds_a_limit(ticks) -> None:
     lay = layer()
     prev_raw: int | None = None
-    for target, vx, measured, intervene in ticks:
+    for target, vx, measured, intervene, driver in ticks:
         s = lay.update(armed=True, intervene=intervene, faults=0, measured_angle_rad=measured, vx_mps=vx,
-                       target_angle_rad=target)
+                       target_angle_rad=target, driver_angle_rad=driver)
         if not s.active:
             prev_raw = None
             continue
         raw = wire_raw(s.command_angle_rad)
-        assert lay.check_wire(raw, vx, measured)  # the wire gate never rejects what the shaper produced
-        bound = ENV.angle_bound_rad(vx)
-        assert bound is not None
+        assert lay.check_wire(raw, vx, measured, driver)  # the wire gate never rejects what the shaper produced
+        lateral = ENV.angle_bound_rad(vx)
+        assert lateral is not None
+        # the machine-share envelope (docs/shared_control.md): widened to the driver's own |angle| and,
+        # on the way back from it, to |last| - one rate step; never beyond max_angle
+        ref = prev_raw * Q if prev_raw is not None else measured
+        widen = [abs(driver), abs(ref) - ENV.max_step_rad] if driver is not None and math.isfinite(driver) else []
+        bound = min(max([lateral, *widen]), ENV.limits.max_angle_rad)
         # exact: |raw| * 0.0001 <= bound, with only the shaper's written-down allowance
         assert abs(raw) * Q_EXACT <= Fraction(bound) + Fraction(QUANT_TOL_LSB) * Q_EXACT
         if prev_raw is None:
@@ -152,6 +158,48 @@ def test_wire_gate_first_step_is_from_the_measured_angle(measured_rad: float) ->
     assert gate.check(round(lsb), 12.5, measured_rad)
     gate.release()
     assert gate.last_raw is None and not gate.check(round(lsb) + 200, 12.5, measured_rad)
+
+
+@pytest.mark.parametrize("sign", [1, -1])
+def test_wire_gate_angle_limit_widens_to_the_drivers_own_angle(sign: int) -> None:
+    """The machine-share envelope on the wire: at 12.5 m/s the lateral limit is 1713 LSB; with the
+    driver at 0.3 rad the limit is 3000 LSB (his angle), one LSB beyond is rejected; a driver beyond
+    max_angle widens it to 5000 LSB only; a driver inside (or NaN, or none) does not widen it."""
+    lateral = math.floor(ENV.angle_bound_rad(12.5) / Q + WIRE_TOL_LSB)
+    for driver, limit in ((0.3, 3000), (-0.3, 3000), (0.7, 5000), (0.1, lateral), (math.nan, lateral), (None, lateral)):
+        assert WireGate(ENV, Q).check(sign * limit, 12.5, sign * limit * Q, driver), (driver, limit)
+        assert not WireGate(ENV, Q).check(sign * (limit + 1), 12.5, sign * limit * Q, driver), (driver, limit)
+
+
+def test_wire_gate_comes_back_one_rate_step_a_tick_after_the_driver_unwound() -> None:
+    """Left at 3000 LSB by a driver who let go faster than the rate limit: the limit is |last| - 80
+    LSB (the shaper's way back), not the lateral 1713 LSB, and never |last| - 79."""
+    gate = WireGate(ENV, Q)
+    assert gate.check(3000, 12.5, 0.3, 0.3)
+    assert not WireGate(ENV, Q).check(3000, 12.5, 0.3, 0.0)  # from the measured angle: |ref| - step = 0.292
+    assert gate.check(3000 - STEP_RAW, 12.5, 0.3, 0.0)
+    assert not gate.check(2920 - STEP_RAW + 1, 12.5, 0.3, 0.0)
+    gate = WireGate(ENV, Q)
+    assert gate.check(2920, 12.5, 0.3, 0.0)  # measured 0.3: 3000 - 80
+    assert gate.check(2840, 12.5, 0.3, 0.0) and gate.check(2760, 12.5, 0.3, 0.0)
+
+
+def test_a_layer_passes_the_drivers_angle_to_the_wire_gate() -> None:
+    """The layer shapes up to the driver's own angle beyond the lateral bound, and its wire check
+    accepts that raw value with the same driver angle (rejects it without)."""
+    lay = layer()
+    raws = []
+    for _ in range(60):
+        s = lay.update(armed=True, intervene=True, faults=0, measured_angle_rad=0.0, vx_mps=12.5,
+                       target_angle_rad=0.3, driver_angle_rad=0.3)
+        assert s.active
+        raws.append(wire_raw(s.command_angle_rad))
+        assert lay.check_wire(raws[-1], 12.5, 0.0, 0.3)
+    assert raws[-1] == 3000
+    lay2 = layer()
+    lay2.update(armed=True, intervene=True, faults=0, measured_angle_rad=0.25, vx_mps=12.5, target_angle_rad=0.3,
+                driver_angle_rad=0.3)
+    assert not lay2.check_wire(2580, 12.5, 0.25)  # beyond the lateral bound, no driver angle given
 
 
 @pytest.mark.parametrize("vx_mps", [math.nan, math.inf, 40.0 + 1e-9, -41.0])
