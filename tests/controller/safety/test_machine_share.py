@@ -53,3 +53,37 @@ def test_gate_still_rejects_the_machine_beyond_the_driver():
     gate2 = SafetyGate(ENV)
     assert gate2.check(0.2, V, 0.2, driver_angle_rad=0.2)
     assert not gate2.admissible(0.2 + ENV.max_step_rad, V, 0.2, driver_angle_rad=0.2)  # the machine adds beyond him
+
+
+# -- named after the code they pin (Envelope.command_bound_rad, SafetyGate.admissible, WireGate), so
+# the mutation runner (tools/mutation.py) picks them first for mutants there
+
+
+def test_envelope_command_bound_rad_widens_on_either_side_and_on_the_way_back():
+    bound = ENV.angle_bound_rad(V)
+    step = ENV.max_step_rad
+    assert ENV.command_bound_rad(V, -0.2) == 0.2 and ENV.command_bound_rad(V, 0.2) == 0.2
+    assert ENV.command_bound_rad(V, 0.0, None) == bound and ENV.command_bound_rad(V, None, -0.3) == bound
+    assert ENV.command_bound_rad(V, 0.0, -0.3) == 0.3 - step  # left at -0.3: back one step a tick
+    assert ENV.command_bound_rad(V, 0.0, 0.3) == 0.3 - step
+    assert ENV.command_bound_rad(V, 0.0, 0.9) == ENV.limits.max_angle_rad  # capped
+    assert ENV.command_bound_rad(V, 0.0, bound) == bound  # inside: no widening
+    assert ENV.command_bound_rad(50.0, 0.2, 0.3) is None and ENV.command_bound_rad(float("nan"), -0.2) is None
+
+
+def test_safety_gate_admissible_takes_the_drivers_angle_and_the_reference_by_magnitude():
+    assert SafetyGate(ENV).admissible(-0.2, V, -0.2, driver_angle_rad=-0.2)  # at a negative driver angle
+    assert not SafetyGate(ENV).admissible(-0.2, V, -0.2, driver_angle_rad=0.0)  # the machine alone: past the bound
+    # on the way back from -0.3 (measured, the reference): |reference| - one step is the driver's
+    assert SafetyGate(ENV).admissible(-0.3 + ENV.max_step_rad, V, -0.3, driver_angle_rad=0.0)
+    assert SafetyGate(ENV).admissible(-0.3 + 2 * ENV.max_step_rad, V, -0.3 + ENV.max_step_rad, driver_angle_rad=0.0)
+    assert not SafetyGate(ENV).admissible(-0.3 + ENV.max_step_rad, V, -0.3 + ENV.max_step_rad, driver_angle_rad=None)
+
+
+def test_wire_gate_init_rejects_a_resolution_it_cannot_check_with():
+    from controller.safety.gate import WireGate
+
+    for bad in (0.0, -1e-4, float("nan"), float("inf"), -float("inf")):
+        with pytest.raises(ValueError, match="resolution"):
+            WireGate(ENV, bad)
+    WireGate(ENV, 1e-4)

@@ -291,3 +291,14 @@ def test_wire_gate_first_step_at_exactly_the_limit_plus_allowance() -> None:
     while raw - farther / Q == limit:
         farther = math.nextafter(farther, -1.0)
     assert not WireGate(ENV, Q).check(raw, 12.5, farther)
+
+
+def test_wire_gate_admissible_first_step_at_exactly_its_allowance() -> None:
+    """A measured angle whose distance to raw 0 is exactly max_step/q + WIRE_TOL_LSB (in float)
+    is admitted: the allowance is inclusive; the next float beyond is not."""
+    limit_lsb = ENV.max_step_rad / Q + WIRE_TOL_LSB
+    measured = limit_lsb * Q
+    assert measured / Q == limit_lsb  # exactly at the allowance
+    assert WireGate(ENV, Q).check(0, 12.5, measured) and WireGate(ENV, Q).check(0, 12.5, -measured)
+    beyond = math.nextafter(measured, math.inf)
+    assert beyond / Q > limit_lsb and not WireGate(ENV, Q).check(0, 12.5, beyond)
