@@ -440,7 +440,7 @@ class _Cars:
             )  # fmt: skip
             active, mode = s.active, s.mode
             if active and not self.layers[i].check_wire(self._raw_command(s.command_angle_rad), float(self.x[i, 3]),
-                                                         float(self.measured[i])):  # fmt: skip
+                                                         float(self.measured[i]), float(delta_d[i])):  # fmt: skip
                 active, mode = False, Mode.FAULT  # as the loop: inactive, ENVELOPE_REJECT, FAULT
             if mode in (Mode.FAULT, Mode.OFF):
                 self.triggers[i].reset()  # as the controller: a new engagement needs V_h above the threshold
