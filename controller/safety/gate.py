@@ -2,7 +2,7 @@
 
 `SafetyGate` checks the float command: it keeps its own record of the last command it let
 through, shares no state with the shaper, and checks the lateral limit in acceleration form
-(the shaper uses the angle form). `WireGate` checks what is actually sent: the raw integer
+(the shaper uses the angle form) where the one-sided machine-share interval is the envelope's own. `WireGate` checks what is actually sent: the raw integer
 of the encoded command frame, against the limits in raw units. A violating command is
 rejected, never clipped: the caller sends an inactive command and raises ENVELOPE_REJECT.
 """
@@ -42,22 +42,28 @@ class SafetyGate:
     def admissible(self, command_rad: float, vx_mps: float, measured_angle_rad: float,
                    driver_angle_rad: float | None = None) -> bool:
         """Would the command pass? The rate reference is the last sent command, else the measured angle.
-        driver_angle_rad: the lateral limit admits up to the driver's own |angle| (Envelope.command_bound_rad)."""
+
+        driver_angle_rad: the machine-share interval (Envelope.command_interval_rad, reference as
+        the last command): beyond the lateral bound only on the driver's side, up to his angle, or
+        on the way back from the reference at one rate step a tick. Independently of that interval,
+        the lateral limit in acceleration form holds for a command on a side where neither the
+        driver's angle nor the reference lies (there the interval is the envelope's own bound): a
+        wrongly widened side is caught by both."""
         limits = self._envelope.limits
         ref = self._last_sent_rad if self._last_sent_rad is not None else measured_angle_rad
-        own = 0.0  # the part of |command| that is the driver's own steering, not the machine's
-        if driver_angle_rad is not None and math.isfinite(driver_angle_rad) and math.isfinite(ref):
-            # up to his angle, or on the way back from it at the rate limit (he unwound faster)
-            own = min(max(abs(driver_angle_rad), abs(ref) - self._envelope.max_step_rad), limits.max_angle_rad)
-        command_lat_rad = 0.0 if abs(command_rad) <= own + ANGLE_TOL_RAD else command_rad
+        interval = self._envelope.command_interval_rad(vx_mps, driver_angle_rad, ref)
+        # the driver's or the reference's side: only there may the interval widen past the lateral bound
+        owned = driver_angle_rad is not None and (driver_angle_rad * command_rad > 0.0 or ref * command_rad > 0.0)
         return (
-            math.isfinite(command_rad)
+            interval is not None  # False for |vx| > max_speed or NaN
+            and math.isfinite(command_rad)
             and math.isfinite(ref)
             and abs(vx_mps) <= limits.max_speed_mps  # False for NaN
             and abs(command_rad) <= limits.max_angle_rad + ANGLE_TOL_RAD
+            and interval.lo_rad - ANGLE_TOL_RAD <= command_rad <= interval.hi_rad + ANGLE_TOL_RAD
             and abs(command_rad - ref) <= self._envelope.max_step_rad + ANGLE_TOL_RAD
-            and steady_state_lat_accel_mps2(limits, command_lat_rad, vx_mps)
-            <= limits.max_lat_accel_mps2 * (1.0 + LAT_ACCEL_RTOL)
+            and (owned or steady_state_lat_accel_mps2(limits, command_rad, vx_mps)
+                 <= limits.max_lat_accel_mps2 * (1.0 + LAT_ACCEL_RTOL))
         )
 
     def check(self, command_rad: float, vx_mps: float, measured_angle_rad: float,
@@ -72,10 +78,11 @@ class WireGate:
     """The last check: the raw integer the command frame carries, against the envelope in raw units.
 
     limits, each in LSB of the command signal (resolution q, offset 0):
-    |raw| <= floor(bound / q + WIRE_TOL_LSB), bound = Envelope.command_bound_rad(vx, driver angle,
-    reference), the same widened bound the shaper used (the angle and lateral limits at this speed,
-    widened to the driver's own |angle| and to |reference| - one rate step on the way back from it,
-    capped at max_angle; none when |vx| > max_speed or NaN), and the step from the last raw value it let
+    ceil(lo / q - WIRE_TOL_LSB) <= raw <= floor(hi / q + WIRE_TOL_LSB), (lo, hi) =
+    Envelope.command_interval_rad(vx, driver angle, reference), the same interval the shaper used
+    (the angle and lateral limits at this speed, widened on the driver's side only to his angle and,
+    on the way back, to reference -/+ one rate step on the reference's side, capped at max_angle;
+    none when |vx| > max_speed or NaN), and the step from the last raw value it let
     through <= floor(max_step / q + WIRE_TOL_LSB); after an inactive tick the step is taken
     from the measured angle, measured / q, against max_step / q + WIRE_TOL_LSB.
     """
@@ -100,7 +107,7 @@ class WireGate:
 
     def check(self, raw: int, vx_mps: float, measured_angle_rad: float, driver_angle_rad: float | None = None) -> bool:
         """Accept (and remember) or reject (and forget) the raw command about to be sent.
-        driver_angle_rad: the bound widens to the driver's own |angle| (the machine-share envelope)."""
+        driver_angle_rad: the interval widens on his side to his own angle (the machine-share envelope)."""
         ok = self._admissible(raw, vx_mps, measured_angle_rad, driver_angle_rad)
         self._last_raw = raw if ok else None
         return ok
@@ -109,10 +116,10 @@ class WireGate:
         q = self._resolution_rad
         # the rate reference in rad: the last raw value let through, else the measured angle (as the shaper's reset)
         ref_rad = self._last_raw * q if self._last_raw is not None else measured_angle_rad
-        bound = self._envelope.command_bound_rad(vx_mps, driver_angle_rad, ref_rad)
-        if bound is None or not isinstance(raw, int):
+        interval = self._envelope.command_interval_rad(vx_mps, driver_angle_rad, ref_rad)
+        if interval is None or not isinstance(raw, int):
             return False
-        if abs(raw) > math.floor(bound / q + WIRE_TOL_LSB):
+        if not math.ceil(interval.lo_rad / q - WIRE_TOL_LSB) <= raw <= math.floor(interval.hi_rad / q + WIRE_TOL_LSB):
             return False
         if self._last_raw is not None:
             return abs(raw - self._last_raw) <= self._max_step_raw

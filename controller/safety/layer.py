@@ -111,8 +111,9 @@ class SafetyLayer:
         intervening, the driver's angle otherwise (what a hand-back returns to). q_h: Q_h
         at the current state for a batch of angles (required when the shield is enabled,
         except during a hand-back: without it the shield is skipped there). driver_angle_rad:
-        the driver's own angle; the shaper and the gate let the command reach it even beyond
-        the lateral-acceleration bound (the envelope bounds the machine's share; None: not).
+        the driver's own angle; the shaper and the gates let the command reach it beyond the
+        lateral-acceleration bound, on his side only (Envelope.command_interval_rad: the envelope
+        bounds the machine's share; None: not).
         """
         flags = int(faults)
         # Checked here too, whatever the service found: a NaN must never reach the shaper as a start.

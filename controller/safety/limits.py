@@ -14,6 +14,7 @@ The defaults and their reasoning are in docs/safety.md.
 from __future__ import annotations
 
 import dataclasses
+from typing import NamedTuple
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
@@ -90,6 +91,13 @@ def steady_state_lat_accel_mps2(limits: SteerLimits, delta_f_rad: float, vx_mps:
     return v2 * abs(delta_f_rad) / (limits.wheelbase_m + limits.understeer_gradient_radpmps2 * v2)
 
 
+class CommandInterval(NamedTuple):
+    """Admissible commands lo_rad <= command <= hi_rad (front-wheel angle)."""
+
+    lo_rad: float
+    hi_rad: float
+
+
 @dataclasses.dataclass(frozen=True, slots=True)
 class Envelope:
     """The limits at the loop period: what one tick may command."""
@@ -109,21 +117,36 @@ class Envelope:
             return None
         return min(self.limits.max_angle_rad, lat_accel_angle_limit_rad(self.limits, vx_mps))
 
-    def command_bound_rad(self, vx_mps: float, driver_angle_rad: float | None, last_rad: float | None = None) -> float | None:
-        """The angle bound of an engaged command: the envelope's, widened to the driver's own |angle|
-        (capped at max_angle_rad). The lateral-acceleration limit bounds what the machine adds; the
-        driver's own steering is his (without the controller the steer-by-wire follows it unlimited).
-        A command left outside the envelope by a driver who unwinds faster than the rate limit may
-        come back one rate step a tick (|last| - max_step): the bound never drops below that."""
+    def command_interval_rad(self, vx_mps: float, driver_angle_rad: float | None,
+                             last_rad: float | None = None) -> CommandInterval | None:
+        """The admissible interval of an engaged command; None when no command is admissible.
+
+        One-sided machine-share rule: from (-bound, +bound), the envelope's bound at this speed, only
+        the side the driver steers to widens, and only to his own angle (capped at max_angle_rad):
+        driver > bound: hi = min(driver, max); driver < -bound: lo = max(driver, -max). The lateral
+        limit bounds what the machine adds; the driver's own steering is his (without the controller
+        the steer-by-wire follows it unlimited). The machine never goes past the lateral bound on the
+        side against him. The way back: a command left outside by a driver who unwound faster than
+        the rate limit comes back one rate step a tick on the side where it is: last - step > hi:
+        hi = min(last - step, max); last + step < lo: lo = max(last + step, -max) (only with a
+        driver angle). A NaN driver angle widens nothing."""
         bound = self.angle_bound_rad(vx_mps)
         if bound is None:
             return None
-        widened = bound
-        if driver_angle_rad is not None and abs(driver_angle_rad) > widened:  # NaN: not widened
-            widened = min(abs(driver_angle_rad), self.limits.max_angle_rad)
-        if last_rad is not None and driver_angle_rad is not None and abs(last_rad) - self.max_step_rad > widened:
-            widened = min(abs(last_rad) - self.max_step_rad, self.limits.max_angle_rad)
-        return widened
+        lo, hi = -bound, bound
+        max_angle = self.limits.max_angle_rad
+        if driver_angle_rad is None:
+            return CommandInterval(lo, hi)
+        if driver_angle_rad > hi:  # NaN: False
+            hi = min(driver_angle_rad, max_angle)
+        if driver_angle_rad < lo:
+            lo = max(driver_angle_rad, -max_angle)
+        if last_rad is not None:
+            if last_rad - self.max_step_rad > hi:
+                hi = min(last_rad - self.max_step_rad, max_angle)
+            if last_rad + self.max_step_rad < lo:
+                lo = max(last_rad + self.max_step_rad, -max_angle)
+        return CommandInterval(lo, hi)
 
     def admits_angle(self, angle_rad: float, vx_mps: float) -> bool:
         """The angle lies inside the envelope at this speed (rate not considered)."""

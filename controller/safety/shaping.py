@@ -46,13 +46,13 @@ class CommandShaper:
         interval do not meet). A non-finite target holds the last command.
         """
         last = self._last_rad
-        # widened to the driver's own angle: the envelope bounds the machine's share, not the driver
-        bound = self._envelope.command_bound_rad(vx_mps, driver_angle_rad, last)
-        if last is None or bound is None:
+        # widened on the driver's side to his own angle: the envelope bounds the machine's share
+        interval = self._envelope.command_interval_rad(vx_mps, driver_angle_rad, last)
+        if last is None or interval is None:
             return None
         step = self._envelope.max_step_rad
-        lo = max(last - step, -bound)
-        hi = min(last + step, bound)
+        lo = max(last - step, interval.lo_rad)
+        hi = min(last + step, interval.hi_rad)
         target = target_angle_rad if math.isfinite(target_angle_rad) else last
         q = self._resolution_rad
         if q is None:

@@ -184,12 +184,16 @@ def _fuzz(models, seed: int) -> dict:  # noqa: F811
                 stats["active_ticks"] += 1
                 window = vx_history[-(TIMEOUT_CYCLES + 2):]  # speeds the car had within the input timeout
                 drivers = driver_history[-(TIMEOUT_CYCLES + 2):]  # and the driver's angles
-                # the machine-share envelope (docs/shared_control.md): the lateral bound, widened to the
-                # driver's own |angle| (capped at max_angle) and, on the way back, to |last| - one rate step
-                bound = max(max(env.angle_bound_rad(x) for x in window),
-                            min(max(abs(d) for d in drivers), env.limits.max_angle_rad),
-                            abs(prev_raw) * q - env.max_step_rad if prev_raw is not None else 0.0)
-                assert abs(raw["delta_f_cmd_rad"]) * q <= bound + 1e-12, (k, raw, window, drivers)
+                # the machine-share envelope (docs/shared_control.md), one-sided: the lateral bound, widened
+                # on the driver's side only to his angle (capped at max_angle) and, on the way back, to
+                # last -/+ one rate step on the side of the last command
+                lateral = max(env.angle_bound_rad(x) for x in window)
+                m = env.limits.max_angle_rad
+                back = [prev_raw * q] if prev_raw is not None else []
+                hi = max(lateral, min(max(drivers), m), *(b - env.max_step_rad for b in back))
+                lo = min(-lateral, max(min(drivers), -m), *(b + env.max_step_rad for b in back))
+                cmd = raw["delta_f_cmd_rad"] * q
+                assert lo - 1e-12 <= cmd <= hi + 1e-12, (k, raw, window, drivers)
                 if prev_raw is not None:
                     assert abs(raw["delta_f_cmd_rad"] - prev_raw) <= 80, (k, raw, prev_raw)
                 prev_raw = raw["delta_f_cmd_rad"]

@@ -144,32 +144,35 @@ def test_inactive_frames_carry_the_measured_angle_only_while_it_is_fresh(rig: Ri
     assert last["cmd_active"] == 0 and last["delta_f_cmd_rad"] == pytest.approx(0.05, abs=1e-12)
 
 
-@pytest.mark.parametrize("driver", ["beyond", "inside"])
+@pytest.mark.parametrize("driver", ["beyond", "against", "inside"])
 @pytest.mark.parametrize("vx_mps", [8.3, 11.0, 12.5, 15.0, 23.7])
 def test_the_command_on_the_wire_never_exceeds_the_bound_nor_the_rate(models, vx_mps: float, driver: str) -> None:
     """Checked on the raw integer the frame carries: a command riding the bound must not be
     rounded outward by the encoder (12.5 m/s: bound 0.17136 rad, 1713.6 LSB), nor a rate step
     rounded to one LSB over 0.008 rad (80 LSB). The bound is the machine-share envelope
-    (docs/shared_control.md, Envelope): the lateral bound widened to the driver's own |angle|,
-    capped at max_angle (driver at 0.6 rad: max_angle; 5 mrad inside the lateral bound: not widened,
-    the machine's share takes the command to the lateral bound itself)."""
+    (docs/shared_control.md, Envelope), one-sided: the lateral bound widened on the driver's side
+    only, to his angle capped at max_angle (driver at +0.6 rad: max_angle on the + side; at -0.6 rad
+    against the machine's +0.6: the + side stays at the lateral bound; 5 mrad inside the lateral
+    bound: not widened, the machine's share takes the command to the lateral bound itself)."""
     r = make_rig(models)
     try:
         lateral = r.ctl.safety.envelope.angle_bound_rad(vx_mps)
-        driver_rad = 0.6 if driver == "beyond" else lateral - 0.005
+        driver_rad = {"beyond": 0.6, "against": -0.6, "inside": lateral - 0.005}[driver]
         r.vehicle.values["INS_Motion"]["vx_mps"] = vx_mps
         r.vehicle.values["DRIVER_Input"]["delta_d_rad"] = driver_rad
         r.vehicle.values["SBW_Feedback"]["delta_f_actual_rad"] = -0.0123
         r.ctl.inference.policy = lambda *a: 0.6  # any network output: the gate must hold whatever it is
         r.run(RECOVERY + 70)
         env = r.ctl.safety.envelope
-        bound = max(lateral, min(driver_rad, env.limits.max_angle_rad))
-        assert env.command_bound_rad(vx_mps, driver_rad) == bound
+        hi = max(lateral, min(driver_rad, env.limits.max_angle_rad))
+        lo = min(-lateral, max(driver_rad, -env.limits.max_angle_rad))
+        assert env.command_interval_rad(vx_mps, driver_rad) == (lo, hi)
         q = r.reader.spec("REACHSTEER_Command").signals["delta_f_cmd_rad"].scale
         frames = [r.reader.unpack(m).raw for m in r.sent if m.arbitration_id == 0xA0]
         active = [f["delta_f_cmd_rad"] for f in frames if f["cmd_active"]]
-        assert len(active) > 60 and max(abs(a) for a in active) * q <= bound  # rides the bound
-        assert max(abs(a) for a in active) == math.floor(bound / q + 1e-9)  # and gets there
+        assert len(active) > 60 and max(active) * q <= hi and min(active) * q >= lo
+        if driver != "against":  # against him the blended target (gamma < 1) need not reach the bound
+            assert max(active) == math.floor(hi / q + 1e-9)  # rides the + side's bound, and gets there
         assert abs(active[0] - round(-0.0123 / q)) <= 80  # from the measured angle
         assert max(abs(b - a) for a, b in zip(active, active[1:])) <= 80
     finally:
@@ -773,9 +776,11 @@ def test_random_traffic(models, ticks, driver_rad, measured_rad) -> None:
                 r.vehicle.silent = {REQUIRED_INPUTS[r.k % len(REQUIRED_INPUTS)]} if r.k % silent_every == 0 else set()
             out = r.tick(extra=junk)
             if out.active:  # against the inputs the controller had (a random frame may pass every check)
-                # inside the envelope, widened to the driver's own angle (the envelope bounds the machine's share)
-                bound = env.command_bound_rad(mon.values("INS_Motion")["vx_mps"], mon.values("DRIVER_Input")["delta_d_rad"])
-                assert bound is not None and abs(out.command_angle_rad) <= bound + 1e-9
+                # inside the envelope, widened on the driver's side to his angle (it bounds the machine's share)
+                interval = env.command_interval_rad(mon.values("INS_Motion")["vx_mps"],
+                                                    mon.values("DRIVER_Input")["delta_d_rad"])
+                assert interval is not None
+                assert interval.lo_rad - 1e-9 <= out.command_angle_rad <= interval.hi_rad + 1e-9
                 ref = prev if prev is not None else mon.values("SBW_Feedback")["delta_f_actual_rad"]
                 assert abs(out.command_angle_rad - ref) <= MAX_STEP + 1e-9
                 prev = out.command_angle_rad

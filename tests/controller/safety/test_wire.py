@@ -44,7 +44,7 @@ tick = st.tuples(
     st.one_of(st.floats(-45.0, 45.0), st.just(12.5), st.just(6.9), st.sampled_from([math.nan, 40.0, 40.01])),  # vx
     st.floats(-0.8, 0.8).map(lambda x: round(x / Q) * Q),  # measured angle, on the feedback's 1e-4 grid
     st.booleans(),  # intervene
-    st.one_of(st.none(), st.just(math.nan), st.floats(-0.8, 0.8)),  # the driver's angle (widens the bound)
+    st.one_of(st.none(), st.just(math.nan), st.floats(-0.8, 0.8)),  # the driver's angle (widens his side)
 )
 
 
@@ -63,13 +63,18 @@ def test_the_raw_value_on_the_wire_never_exceeds_a_limit(ticks) -> None:
         assert lay.check_wire(raw, vx, measured, driver)  # the wire gate never rejects what the shaper produced
         lateral = ENV.angle_bound_rad(vx)
         assert lateral is not None
-        # the machine-share envelope (docs/shared_control.md): widened to the driver's own |angle| and,
-        # on the way back from it, to |last| - one rate step; never beyond max_angle
+        # the machine-share envelope (docs/shared_control.md), one-sided: beyond the lateral bound only
+        # on the driver's side, to his angle, and on the way back to ref -/+ one rate step on the
+        # reference's side; never beyond max_angle
         ref = prev_raw * Q if prev_raw is not None else measured
-        widen = [abs(driver), abs(ref) - ENV.max_step_rad] if driver is not None and math.isfinite(driver) else []
-        bound = min(max([lateral, *widen]), ENV.limits.max_angle_rad)
-        # exact: |raw| * 0.0001 <= bound, with only the shaper's written-down allowance
-        assert abs(raw) * Q_EXACT <= Fraction(bound) + Fraction(QUANT_TOL_LSB) * Q_EXACT
+        hi, lo = lateral, -lateral
+        if driver is not None:  # a driver angle given (a NaN one widens nothing itself): the way back too
+            own = [driver] if math.isfinite(driver) else []
+            hi = min(max(lateral, *own, ref - ENV.max_step_rad), ENV.limits.max_angle_rad)
+            lo = max(min(-lateral, *own, ref + ENV.max_step_rad), -ENV.limits.max_angle_rad)
+        # exact: lo <= raw * 0.0001 <= hi, with only the shaper's written-down allowance
+        assert raw * Q_EXACT <= Fraction(hi) + Fraction(QUANT_TOL_LSB) * Q_EXACT
+        assert raw * Q_EXACT >= Fraction(lo) - Fraction(QUANT_TOL_LSB) * Q_EXACT
         if prev_raw is None:
             assert abs(raw * Q_EXACT - Fraction(measured)) <= Fraction(ENV.max_step_rad) + Fraction(QUANT_TOL_LSB) * Q_EXACT
         else:
@@ -162,11 +167,13 @@ def test_wire_gate_first_step_is_from_the_measured_angle(measured_rad: float) ->
 
 @pytest.mark.parametrize("sign", [1, -1])
 def test_wire_gate_angle_limit_widens_to_the_drivers_own_angle(sign: int) -> None:
-    """The machine-share envelope on the wire: at 12.5 m/s the lateral limit is 1713 LSB; with the
-    driver at 0.3 rad the limit is 3000 LSB (his angle), one LSB beyond is rejected; a driver beyond
-    max_angle widens it to 5000 LSB only; a driver inside (or NaN, or none) does not widen it."""
+    """The machine-share envelope on the wire, one-sided: at 12.5 m/s the lateral limit is 1713 LSB;
+    with the driver at 0.3 rad on this side the limit is 3000 LSB (his angle), one LSB beyond is
+    rejected; a driver beyond max_angle widens it to 5000 LSB only; a driver on the other side, or
+    inside (or NaN, or none) does not widen this side."""
     lateral = math.floor(ENV.angle_bound_rad(12.5) / Q + WIRE_TOL_LSB)
-    for driver, limit in ((0.3, 3000), (-0.3, 3000), (0.7, 5000), (0.1, lateral), (math.nan, lateral), (None, lateral)):
+    for driver, limit in ((sign * 0.3, 3000), (-sign * 0.3, lateral), (sign * 0.7, 5000), (-sign * 0.7, lateral),
+                          (0.1, lateral), (-0.1, lateral), (math.nan, lateral), (None, lateral)):
         assert WireGate(ENV, Q).check(sign * limit, 12.5, sign * limit * Q, driver), (driver, limit)
         assert not WireGate(ENV, Q).check(sign * (limit + 1), 12.5, sign * limit * Q, driver), (driver, limit)
 
