@@ -12,6 +12,11 @@ from controller.config import ConfigError, ControllerConfig, load_config, parse_
 from controller.manifest import MANIFEST_NAME, ManifestError, load_manifest
 from controller.models import Models, load_models
 
+# The machine action without a shipped policy: the Q_h argmin. Chosen by the harness (success first,
+# then M.N.S.A.D.): on the held-out sample (seed 7, 120 cases) it saved 73.7 % / 95.0 % of the
+# avoidable CAI 0.3 / 0.7 cases against the filter's 36.8 % / 90.0 % (docs/shared_control.md).
+DEFAULT_MACHINE_SOURCE = "reachability"
+
 # Required by the schema, never opened by the offline tools.
 _PLACEHOLDER_BUS = {"interface": "virtual", "channel": "reachsteer-offline"}
 
@@ -55,7 +60,7 @@ def load_controller(
     try:
         if config_path is None and load_manifest(manifest_path).policy is None:
             config = config.model_copy(
-                update={"models": config.models.model_copy(update={"action_source": "filter"})}
+                update={"models": config.models.model_copy(update={"action_source": DEFAULT_MACHINE_SOURCE})}
             )
         models = load_models(directory, require_policy=config.models.action_source == "policy")
     except ManifestError as e:

@@ -28,6 +28,7 @@ from controller.safety import INFORMATIONAL, FaultFlags, Mode
 from controller.safety.limits import SteerLimitsConfig
 from controller.resources import share_dir
 from tests.controller import onnx_models as om
+from tools.controller_setup import DEFAULT_MACHINE_SOURCE
 
 # On a bench rig with its cores to itself, set REACHSTEER_HIL_STRICT_TIMING=1: a late tick then
 # fails the process tests. On shared CI machines a late tick is reported, and only its own
@@ -107,11 +108,11 @@ def steady_models(directory: Path) -> Path:
 
 def controller_raw(models_dir: Path, bus: dict[str, Any]) -> dict[str, Any]:
     """The controller configuration of every scenario (as a TOML-shaped dict)."""
-    # the policy where the models have one (the fixtures); else the least-restrictive filter, which
-    # needs none (no trained policy is shipped yet). The fixture networks live on the paper's V_h
+    # the policy where the models have one (the fixtures); else the default machine action of the
+    # tools (no trained policy is shipped yet). The fixture networks live on the paper's V_h
     # scale, the defaults on the shipped networks': fixtures get the paper's authority settings.
     manifest = load_manifest(models_dir / "manifest.json")
-    source = "policy" if manifest.policy is not None else "filter"
+    source = "policy" if manifest.policy is not None else DEFAULT_MACHINE_SOURCE
     raw = {"bus": bus, "models": {"dir": str(models_dir), "action_source": source},
            "safety": {"modes": {"recovery_ticks": RECOVERY_TICKS}}}
     if manifest.vh.training.config.get("fixture"):

@@ -564,10 +564,15 @@ def test_a_controller_defect_fails_despite_the_stall_logic(tmp_path: Path, trans
                      steady_models, controller_extra=broken, freeze=FREEZE)  # fmt: skip
     first = json.loads((tmp_path / "attempt1" / "out" / "result.json").read_text())
     assert max(b - a for w in first["witnesses"] for a, b in w["stalls"]) >= 0.25  # the freeze was measured
-    # and (0.8 s after the failing tick) explained nothing: only a natural stall just before it may have
-    # had the run repeated (reported)
-    named = [int(m) for w in reruns for m in re.findall(r"host stall of (\d+) ms", str(w.message))]
-    assert all(ms < 250 for ms in named), [str(w.message) for w in reruns]
+    # and (0.8 s after the failing tick) explained nothing: only a natural stall may have had the run
+    # repeated (reported). The freeze is told apart by its length (the witnesses measure 302-307 ms for
+    # it) and its time (FREEZE after_s after the controller was seen, the trace starting shortly
+    # before): the VM's own stalls reach 400 ms, so the length alone would not do.
+    named = [(int(ms), float(t)) for w in reruns
+             for ms, t in re.findall(r"host stall of (\d+) ms on cpu \d+ at ([+-][\d.]+) s", str(w.message))]
+    freeze_ms = FREEZE["for_s"] * 1e3
+    assert not [(ms, t) for ms, t in named if abs(ms - freeze_ms) <= 30 and abs(t - FREEZE["after_s"]) <= 1.5], \
+        [str(w.message) for w in reruns]
 
 
 def _fake_trace(n: int = 300, timeout_at_s: float | None = None) -> SimpleNamespace:

@@ -13,6 +13,7 @@ from pathlib import Path
 # The simulator and plots at import: a missing [sim] extra is named before any work starts.
 import tools.evaluate.report  # noqa: F401  (matplotlib)
 import tools.vsim.rig  # noqa: F401  (numba, through the vehicle model)
+from tools.controller_setup import DEFAULT_MACHINE_SOURCE
 
 EX_CONFIG = 78
 
@@ -23,8 +24,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="the published grid (GridSpec defaults) or a random sample (SampleSpec)")
     parser.add_argument("-n", "--n-cases", type=int, default=500, help="sample size (--cases sample)")
     parser.add_argument("--seed", type=int, default=1, help="sample seed (--cases sample)")
-    parser.add_argument("--action-source", nargs="+", default=["filter"], choices=("filter", "reachability", "policy"),
-                        help="shared-control arms, one per machine action source (default: filter)")
+    parser.add_argument("--action-source", nargs="+", default=[DEFAULT_MACHINE_SOURCE], choices=("filter", "reachability", "policy"),
+                        help=f"shared-control arms, one per machine action source (default: {DEFAULT_MACHINE_SOURCE})")
     parser.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="processes (default: all cores)")
     parser.add_argument("--duration", type=float, default=8.0, metavar="S", help="simulated seconds per run")
     parser.add_argument("--config", type=Path, metavar="FILE", help="controller TOML (default: the defaults)")
