@@ -54,6 +54,25 @@ class AuthorityParams(BaseModel):
         -2.7, le=0.0, allow_inf_nan=True, description="the machine intervenes only while the driver's own action is "
         "not safe by this margin, Q_h(x, u_d) > this (-inf: on V_h alone, as the paper); docs/shared_control.md"
     )
+    engage_lag_s: float = Field(
+        0.1, ge=0.0, le=1.0, description="with a time scale, the driver's action must keep at least the machine's "
+        "reaction time before the learned CARS boundary, |u_escape - u_d| / max_rate (its ramp at the rate limit from "
+        "the driver's angle to its escape, the least-unsafe grid angle) plus this lag: the steer-by-wire's 0.02 s, "
+        "a tick, and the tyres' and yaw's response (docs/shared_control.md)"
+    )
+    cars_lead_s: float = Field(
+        0.0, ge=0.0, le=2.0, description="how long before the physical CARS boundary (the rollout oracle's) the learned "
+        "one lies on the calibration's approach, set by Models.authority: the escape lasts until the physical boundary, "
+        "so the reaction time is counted back from there"
+    )
+    vh_time_scale: tuple[tuple[float, float], ...] = Field(
+        (), description="(seconds before the learned CARS boundary, V_h) pairs from models/calibration.json "
+        "(vh_profile), set by Models.authority; empty: the trigger uses the fixed qh_driver_engage"
+    )
+    reachability_floor: bool = Field(
+        True, description="the safety layer's part of eq 10: gamma is raised to the smallest weight whose blend keeps "
+        "Q_h(x, u_f) within the filter's safe level whenever u_m does (reachability_floor; False: the paper's gamma)"
+    )
     qh_driver_release: float = Field(
         0.2, ge=0.0, le=5.0, description="hysteresis: the intervention ends once Q_h(x, u_d) <= qh_driver_engage - this"
     )
@@ -215,6 +234,44 @@ def allocate(vh: ArrayLike, qh_driver: ArrayLike, p: AuthorityParams, intervenin
     return _result(a), _result(i), _result(g)
 
 
+def engage_threshold(p: AuthorityParams, u_escape_rad: float, u_d_rad: float, max_rate_radps: float) -> float:
+    """Q_h(x, u_d) above which the machine must engage now: the V_h of the calibration's approach
+    state the machine's reaction time before the learned CARS boundary (its ramp from the driver's
+    angle to its escape at the rate limit, plus engage_lag_s); qh_driver_engage without a time scale
+    or an escape angle. A driver already steering toward the escape leaves the machine less to
+    do, so it waits longer."""
+    if not p.vh_time_scale or not (math.isfinite(u_escape_rad) and math.isfinite(u_d_rad)):
+        return p.qh_driver_engage
+    lead_s = abs(u_escape_rad - u_d_rad) / max_rate_radps + p.engage_lag_s - p.cars_lead_s  # before the learned one
+    s, v = zip(*p.vh_time_scale)
+    return float(np.interp(lead_s, s, v))
+
+
+def reachability_floor(gamma_value: float, u_m: float, u_d: float, grid_rad: NDArray[np.float64],
+                       q_grid: NDArray[np.floating], level: float) -> float:
+    """The smallest weight g >= gamma_value whose blend u_d + g (u_m - u_d) (eq 11) keeps Q_h at or
+    below `level`, when u_m itself does; else gamma_value. Q_h is known on the grid (ascending
+    angles) and interpolated linearly between its points (held at its ends beyond them), so Q_h
+    along the blend is piecewise linear in g and the smallest g is exact: the first crossing of
+    `level` from the eq 10 blend toward u_m. The filter's u_m is the safe angle nearest u_d, so
+    with this floor its command is u_d where u_d is safe and u_m otherwise (least restrictive)."""
+    g = np.asarray(grid_rad, dtype=np.float64)
+    q = np.asarray(q_grid, dtype=np.float64)
+    if not (math.isfinite(gamma_value) and math.isfinite(u_m) and math.isfinite(u_d)) or gamma_value >= 1.0:
+        return gamma_value
+    u0 = u_d + gamma_value * (u_m - u_d)
+    if float(np.interp(u_m, g, q)) > level or float(np.interp(u0, g, q)) <= level:
+        return gamma_value
+    lo, hi = (u0, u_m) if u0 < u_m else (u_m, u0)
+    inner = g[(g > lo) & (g < hi)]
+    pts = np.concatenate(([u0], inner if u0 < u_m else inner[::-1], [u_m]))  # from the blend toward u_m
+    qp = np.interp(pts, g, q)
+    k = int(np.argmax(qp <= level))  # first point at or below the level (the last one, u_m, is)
+    t = (level - qp[k - 1]) / (qp[k] - qp[k - 1])  # qp[k - 1] > level >= qp[k]
+    u_star = pts[k - 1] + t * (pts[k] - pts[k - 1])
+    return min(1.0, max(gamma_value, (u_star - u_d) / (u_m - u_d)))
+
+
 class InterventionTrigger:
     """Whether the machine intervenes, with hysteresis on both conditions:
 
@@ -234,18 +291,20 @@ class InterventionTrigger:
         self._enter = p.vh_activation
         self._leave = p.vh_activation - p.vh_release_margin
         self._q_enter = p.qh_driver_engage
-        self._q_leave = p.qh_driver_engage - p.qh_driver_release  # -inf: never released by the driver's action
+        self._q_release = p.qh_driver_release  # with qh_driver_engage = -inf: never released by the driver's action
         self.intervening = False
 
-    def update(self, vh: float, qh_driver: float = math.nan) -> bool:
-        """This tick's decision from this tick's V_h and Q_h(x, u_d) (NaN: unknown, counts as unsafe)."""
+    def update(self, vh: float, qh_driver: float = math.nan, q_engage: float | None = None) -> bool:
+        """This tick's decision from this tick's V_h and Q_h(x, u_d) (NaN: unknown, counts as unsafe);
+        q_engage: this tick's driver threshold (`engage_threshold`), default qh_driver_engage."""
+        q_enter = self._q_enter if q_engage is None else q_engage
         if not math.isfinite(vh):
             self.intervening = False
         elif self.intervening:
-            released = qh_driver <= self._q_leave  # False for NaN
+            released = qh_driver <= q_enter - self._q_release  # False for NaN
             self.intervening = not (vh < self._leave or released)
         else:
-            unsafe = not qh_driver <= self._q_enter  # NaN: unsafe
+            unsafe = not qh_driver <= q_enter  # NaN: unsafe
             self.intervening = vh > self._enter and unsafe
         return self.intervening
 

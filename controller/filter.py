@@ -19,9 +19,8 @@ admits angles too small to clear anything). The machine action is
   - when S is empty (no angle keeps the margin: at and inside the learned CARS), the edge of
     the envelope on the chosen side: there the differences in Q_h between angles are below
     the shipped network's error (its argmin jumps), while full steering away is the escape
-    with the most lateral acceleration the machine may command. The side is the one with the
-    lower best Q_h, with the same hysteresis (the held side stays unless the other is better
-    by side_switch_q); a held side that has lost its safe angles is also kept at its edge.
+    with the most lateral acceleration the machine may command. The side is the held one (those
+    differences cannot justify a reversal), else the one with the lower best Q_h.
 
 Planned within the limits rather than clipped by them: the action lies inside the
 envelope's angle bound at this speed by construction, and it moves only continuously (the
@@ -80,6 +79,12 @@ def _crossings(g: NDArray[np.float64], q: NDArray[np.float64], m: float) -> tupl
     return g[i] + t * (g[i + 1] - g[i]), below
 
 
+def safe_level(config: FilterConfig, q_grid: NDArray[np.floating]) -> float:
+    """The Q_h level at and below which an angle is safe: min(q_margin, Q_best + q_slack). The filter's
+    goal and the blend's reachability floor (authority.reachability_floor) use this one definition."""
+    return min(config.q_margin, float(np.min(q_grid)) + config.q_slack)
+
+
 def interpolate(g: NDArray[np.float64], q: NDArray[np.float64], u: float) -> float:
     return float(np.interp(u, g, q))
 
@@ -94,16 +99,13 @@ class LeastRestrictiveFilter:
     def reset(self) -> None:
         self.side = 0
 
-    def _threshold(self, q: NDArray[np.float64]) -> float:
-        return min(self.config.q_margin, float(q.min()) + self.config.q_slack)
-
     def step(self, u_d_rad: float, grid_rad: NDArray[np.float64], q_grid: NDArray[np.floating]) -> FilterResult:
         """This tick's action. grid_rad: ascending angles spanning [-B, B]; q_grid: Q_h there."""
         g = grid_rad
         q = np.asarray(q_grid, dtype=np.float64)
         lo_b, hi_b = float(g[0]), float(g[-1])
         u_d = min(max(u_d_rad, lo_b), hi_b)
-        m = self._threshold(q)
+        m = safe_level(self.config, q)
         ridge = float(g[int(np.argmax(q))])  # the worst angle: aimed at the obstacle; the sides lie either side
         if interpolate(g, q, u_d) <= m:
             goal, safe = u_d, True
@@ -135,9 +137,9 @@ class LeastRestrictiveFilter:
                     side, goal, safe = self.side, hi_b if self.side == LEFT else lo_b, False
             else:
                 safe = False
-                side = min(best, key=lambda s_: best[s_][1])
-                if self.side in best and best[self.side][1] <= best[side][1] + self.config.side_switch_q:
-                    side = self.side
+                # a held side is kept: no angle has a margin, and the Q_h differences between the sides here
+                # are below the network's error, too small to justify a 0.5 s reversal at the rate limit
+                side = self.side if self.side in best else min(best, key=lambda s_: best[s_][1])
                 goal = hi_b if side == LEFT else lo_b
             self.side = side
         return FilterResult(goal, side, safe)

@@ -164,6 +164,15 @@ class Models:
             return params
         t = self.calibration["thresholds"]
         update = {k: float(t[k]) for k in CALIBRATED_AUTHORITY if k not in params.model_fields_set}
+        profile = self.calibration.get("vh_profile")
+        if profile and not {"vh_time_scale", "qh_driver_engage"} & params.model_fields_set:  # a set threshold wins
+            update["vh_time_scale"] = tuple(sorted((float(p["s_before_cars_boundary"]), float(p["vh"])) for p in profile))
+            learned, physical = (self.calibration.get(k) for k in ("cars_boundary_m_before_tip",
+                                                                     "oracle_cars_boundary_m_before_tip"))
+            if "cars_lead_s" not in params.model_fields_set and learned is not None and physical is not None \
+                    and math.isfinite(learned) and math.isfinite(physical):
+                speed = float(self.calibration["reference"]["speed_mps"])
+                update["cars_lead_s"] = max(0.0, (float(learned) - float(physical)) / speed)
         return params.model_validate({**params.model_dump(), **update}) if update else params
 
     def hashes(self) -> dict[str, str]:

@@ -243,3 +243,51 @@ def test_float_maximum_and_minimum_pick_as_numpy_on_signed_zeros():
     for a, b in ((0.0, -0.0), (-0.0, 0.0)):
         assert math.copysign(1.0, _Floats.maximum(a, b)) == math.copysign(1.0, float(np.maximum(a, b)))
         assert math.copysign(1.0, _Floats.minimum(a, b)) == math.copysign(1.0, float(np.minimum(a, b)))
+
+
+# -- the reachability floor on gamma (the safety layer's part of eq 10) -------------------------
+
+from controller.authority import reachability_floor  # noqa: E402
+
+GRID = np.linspace(-0.2, 0.2, 41)
+RIDGE_Q = 0.5 - 10.0 * np.abs(GRID)  # worst straight ahead, safe (<= -0.5) beyond |u| = 0.1
+
+
+def _q_at(u: float) -> float:
+    return float(np.interp(u, GRID, RIDGE_Q))
+
+
+def test_floor_is_the_smallest_weight_whose_blend_is_safe():
+    g = reachability_floor(0.2, 0.2, 0.0, GRID, RIDGE_Q, -0.5)
+    u_f = float(blend(g, 0.2, 0.0))
+    assert _q_at(u_f) <= -0.5 + 1e-9
+    assert u_f == pytest.approx(0.1)  # the safe set's edge: no larger weight than needed
+    assert _q_at(float(blend(g - 1e-6, 0.2, 0.0))) > -0.5
+
+
+def test_floor_leaves_a_safe_blend_and_an_unsafe_machine_action_alone():
+    assert reachability_floor(0.6, 0.2, 0.0, GRID, RIDGE_Q, -0.5) == 0.6  # blend at 0.12: safe already
+    assert reachability_floor(0.3, 0.05, 0.0, GRID, RIDGE_Q, -0.5) == 0.3  # u_m itself is not safe
+    assert reachability_floor(0.3, math.nan, 0.0, GRID, RIDGE_Q, -0.5) == 0.3
+
+
+@given(st.floats(0.0, 1.0), st.floats(-0.3, 0.3), st.floats(-0.3, 0.3), st.floats(-1.5, 0.5))
+def test_floor_keeps_the_level_wherever_u_m_does(g0, u_m, u_d, level):
+    g = reachability_floor(g0, u_m, u_d, GRID, RIDGE_Q, level)
+    assert g0 <= g <= 1.0
+    if _q_at(u_m) <= level:
+        assert _q_at(float(blend(g, u_m, u_d))) <= level + 1e-9
+    else:
+        assert g == g0
+
+
+def test_with_the_filter_the_command_is_the_nearest_safe_angle():
+    from controller.filter import FilterConfig, LeastRestrictiveFilter, safe_level
+
+    cfg = FilterConfig()
+    f = LeastRestrictiveFilter(cfg)
+    level = safe_level(cfg, RIDGE_Q)
+    u_d = 0.02  # unsafe, left of the ridge
+    u_m = f.step(u_d, GRID, RIDGE_Q).u_m_rad
+    g = reachability_floor(0.1, u_m, u_d, GRID, RIDGE_Q, level)
+    assert float(blend(g, u_m, u_d)) == pytest.approx(u_m, abs=1e-9)

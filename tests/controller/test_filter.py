@@ -67,6 +67,15 @@ def test_no_safe_angle_steers_to_the_envelope_edge_of_the_held_side():
     assert not r.safe and r.side == RIGHT and r.u_m_rad == -B
 
 
+def test_inside_the_cars_the_held_side_is_kept_however_the_other_side_reads():
+    f = LeastRestrictiveFilter(CFG)
+    f.step(-0.01, G, ridge())  # the right
+    unsafe = np.where(G > 0.0, 0.1, 0.9)  # no margin anywhere; the left reads far better than the right
+    r = f.step(0.02, G, unsafe)
+    assert not r.safe and r.side == RIGHT and r.u_m_rad == -B
+    assert LeastRestrictiveFilter(CFG).step(0.02, G, unsafe).side == LEFT  # nothing held: the better side
+
+
 def test_reset_forgets_the_side():
     f = LeastRestrictiveFilter(CFG)
     f.step(-0.01, G, ridge())

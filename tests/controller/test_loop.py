@@ -35,7 +35,7 @@ def deep_merge(base: dict, over: dict) -> dict:
 
 def config(**over: Any):
     base = {"bus": {"interface": "virtual", "channel": "unused"}, "safety": {"modes": {"recovery_ticks": RECOVERY}},
-            "authority": om.PAPER_AUTHORITY}
+            "authority": {**om.PAPER_AUTHORITY, "reachability_floor": False}}  # eqs 8-11 as the paper; the floor: below
     return parse_config(deep_merge(base, over))
 
 
@@ -86,7 +86,37 @@ def reference(values: dict[str, dict[str, float]], p) -> dict[str, float]:
             "s": s}
 
 
-def test_reaches_active_and_matches_the_reference(rig: Rig) -> None:
+def test_reaches_active_and_matches_the_reference(models) -> None:
+    rig = make_rig(models)  # the paper's eq 10 alone (config: no floor)
+    try:
+        _matches_the_reference(rig)
+    finally:
+        rig.close()
+
+
+def test_the_floor_raises_gamma_until_the_blend_is_safe(models) -> None:
+    from controller.authority import reachability_floor
+    from controller.filter import FilterConfig, safe_level
+
+    rig = make_rig(models, authority={"reachability_floor": True})
+    try:
+        rig.vehicle.values["DRIVER_Input"]["delta_d_rad"] = 0.08
+        out = rig.run(RECOVERY + 40)[-1]
+        ref = reference(rig.vehicle.values, rig.ctl.config.authority)
+        bound = min(0.5, 8.0 * (2.8 / max(abs(rig.vehicle.values["INS_Motion"]["vx_mps"]), 2.0) ** 2 + 0.0035))
+        grid = np.linspace(-bound, bound, 41)
+        q = ref["vh"] + om.K_DELTA * (grid - ref["d_opt"]) ** 2
+        level = safe_level(FilterConfig(), q)
+        u_f = out.gamma * out.u_m_rad + (1 - out.gamma) * 0.08
+        assert ref["gamma"] < 0.2 < out.gamma  # this driver angle needs more than eq 10 gives
+        assert out.active and out.gamma >= ref["gamma"] - 2e-5
+        assert float(np.interp(u_f, grid, q)) <= level + 1e-4 or float(np.interp(out.u_m_rad, grid, q)) > level
+        assert out.gamma == pytest.approx(reachability_floor(ref["gamma"], out.u_m_rad, 0.08, grid, q, level), abs=1e-3)
+    finally:
+        rig.close()
+
+
+def _matches_the_reference(rig: Rig) -> None:
     rig.vehicle.values["DRIVER_Input"]["delta_d_rad"] = 0.08
     outs = rig.run(RECOVERY + 40)
     ref = reference(rig.vehicle.values, rig.ctl.config.authority)

@@ -280,3 +280,27 @@ def test_a_calibration_of_another_vh_or_edited_is_refused(models_dir: Path) -> N
     _calibrate(models_dir, {"vh_activation": -4.5, "c_caa": 8.7, "alpha_caa": 0.35})
     (models_dir / "calibration.json").write_text("{}")
     _raises(models_dir, "calibration.json", "calibration.sha256", require_policy=False)
+
+
+def test_the_driver_engagement_is_a_time_on_the_calibrated_scale(models_dir: Path) -> None:
+    from controller.authority import AuthorityParams
+
+    thresholds = {"vh_activation": -4.5, "c_caa": 8.7, "alpha_caa": 0.35}
+    raw = json.loads((models_dir / MANIFEST_NAME).read_text())
+    profile = [{"s_before_cars_boundary": s, "vh": -4.0 * s} for s in (0.0, 0.25, 0.5, 1.0)]
+    cal = {"thresholds": thresholds, "vh_sha256": raw["vh"]["sha256"], "vh_profile": profile}
+    (models_dir / "calibration.json").write_text(json.dumps(cal))
+    from controller.manifest import sha256_file
+
+    raw["calibration"] = {"file": "calibration.json", "sha256": sha256_file(models_dir / "calibration.json")}
+    (models_dir / MANIFEST_NAME).write_text(json.dumps(raw))
+    m = load_models(models_dir, require_policy=False)
+    from controller.authority import engage_threshold
+
+    p = m.authority(AuthorityParams(engage_lag_s=0.1))
+    assert p.vh_time_scale == ((0.0, 0.0), (0.25, -1.0), (0.5, -2.0), (1.0, -4.0))
+    # straight ahead, the escape 0.16 rad away at 0.8 rad/s: 0.2 s ramp + 0.1 s lag = 0.3 s before the CARS
+    assert engage_threshold(p, -0.16, 0.0, 0.8) == pytest.approx(-1.2)
+    assert engage_threshold(p, -0.16, -0.16, 0.8) == pytest.approx(-0.4)  # already steering there: waits longer
+    mine = m.authority(AuthorityParams(qh_driver_engage=-2.0))  # a set threshold wins over the time scale
+    assert mine.vh_time_scale == () and engage_threshold(mine, -0.16, 0.0, 0.8) == -2.0

@@ -47,11 +47,15 @@ from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from controller.can.codec import CanCodec
-from controller.authority import AuthorityParams, InterventionTrigger, allocate, blend
+from controller.authority import (
+    AuthorityParams, InterventionTrigger, allocate, blend, engage_threshold, reachability_floor,
+)
+from controller.filter import FilterConfig, safe_level
 from controller.geometry import POLICY_FEATURES, POSE_FEATURES, QH_FEATURES, VH_FEATURES, h_ellipse, vh_features
 from controller.models import load_models
 from controller.resources import models_dir as default_models_dir
 from controller.safety import FaultFlags, Mode, SafetyConfig, SafetyLayer
+from controller.safety.shield import least_unsafe_index
 from training.sim import vehicle
 from training.sim.driver import ROBUSTNESS_RANGES, DriverModel, DriverParams
 from training.sim.scenario import ScenarioBatch, ScenarioKind, ScenarioParams
@@ -147,6 +151,7 @@ class EnvConfig(BaseModel):
     reward: RewardParams = RewardParams()
     scenario: ScenarioRanges = ScenarioRanges()
     authority: AuthorityParams = AuthorityParams()
+    filter: FilterConfig = FilterConfig()  # its safe level is the blend's reachability floor, as in the loop
     safety: SafetyConfig = SafetyConfig()
 
 
@@ -233,6 +238,7 @@ class _Cars:
         self.vp = vehicle.VehicleParams()
         limits = config.safety.limits
         self.max_angle_rad = limits.max_angle_rad
+        self.max_rate_radps = limits.max_rate_radps
         self._recovery_ticks = config.safety.modes.recovery_ticks
         g = config.safety.shield.grid_points
         half = np.linspace(0.0, 1.0, g // 2 + 1)
@@ -286,6 +292,7 @@ class _Cars:
         self.caa = np.zeros(n)
         self.cai = np.zeros(n)
         self.gamma = np.zeros(n)
+        self.q_rows: list[tuple[F64, F32] | None] = [None] * n  # this tick's Q_h grid rows (the floor's)
         self.intervening = np.zeros(n, dtype=bool)
 
     def _new_layer(self) -> SafetyLayer:
@@ -361,9 +368,14 @@ class _Cars:
                 self.qh_d[i] = rows[i][1][0]
             else:
                 self.qh_d[i] = self.nets.qh(self.feats[i : i + 1], self.u_d[i : i + 1, 0], self.u_d[i : i + 1, 1])[0]
+            self.q_rows[i] = rows.get(i)
+            u_esc = math.nan  # the machine's escape, the least-unsafe grid angle: its reaction time (as the loop)
             if i in rows:
                 q_best[k] = float(rows[i][1][1:].min())
-            self.intervening[i] = self.triggers[i].update(float(self.vh[i]), float(self.qh_d[i]))
+                grid, q = rows[i][0][1:], rows[i][1][1:]
+                u_esc = float(grid[least_unsafe_index(grid, q, float(self.u_d[i, 0]))])
+            q_engage = engage_threshold(self.authority, u_esc, float(self.u_d[i, 0]), self.max_rate_radps)
+            self.intervening[i] = self.triggers[i].update(float(self.vh[i]), float(self.qh_d[i]), q_engage)
         caa, cai, gamma = allocate(self.vh[idx], self.qh_d[idx], self.authority, self.intervening[idx], q_best=q_best)
         self.caa[idx], self.cai[idx], self.gamma[idx] = caa, cai, gamma
 
@@ -384,6 +396,13 @@ class _Cars:
         u_m = a * self.max_angle_rad
         delta_d, torque_d = self.u_d[:, 0].copy(), self.u_d[:, 1].copy()
         gamma = self.gamma.copy()
+        if self.authority.reachability_floor:  # as the loop: the safety layer's part of eq 10
+            for i in np.flatnonzero(self.intervening):
+                row = self.q_rows[i]
+                if row is not None:
+                    grid, q = row[0][1:], row[1][1:]
+                    gamma[i] = reachability_floor(float(gamma[i]), float(u_m[i]), float(delta_d[i]), grid, q,
+                                                  safe_level(self.config.filter, q))  # fmt: skip
         target = np.where(self.intervening, blend(gamma, u_m, delta_d), delta_d)
         applied = self._safety(target, delta_d)
         after = self.perceived  # this tick's angles count once the driver has detected the obstacle
