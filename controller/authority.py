@@ -54,20 +54,13 @@ class AuthorityParams(BaseModel):
         -2.7, le=0.0, allow_inf_nan=True, description="the machine intervenes only while the driver's own action is "
         "not safe by this margin, Q_h(x, u_d) > this (-inf: on V_h alone, as the paper); docs/shared_control.md"
     )
-    engage_lag_s: float = Field(
-        0.1, ge=0.0, le=1.0, description="with a time scale, the driver's action must keep at least the machine's "
-        "reaction time before the learned CARS boundary, |u_escape - u_d| / max_rate (its ramp at the rate limit from "
-        "the driver's angle to its escape, the least-unsafe grid angle) plus this lag: the steer-by-wire's 0.02 s, "
-        "a tick, and the tyres' and yaw's response (docs/shared_control.md)"
-    )
-    cars_lead_s: float = Field(
-        0.0, ge=0.0, le=2.0, description="how long before the physical CARS boundary (the rollout oracle's) the learned "
-        "one lies on the calibration's approach, set by Models.authority: the escape lasts until the physical boundary, "
-        "so the reaction time is counted back from there"
-    )
-    vh_time_scale: tuple[tuple[float, float], ...] = Field(
-        (), description="(seconds before the learned CARS boundary, V_h) pairs from models/calibration.json "
-        "(vh_profile), set by Models.authority; empty: the trigger uses the fixed qh_driver_engage"
+    engage_lead_s: float = Field(
+        0.3, gt=0.0, le=3.0, description="the same condition as a time: the machine engages once the driver's own "
+        "action keeps less than this before the learned CARS boundary, on the calibration's time scale "
+        "(models/calibration.json vh_profile; Models.authority sets qh_driver_engage from it where the configuration "
+        "does not). 0.3 s: the machine's reaction time, its ramp to the envelope's bound at the calibration's 12.5 m/s "
+        "(0.171 rad at 0.8 rad/s = 0.21 s) plus 0.1 s for the steer-by-wire's lag (0.02 s), a tick and the tyres' "
+        "and yaw's response (docs/shared_control.md)"
     )
     reachability_floor: bool = Field(
         True, description="the safety layer's part of eq 10: gamma is raised to the smallest weight whose blend keeps "
@@ -234,19 +227,6 @@ def allocate(vh: ArrayLike, qh_driver: ArrayLike, p: AuthorityParams, intervenin
     return _result(a), _result(i), _result(g)
 
 
-def engage_threshold(p: AuthorityParams, u_escape_rad: float, u_d_rad: float, max_rate_radps: float) -> float:
-    """Q_h(x, u_d) above which the machine must engage now: the V_h of the calibration's approach
-    state the machine's reaction time before the learned CARS boundary (its ramp from the driver's
-    angle to its escape at the rate limit, plus engage_lag_s); qh_driver_engage without a time scale
-    or an escape angle. A driver already steering toward the escape leaves the machine less to
-    do, so it waits longer."""
-    if not p.vh_time_scale or not (math.isfinite(u_escape_rad) and math.isfinite(u_d_rad)):
-        return p.qh_driver_engage
-    lead_s = abs(u_escape_rad - u_d_rad) / max_rate_radps + p.engage_lag_s - p.cars_lead_s  # before the learned one
-    s, v = zip(*p.vh_time_scale)
-    return float(np.interp(lead_s, s, v))
-
-
 def reachability_floor(gamma_value: float, u_m: float, u_d: float, grid_rad: NDArray[np.float64],
                        q_grid: NDArray[np.floating], level: float) -> float:
     """The smallest weight g >= gamma_value whose blend u_d + g (u_m - u_d) (eq 11) keeps Q_h at or
@@ -291,20 +271,18 @@ class InterventionTrigger:
         self._enter = p.vh_activation
         self._leave = p.vh_activation - p.vh_release_margin
         self._q_enter = p.qh_driver_engage
-        self._q_release = p.qh_driver_release  # with qh_driver_engage = -inf: never released by the driver's action
+        self._q_leave = p.qh_driver_engage - p.qh_driver_release  # -inf: never released by the driver's action
         self.intervening = False
 
-    def update(self, vh: float, qh_driver: float = math.nan, q_engage: float | None = None) -> bool:
-        """This tick's decision from this tick's V_h and Q_h(x, u_d) (NaN: unknown, counts as unsafe);
-        q_engage: this tick's driver threshold (`engage_threshold`), default qh_driver_engage."""
-        q_enter = self._q_enter if q_engage is None else q_engage
+    def update(self, vh: float, qh_driver: float = math.nan) -> bool:
+        """This tick's decision from this tick's V_h and Q_h(x, u_d) (NaN: unknown, counts as unsafe)."""
         if not math.isfinite(vh):
             self.intervening = False
         elif self.intervening:
-            released = qh_driver <= q_enter - self._q_release  # False for NaN
+            released = qh_driver <= self._q_leave  # False for NaN
             self.intervening = not (vh < self._leave or released)
         else:
-            unsafe = not qh_driver <= q_enter  # NaN: unsafe
+            unsafe = not qh_driver <= self._q_enter  # NaN: unsafe
             self.intervening = vh > self._enter and unsafe
         return self.intervening
 

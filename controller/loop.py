@@ -25,9 +25,7 @@ from typing import Any, Protocol
 import can
 import numpy as np
 
-from controller.authority import (
-    AuthorityParams, InterventionTrigger, allocate, blend, engage_threshold, reachability_floor,
-)
+from controller.authority import AuthorityParams, InterventionTrigger, allocate, blend, reachability_floor
 from controller.can.codec import CanCodec
 from controller.can.errors import DbcContractError, RxFault
 from controller.can.monitor import InputMonitor
@@ -161,7 +159,6 @@ class Controller:
         # the calibrated thresholds of the loaded networks where the configuration sets none (docs/reachability.md)
         self._authority: AuthorityParams = models.authority(config.authority)
         self._trigger = InterventionTrigger(self._authority)  # the one place the intervention decision lives
-        self._max_rate_radps = config.safety.limits.max_rate_radps  # the machine's ramp sets its reaction time
         self._source = config.models.action_source
         self._filter = LeastRestrictiveFilter(config.filter)
         if self._source == "policy" and models.policy is None:
@@ -391,17 +388,14 @@ class Controller:
             return nan, nan, nan, nan, nan, nan, faults | _MODEL_ERROR
         if not (math.isfinite(vh) and math.isfinite(qh_d)):
             return vh, qh_d, nan, nan, nan, nan, faults | _NONFINITE_OUTPUT
-        # the machine's escape (the least-unsafe grid angle) sets how long it needs to take over
-        u_esc = self._argmin.pick(q, delta_d).target_rad if q is not None else nan
-        q_engage = engage_threshold(self._authority, u_esc, delta_d, self._max_rate_radps)
-        intervening = self._trigger.update(vh, qh_d, q_engage)
+        intervening = self._trigger.update(vh, qh_d)
         q_best = float(q[1:].min()) if q is not None else None
         caa_a, cai_a, gamma_a = allocate(vh, qh_d, self._authority, intervening, q_best=q_best)
         caa, cai, gamma = float(caa_a), float(cai_a), float(gamma_a)
         if not intervening:
             self._filter.reset()
         if self._source == "reachability" or (self._source == "filter" and bound is None):
-            u_m = (u_esc if intervening and q is not None
+            u_m = (self._argmin.pick(q, delta_d).target_rad if intervening and q is not None
                    else delta_d if intervening else nan)  # fmt: skip
         elif self._source == "filter":
             u_m = self._filter.step(delta_d, grid, q[1:]).u_m_rad if intervening else nan
@@ -417,7 +411,7 @@ class Controller:
                 if bound is None:
                     u_m = delta_d  # the safety layer keeps the command inactive at this speed
                 else:
-                    u_m = u_esc
+                    u_m = self._argmin.pick(q, delta_d).target_rad
             self._u_m_prev_rad = u_m
         if intervening and q is not None and self._authority.reachability_floor:
             # the safety layer's part of eq 10: the blend keeps the safe level wherever u_m does

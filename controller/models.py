@@ -148,6 +148,17 @@ class Network:
 CALIBRATED_AUTHORITY = ("vh_activation", "c_caa", "alpha_caa")
 
 
+def vh_seconds_before_cars(profile: list[dict[str, float]], seconds: float) -> float:
+    """V_h of the calibration's approach state `seconds` before the learned CARS boundary
+    (calibration.json vh_profile, linear between its points): a time on the V_h scale."""
+    s = np.array([float(p["s_before_cars_boundary"]) for p in profile])
+    v = np.array([float(p["vh"]) for p in profile])
+    order = np.argsort(s)
+    if not s[order[0]] <= seconds <= s[order[-1]]:
+        raise ValueError(f"{seconds} s lies outside the calibration's profile [{s.min()}, {s.max()}] s")
+    return float(np.interp(seconds, s[order], v[order]))
+
+
 @dataclass(frozen=True)
 class Models:
     directory: Path
@@ -165,14 +176,8 @@ class Models:
         t = self.calibration["thresholds"]
         update = {k: float(t[k]) for k in CALIBRATED_AUTHORITY if k not in params.model_fields_set}
         profile = self.calibration.get("vh_profile")
-        if profile and not {"vh_time_scale", "qh_driver_engage"} & params.model_fields_set:  # a set threshold wins
-            update["vh_time_scale"] = tuple(sorted((float(p["s_before_cars_boundary"]), float(p["vh"])) for p in profile))
-            learned, physical = (self.calibration.get(k) for k in ("cars_boundary_m_before_tip",
-                                                                     "oracle_cars_boundary_m_before_tip"))
-            if "cars_lead_s" not in params.model_fields_set and learned is not None and physical is not None \
-                    and math.isfinite(learned) and math.isfinite(physical):
-                speed = float(self.calibration["reference"]["speed_mps"])
-                update["cars_lead_s"] = max(0.0, (float(learned) - float(physical)) / speed)
+        if profile and "qh_driver_engage" not in params.model_fields_set:  # a set threshold wins
+            update["qh_driver_engage"] = vh_seconds_before_cars(profile, params.engage_lead_s)
         return params.model_validate({**params.model_dump(), **update}) if update else params
 
     def hashes(self) -> dict[str, str]:

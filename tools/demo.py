@@ -192,11 +192,8 @@ def write_report(out_dir: Path, runs: list[DemoRun], config: ControllerConfig, m
         "The engaged share counts ticks with an active command, however little it changed.",
         "",
         f"Machine action: {config.models.action_source} (docs/shared_control.md); intervention while V_h > "
-        f"{models.authority(config.authority).vh_activation:g} and "
-        + (f"the driver's action keeps less than the machine's reaction time (its ramp to the escape + "
-           f"{config.authority.engage_lag_s:g} s) before the learned CARS"
-           if models.authority(config.authority).vh_time_scale
-           else f"Q_h(x, u_d) > {config.authority.qh_driver_engage:g}")
+        f"{models.authority(config.authority).vh_activation:g} and Q_h(x, u_d) > "
+        f"{models.authority(config.authority).qh_driver_engage:g}"
         + "; gamma floored so the blend stays safe wherever u_m is" * config.authority.reachability_floor + ".",
         "",
         f"Networks: {models.directory} (" + ", ".join(f"{k} {v[:12]}" for k, v in models.hashes().items()) + ")"

@@ -24,16 +24,6 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator
 QhBatch = Callable[[NDArray[np.float64]], ArrayLike]
 
 
-def least_unsafe_index(grid_rad: NDArray[np.float64], grid_q: NDArray, target_rad: float) -> int:
-    """Index of the grid angle with the smallest Q_h; ties go to the angle nearest target_rad."""
-    i = int(grid_q.argmin())
-    is_best = grid_q == grid_q[i]
-    if np.count_nonzero(is_best) > 1:  # ties: rare, so looked for only when there are some
-        ties = is_best.nonzero()[0]
-        i = int(ties[np.argmin(np.abs(grid_rad[ties] - target_rad))])
-    return i
-
-
 class ShieldConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True, strict=True)
 
@@ -116,8 +106,14 @@ class CarsShield:
 
     def pick(self, q: NDArray, target_rad: float) -> ShieldResult:
         """least_unsafe on the Q_h of the last `evaluate` (row 0 the target, then the grid)."""
-        i = least_unsafe_index(self._grid, q[1:], target_rad)
-        return ShieldResult(float(self._grid[i]), False, False, float(q[0]), float(q[1 + i]))
+        grid_q = q[1:]
+        i = int(grid_q.argmin())
+        q_best = float(grid_q[i])
+        is_best = grid_q == grid_q[i]
+        if np.count_nonzero(is_best) > 1:  # ties: rare, so looked for only when there are some
+            ties = is_best.nonzero()[0]
+            i = int(ties[np.argmin(np.abs(self._grid[ties] - target_rad))])
+        return ShieldResult(float(self._grid[i]), False, False, float(q[0]), q_best)
 
     def apply(self, target_rad: float, bound_rad: float, q_h: QhBatch) -> ShieldResult:
         """One batched Q_h call; bound_rad is the envelope's angle bound at the current speed."""

@@ -96,3 +96,4 @@ def test_action_moves_smoothly_with_the_state():
     picks = [f.step(0.005, G, ridge(width=w)).u_m_rad for w in np.linspace(0.05, 0.06, 21)]
     steps = np.abs(np.diff(picks))
     assert np.all(steps < 0.002) and picks[-1] > picks[0]
+

@@ -295,12 +295,5 @@ def test_the_driver_engagement_is_a_time_on_the_calibrated_scale(models_dir: Pat
     raw["calibration"] = {"file": "calibration.json", "sha256": sha256_file(models_dir / "calibration.json")}
     (models_dir / MANIFEST_NAME).write_text(json.dumps(raw))
     m = load_models(models_dir, require_policy=False)
-    from controller.authority import engage_threshold
-
-    p = m.authority(AuthorityParams(engage_lag_s=0.1))
-    assert p.vh_time_scale == ((0.0, 0.0), (0.25, -1.0), (0.5, -2.0), (1.0, -4.0))
-    # straight ahead, the escape 0.16 rad away at 0.8 rad/s: 0.2 s ramp + 0.1 s lag = 0.3 s before the CARS
-    assert engage_threshold(p, -0.16, 0.0, 0.8) == pytest.approx(-1.2)
-    assert engage_threshold(p, -0.16, -0.16, 0.8) == pytest.approx(-0.4)  # already steering there: waits longer
-    mine = m.authority(AuthorityParams(qh_driver_engage=-2.0))  # a set threshold wins over the time scale
-    assert mine.vh_time_scale == () and engage_threshold(mine, -0.16, 0.0, 0.8) == -2.0
+    assert m.authority(AuthorityParams(engage_lead_s=0.3)).qh_driver_engage == pytest.approx(-1.2)
+    assert m.authority(AuthorityParams(qh_driver_engage=-2.0)).qh_driver_engage == -2.0  # a set threshold wins

@@ -47,15 +47,12 @@ from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from controller.can.codec import CanCodec
-from controller.authority import (
-    AuthorityParams, InterventionTrigger, allocate, blend, engage_threshold, reachability_floor,
-)
+from controller.authority import AuthorityParams, InterventionTrigger, allocate, blend, reachability_floor
 from controller.filter import FilterConfig, safe_level
 from controller.geometry import POLICY_FEATURES, POSE_FEATURES, QH_FEATURES, VH_FEATURES, h_ellipse, vh_features
 from controller.models import load_models
 from controller.resources import models_dir as default_models_dir
 from controller.safety import FaultFlags, Mode, SafetyConfig, SafetyLayer
-from controller.safety.shield import least_unsafe_index
 from training.sim import vehicle
 from training.sim.driver import ROBUSTNESS_RANGES, DriverModel, DriverParams
 from training.sim.scenario import ScenarioBatch, ScenarioKind, ScenarioParams
@@ -238,7 +235,6 @@ class _Cars:
         self.vp = vehicle.VehicleParams()
         limits = config.safety.limits
         self.max_angle_rad = limits.max_angle_rad
-        self.max_rate_radps = limits.max_rate_radps
         self._recovery_ticks = config.safety.modes.recovery_ticks
         g = config.safety.shield.grid_points
         half = np.linspace(0.0, 1.0, g // 2 + 1)
@@ -369,13 +365,9 @@ class _Cars:
             else:
                 self.qh_d[i] = self.nets.qh(self.feats[i : i + 1], self.u_d[i : i + 1, 0], self.u_d[i : i + 1, 1])[0]
             self.q_rows[i] = rows.get(i)
-            u_esc = math.nan  # the machine's escape, the least-unsafe grid angle: its reaction time (as the loop)
             if i in rows:
                 q_best[k] = float(rows[i][1][1:].min())
-                grid, q = rows[i][0][1:], rows[i][1][1:]
-                u_esc = float(grid[least_unsafe_index(grid, q, float(self.u_d[i, 0]))])
-            q_engage = engage_threshold(self.authority, u_esc, float(self.u_d[i, 0]), self.max_rate_radps)
-            self.intervening[i] = self.triggers[i].update(float(self.vh[i]), float(self.qh_d[i]), q_engage)
+            self.intervening[i] = self.triggers[i].update(float(self.vh[i]), float(self.qh_d[i]))
         caa, cai, gamma = allocate(self.vh[idx], self.qh_d[idx], self.authority, self.intervening[idx], q_best=q_best)
         self.caa[idx], self.cai[idx], self.gamma[idx] = caa, cai, gamma
 
