@@ -61,7 +61,7 @@ def main(args: argparse.Namespace) -> int:
             "cpu_s": _cpu_s() - c0 + sum(r.get("cpu_s", 0.0) for r in rows),
             "load_start": load_start, "load_end": " ".join(f"{x:.2f}" for x in os.getloadavg()),
             "action_sources": list(args.action_source), "models": models.hashes(),
-            "authority": config.authority.model_dump()}  # fmt: skip
+            "authority": models.authority(config.authority).model_dump()}  # as the controller uses it: calibrated  # fmt: skip
     paths = write_tables(args.out, rows, cfg.action_sources, meta)
     if args.plots > 0:
         plot_worst(args.out, rows, cfg.action_sources, config, models, args.duration, k=args.plots)
