@@ -55,12 +55,13 @@ class AuthorityParams(BaseModel):
         "not safe by this margin, Q_h(x, u_d) > this (-inf: on V_h alone, as the paper); docs/shared_control.md"
     )
     engage_lead_s: float = Field(
-        0.3, gt=0.0, le=3.0, description="the same condition as a time: the machine engages once the driver's own "
+        0.65, gt=0.0, le=3.0, description="the same condition as a time: the machine engages once the driver's own "
         "action keeps less than this before the learned CARS boundary, on the calibration's time scale "
         "(models/calibration.json vh_profile; Models.authority sets qh_driver_engage from it where the configuration "
-        "does not). 0.3 s: the machine's reaction time, its ramp to the envelope's bound at the calibration's 12.5 m/s "
-        "(0.171 rad at 0.8 rad/s = 0.21 s) plus 0.1 s for the steer-by-wire's lag (0.02 s), a tick and the tyres' "
-        "and yaw's response (docs/shared_control.md)"
+        "does not). 0.65 s: the machine's own reaction time is 0.3 s (its ramp to the envelope's bound at 12.5 m/s, "
+        "0.21 s, plus 0.1 s lag), but a low-insight driver brakes T_m = 0.3-0.75 s after detection and his braking "
+        "reads safe on Q_h, so the escape must be under way before then; 0.3 s measured 77.8 % against 100 % at "
+        "CAI 0.3 on a tuning sample (docs/shared_control.md)"
     )
     reachability_floor: bool = Field(
         True, description="the safety layer's part of eq 10: gamma is raised to the smallest weight whose blend keeps "
