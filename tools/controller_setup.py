@@ -13,8 +13,8 @@ from controller.manifest import MANIFEST_NAME, ManifestError, load_manifest
 from controller.models import Models, load_models
 
 # The machine action without a shipped policy: the Q_h argmin. Chosen by the harness (success first,
-# then M.N.S.A.D.): on the held-out sample (seed 11, 120 cases) it saved 83.3 % / 90.9 % of the
-# avoidable CAI 0.3 / 0.7 cases against the filter's 61.1 % / 90.9 % (docs/shared_control.md).
+# then M.N.S.A.D.): on the held-out sample (seed 11, 120 cases) it saved 100.0 % / 90.9 % of the
+# avoidable CAI 0.3 / 0.7 cases against the filter's 88.9 % / 90.9 % (docs/shared_control.md).
 DEFAULT_MACHINE_SOURCE = "reachability"
 
 # Required by the schema, never opened by the offline tools.
