@@ -23,6 +23,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "sim": ("tools.vsim.cli", "simulated car on a CAN bus: ECUs, driver model, steer-by-wire, faults, recording"),
     "dataset": ("training.reach.command", "build reachability transition datasets (simulation, CAN logs)"),
     "train-reach": ("training.reach.learn_cli", "learn V_h and Q_h (eqs 3-7) from a transition dataset, export ONNX"),
+    "train-reach-oracle": (
+        "training.reach.supervise",
+        "fit V_h and Q_h to the rollout oracle's graded value (reachability v3), export ONNX",
+    ),
     "validate-reach": (
         "training.reach.validate_cli",
         "validate the learned V_h against a rollout oracle and grid value iteration; write the report",

@@ -164,3 +164,39 @@ def test_a_standing_lead_is_the_static_obstacle():
     static = RolloutOracle(ELLIPSE, PARAMS, config=SMALL).evaluate(states).avoidable
     lead0 = RolloutOracle(ELLIPSE, PARAMS, config=SMALL, lead=LeadMotion(0.0)).evaluate(states).avoidable
     np.testing.assert_array_equal(static, lead0)
+
+
+@pytest.mark.parametrize("lead_speed", [None, 0.0, 7.0, 12.0])
+def test_graded_value_is_positive_exactly_where_the_verdict_is_unavoidable(lead_speed):
+    from training.reach.oracle import LeadMotion
+
+    rng = np.random.default_rng(5)
+    n = 300
+    ob = ELLIPSE if lead_speed is None else Ellipse(5.0, 2.5)
+    x_lo = -26.0 if lead_speed is None else -9.0  # behind a moving lead the unsafe set is thin
+    states = np.column_stack([
+        rng.uniform(x_lo, 9, n), rng.uniform(-8, 8, n) * ob.b_m / 5.0, rng.uniform(-0.3, 0.3, n),
+        rng.choice([9.0, 13.0], n), rng.choice([0.0, 0.3], n), rng.choice([0.0, -0.1], n),
+    ])
+    lead = None if lead_speed is None else LeadMotion(lead_speed)
+    oracle = RolloutOracle(ob, PARAMS, config=SMALL, lead=lead)
+    free = ob.h(states[:, 0], states[:, 1]) < 0.0
+    verdict = oracle.evaluate(states).avoidable
+    value = oracle.value(states)
+    assert 5 < (~verdict & free).sum() and 10 < verdict.sum()  # both sides are sampled
+    np.testing.assert_array_equal(value[free] > 0.0, ~verdict[free])
+    # an upper bound of the reachability value: never below h itself, and bounded by the clip and 1
+    assert np.all(value >= np.maximum(ob.h(states[:, 0], states[:, 1]), -20.0) - 1e-12)
+    assert np.all((value >= -20.0) & (value <= 1.0))
+
+
+def test_graded_value_grows_along_the_approach_and_is_mirror_symmetric():
+    oracle = RolloutOracle(ELLIPSE, PARAMS, config=SMALL)
+    xs = np.arange(-30.0, -8.0, 1.0)
+    line = np.column_stack([xs, np.full_like(xs, 0.5), np.full_like(xs, 0.05), np.full_like(xs, 12.5),
+                            np.full_like(xs, 0.2), np.full_like(xs, 0.05)])
+    mirrored = line * np.array([1, -1, -1, 1, -1, -1])
+    v, vm = oracle.value(line), oracle.value(mirrored)
+    assert np.all(np.diff(v) >= -1e-9)  # closer to the obstacle: never safer
+    assert v[0] < -1.0 < 0.0 < v[-1]
+    np.testing.assert_allclose(v, vm, atol=1e-9)  # the library is left-right symmetric

@@ -52,10 +52,10 @@ class ExportError(RuntimeError):
     """The exported graph does not reproduce the torch network."""
 
 
-def export_onnx(net: nn.Module, features: tuple[str, ...], output_name: str, path: Path) -> float:
+def export_onnx(net: nn.Module, features: tuple[str, ...], output_name: str, path: Path, atol: float = PARITY_ATOL) -> float:
     """Write `net` as ONNX (dynamic batch, opset 17, feature names in the metadata); returns the
     largest |torch - onnxruntime| over PARITY_ROWS in-range samples, and raises ExportError above
-    PARITY_ATOL (float32 cannot promise 1e-5 on the far-out inputs where |V_h| grows large)."""
+    `atol` (float32 cannot promise 1e-5 on the far-out inputs where |V_h| grows large)."""
     net = net.eval()
     example = torch.zeros(2, len(features))
     tmp = path.with_name(path.name + ".tmp")
@@ -70,9 +70,9 @@ def export_onnx(net: nn.Module, features: tuple[str, ...], output_name: str, pat
     onnx.checker.check_model(model)
     onnx.save(model, str(tmp))
     err = parity_error(net, tmp)
-    if not err <= PARITY_ATOL:
+    if not err <= atol:
         tmp.unlink()
-        raise ExportError(f"{path.name}: onnxruntime differs from torch by {err:.3g} > {PARITY_ATOL}")
+        raise ExportError(f"{path.name}: onnxruntime differs from torch by {err:.3g} > {atol}")
     os.replace(tmp, path)
     return err
 

@@ -36,6 +36,14 @@ Batching: the vehicle model is invariant under translation and rotation of the g
 simulated once per manoeuvre from the origin, all of them in one vehicle call per step, and
 every state's trajectory is that canonical one moved to its pose. tests/training/test_oracle.py
 checks this against direct simulation.
+
+Graded value (`RolloutOracle.value`, `graded_values`; used as a training label by supervise.py):
+V_oracle(x) = min over the library of max over the rollout (until it has passed) of max(h, h_clip),
+h(x) itself included, where a manoeuvre that does not escape by the rules above counts at least
+`NO_ESCAPE_VALUE` (> 0). V_oracle > 0 exactly where the binary verdict says unavoidable, and it is
+an upper bound of the true undiscounted reachability value max(h, h_clip) of the vehicle model
+(a restricted policy class). Ellipses with a static or cruising obstacle (per-state semi-axes and
+velocity), so that one set of canonical rollouts serves many obstacles.
 """
 
 from __future__ import annotations
@@ -48,7 +56,11 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from pydantic import BaseModel, ConfigDict, Field
 
-from training.reach.shapes import Obstacle
+from training.reach.shapes import Ellipse, Obstacle
+
+# Value of a manoeuvre that neither passes, stops nor follows by the horizon: above 0 (not an escape)
+# yet small, so that the value stays continuous where such a manoeuvre is the best one.
+NO_ESCAPE_VALUE = 0.05
 
 FAMILIES: tuple[str, ...] = ("coast", "brake", "steer", "counter", "brake_steer", "brake_then", "steer_then")
 
@@ -238,6 +250,25 @@ class RolloutOracle:
         stopped = np.hypot(x[..., 3], x[..., 4]) < self.config.stop_speed_mps
         return pos, stopped
 
+    def value(self, states: ArrayLike, h_clip_min: float = -20.0, stride: int = 1) -> NDArray[np.float64]:
+        """Graded V_oracle [N] of obstacle-frame states [N, 6] (an ellipse, static or a cruising lead)."""
+        if not isinstance(self.obstacle, Ellipse):
+            raise ValueError("the graded value needs an ellipse (per-state semi-axes)")
+        if self.lead is not None and (self.lead.decel_mps2 > 0.0 or self.lead.brake_onset_s > 0.0):
+            raise ValueError("the graded value supports a static or cruising obstacle only")
+        s = np.asarray(states, dtype=np.float64).reshape(-1, 6)
+        out = np.empty(len(s))
+        body, group = np.unique(s[:, 3:6], axis=0, return_inverse=True)
+        group = group.reshape(-1)
+        n = len(s)
+        vo = np.full(n, self.lead.v0_mps if self.lead is not None else 0.0)
+        for k in range(len(body)):
+            pos, stopped = self.canonical(body[k : k + 1])
+            idx = np.flatnonzero(group == k)
+            out[idx] = graded_values(s[idx, :3], np.full(len(idx), self.obstacle.a_m), np.full(len(idx), self.obstacle.b_m),
+                                     vo[idx], pos[0], stopped[0], self.config.dt_s, h_clip_min, stride).value
+        return out
+
     def evaluate(self, states: ArrayLike, progress: bool = False) -> OracleResult:
         s = np.asarray(states, dtype=np.float64)
         if s.ndim != 2 or s.shape[1] != 6:
@@ -296,3 +327,88 @@ class RolloutOracle:
                 wit[sel[hit]] = m0 + np.argmax(success[hit], axis=1)
             open_ = open_[~ok[open_]]
         return ok, wit
+
+
+@dataclass(frozen=True)
+class GradedValues:
+    value: NDArray[np.float64]  # [P] V_oracle
+    witness: NDArray[np.int64]  # [P] library index attaining it
+
+
+def graded_values(poses: ArrayLike, a_m: ArrayLike, b_m: ArrayLike, obstacle_vx_mps: ArrayLike,
+                  pos: NDArray[np.float64], stopped: NDArray[np.bool_], dt_s: float, h_clip_min: float = -20.0,
+                  stride: int = 1) -> GradedValues:
+    """V_oracle for poses [P, 3] with per-pose ellipse (a, b) and obstacle speed along its axis
+    (>= 0, constant), from one body state's canonical rollouts pos [M, T+1, 2], stopped [M].
+    `stride` > 1 checks h every stride-th step only (and the last), for cheaper labels."""
+    p = np.ascontiguousarray(poses, dtype=np.float64).reshape(-1, 3)
+    n = len(p)
+    arrays = [np.ascontiguousarray(np.broadcast_to(np.asarray(v, dtype=np.float64), (n,))) for v in (a_m, b_m, obstacle_vx_mps)]
+    if (arrays[2] < 0.0).any():
+        raise ValueError("obstacle_vx_mps must be >= 0 (an obstacle moving along its axis, away from the car)")
+    out_v, out_w = np.empty(n), np.empty(n, dtype=np.int64)
+    _graded_kernel(p, arrays[0], arrays[1], arrays[2], np.ascontiguousarray(pos), np.ascontiguousarray(stopped),
+                   float(dt_s), float(h_clip_min), int(stride), NO_ESCAPE_VALUE, out_v, out_w)
+    return GradedValues(out_v, out_w)
+
+
+def _kernel():  # numba compiled on first use, so importing the oracle stays cheap
+    from numba import njit
+
+    @njit(cache=True)
+    def kernel(poses, a, b, vo, pos, stopped, dt, h_clip, stride, no_escape, out_v, out_w):  # pragma: no cover
+        m_count, t1 = pos.shape[0], pos.shape[1]
+        hint = 0
+        for i in range(poses.shape[0]):
+            x0, y0 = poses[i, 0], poses[i, 1]
+            c, s = math.cos(poses[i, 2]), math.sin(poses[i, 2])
+            ai, bi, v = a[i], b[i], vo[i]
+            h0 = max(1.0 - (x0 / ai) ** 2 - (y0 / bi) ** 2, h_clip)
+            best, wit = math.inf, -1
+            for jj in range(m_count):
+                m = hint if jj == 0 else (jj - 1 if jj <= hint else jj)  # last pose's best first: a tight bound early
+                run = h0
+                if run >= best:
+                    break  # nothing beats h(x) itself
+                passed = x0 > ai
+                cut = False
+                t = 0
+                px = x0
+                while not passed and t < t1 - 1:
+                    t = min(t + stride, t1 - 1)
+                    px = x0 + c * pos[m, t, 0] - s * pos[m, t, 1] - v * dt * t
+                    if px > ai:
+                        passed = True
+                        break
+                    py = y0 + s * pos[m, t, 0] + c * pos[m, t, 1]
+                    h = 1.0 - (px / ai) ** 2 - (py / bi) ** 2
+                    if h > run:
+                        run = h
+                        if run >= best:
+                            cut = True
+                            break
+                if cut:
+                    continue
+                if not passed:
+                    if v > 0.0:  # behind a moving obstacle at the end, not closing in: following
+                        px_prev = x0 + c * pos[m, t1 - 2, 0] - s * pos[m, t1 - 2, 1] - v * dt * (t1 - 2)
+                        escaped = px < 0.0 and px - px_prev <= 0.0
+                    else:
+                        escaped = stopped[m]
+                    if not escaped:
+                        run = max(run, no_escape)
+                if run < best:
+                    best, wit = run, m
+            hint = max(wit, 0)
+            out_v[i], out_w[i] = best, wit
+
+    return kernel
+
+
+_KERNEL: list[Any] = []
+
+
+def _graded_kernel(*args: Any) -> None:
+    if not _KERNEL:
+        _KERNEL.append(_kernel())
+    _KERNEL[0](*args)

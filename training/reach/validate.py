@@ -202,11 +202,24 @@ class ValidationConfig(BaseModel):
     )
     lead_speeds_mps: tuple[float, ...] = (8.0, 12.5, 16.0)
     lead_mus: tuple[float, ...] = (0.75, 0.85, 0.9)
+    body_rates: tuple[tuple[float, float], ...] = Field(
+        ((-0.4, 0.2), (0.3, -0.1)),
+        description="(vy m/s, r rad/s) of extra static slices (first ellipse, nominal mu, yaw 0, every speed): "
+        "a car already turning or sliding; learned vs oracle only (the grid VI has vy = r = 0)",
+    )
 
 
 PRESETS: dict[str, ValidationConfig] = {
     # what docs/reachability_validation.md is made from: ~10 min on 2 cores
     "full": ValidationConfig(name="full"),
+    # iterating on a model: every slice family and the full oracle, on 1 m slices and a coarse VI grid
+    "medium": ValidationConfig(
+        name="medium",
+        step_m=1.0,
+        library_check=None,
+        figure_speeds_mps=(),
+        grid=ValueGrid(xy_step_m=1.0, yaw_step_rad=0.1, v_levels_mps=tuple(float(v) for v in np.arange(0.0, 16.01, 0.5))),
+    ),
     # a quick look (and the CLI test): coarse grids, a smaller library, no friction sweep
     "small": ValidationConfig(
         name="small",
@@ -250,16 +263,19 @@ class Slice:
     ys_m: NDArray[np.float64]
     mu: float
     obstacle_vx_mps: float = 0.0
+    vy_mps: float = 0.0
+    yaw_rate_radps: float = 0.0
 
     @property
     def shape(self) -> tuple[int, int]:
         return (len(self.xs_m), len(self.ys_m))
 
     def states(self) -> NDArray[np.float64]:
-        """[N, 6] obstacle-frame states [x_rel, y_rel, yaw_rel, vx, vy = 0, r = 0], x-major."""
+        """[N, 6] obstacle-frame states [x_rel, y_rel, yaw_rel, vx, vy, r], x-major."""
         x, y = np.meshgrid(self.xs_m, self.ys_m, indexing="ij")
         n = x.size
-        return np.column_stack([x.ravel(), y.ravel(), np.full(n, self.yaw_rad), np.full(n, self.vx_mps), np.zeros((n, 2))])
+        return np.column_stack([x.ravel(), y.ravel(), np.full(n, self.yaw_rad), np.full(n, self.vx_mps),
+                                np.full(n, self.vy_mps), np.full(n, self.yaw_rate_radps)])
 
     def features(self) -> NDArray[np.float64]:
         """[N, len(VH_FEATURES)] V_h input in VH_FEATURES order: a static obstacle, friction mu."""
@@ -374,6 +390,7 @@ class Validation:
     sensitivity: list[dict[str, Any]]  # learned vs oracle at other frictions, per slice
     moving: list[SliceResult]  # lead-car slices: learned vs oracle (obstacle label names the case and mu)
     by_mu: list[SliceResult]  # yaw-0 static slices at the other frictions: learned vs oracle (label names mu)
+    turning: list[SliceResult]  # static slices with vy, r != 0: learned vs oracle (label names vy, r)
     library_check: list[dict[str, Any]]  # oracle vs the richer check library, per slice
     vi_runs: list[dict[str, Any]]
     oracle_library: dict[str, int]  # family -> count
@@ -433,7 +450,9 @@ def run_validation(
     vi_one: dict[str, GridValue] = {}
     for i, (a, b) in enumerate(config.ellipses_m):
         ob = Ellipse(a, b)
-        vi1, vil = solve(ob, 1.0, None), solve(ob, gamma_l, clip)
+        vi1 = solve(ob, 1.0, None)
+        # undiscounted learner: the clip changes no sign, so its grid VI is the γ = 1 one
+        vil = vi1 if gamma_l >= 1.0 else solve(ob, gamma_l, clip)
         vi_one[ob.label] = vi1
         oracles = {m: RolloutOracle(ob, params, mu=m, config=config.oracle) for m in (mu, *config.mu_sensitivity)}
         todo = [(v, y) for v in config.speeds_mps for y in config.yaws_rad]
@@ -486,6 +505,18 @@ def run_validation(
         moving.append(r)
         log.info("lead_slice", case=case.label, mu=m, vx_mps=vx, iou=round(r.comparisons["learned|oracle"].iou, 4))
 
+    turning: list[SliceResult] = []
+    first = Ellipse(*config.ellipses_m[0])
+    todo_turn = [(v, vy, r) for vy, r in config.body_rates for v in config.speeds_mps]
+    o_turn = RolloutOracle(first, params, mu=mu, config=config.oracle)
+    for vx, vy, yr in tqdm(todo_turn if learned is not None else [], desc="turning slices", disable=not progress, leave=False):
+        sl = Slice(first, vx, 0.0, xs, ys, mu, vy_mps=vy, yaw_rate_radps=yr)
+        unsafe = {"oracle": oracle_unsafe(o_turn, sl.states(), sl.shape), "learned": learned_unsafe(sl)}
+        r = SliceResult(f"{first.label}, vy {vy:g} m/s, r {yr:g} rad/s", vx, 0.0, unsafe)
+        r.comparisons["learned|oracle"] = compare_sets(unsafe["oracle"], unsafe["learned"], sl.free(), xs, ys)
+        turning.append(r)
+        log.info("turning_slice", vy_mps=vy, r_radps=yr, vx_mps=vx, iou=round(r.comparisons["learned|oracle"].iou, 4))
+
     figure: list[FigurePanel] = []
     X, Y = np.meshgrid(xs, ys, indexing="ij")
     figure_shapes = (_t_shape(config), circle(config.circle_radius_m), Ellipse(*config.ellipses_m[0]))
@@ -508,7 +539,7 @@ def run_validation(
     return Validation(
         config=config, mu=mu, gamma_learner=gamma_l, h_clip_min=clip, decision_dt_s=dt,
         learned=learned.description if learned else None, xs_m=xs, ys_m=ys, slices=slices,
-        sensitivity=sensitivity, moving=moving, by_mu=by_mu, library_check=library_check, vi_runs=vi_runs,
+        sensitivity=sensitivity, moving=moving, by_mu=by_mu, turning=turning, library_check=library_check, vi_runs=vi_runs,
         oracle_library=_count(RolloutOracle(Ellipse(*config.ellipses_m[0]), params, mu=mu, config=config.oracle).library(10.0)),
         figure=figure, timings_s=timings,
     )

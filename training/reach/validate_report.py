@@ -20,6 +20,7 @@ REPORT_NAME = "reachability_validation.md"
 METRICS_NAME = "reachability_validation.json"
 FIG2_NAME = "reach_fig2.png"
 MOVING_PNG = "reach_validation_moving.png"
+TURNING_PNG = "reach_validation_turning.png"
 STYLE = {  # method -> (colour, line style, legend)
     "oracle": ("black", "-", "rollout oracle (full vehicle)"),
     "learned": ("tab:red", "--", "learned V_h = 0"),
@@ -80,6 +81,7 @@ def metrics_json(val: Validation) -> dict[str, Any]:
         ],
         "friction_sensitivity": val.sensitivity,
         "moving": [{"case": r.obstacle, "vx_mps": r.vx_mps, **asdict(r.comparisons["learned|oracle"])} for r in val.moving],
+        "turning": [{"case": r.obstacle, "vx_mps": r.vx_mps, **asdict(r.comparisons["learned|oracle"])} for r in val.turning],
         "library_check": val.library_check,
         "grid_vi": val.vi_runs,
         "oracle_library": val.oracle_library,
@@ -345,6 +347,17 @@ def write_report(
             lines.append(f"| {r.obstacle} | {r.vx_mps:g} | {c.n_ref_unsafe} | {_fmt(c.false_safe_rate, True)} | "
                          f"{_fmt(c.false_unsafe_rate, True)} | {c.iou:.2f} | {c.iou_free:.2f} | {c.boundary_p95_m:.2f} |")
         lines += ["", f"![moving]({MOVING_PNG})", ""]
+    if val.turning:
+        lines += ["## Turning or sliding car: learned vs the oracle with vy, r != 0", "",
+                  "Static slices of the first ellipse at the nominal friction, yaw 0, the car's body state already "
+                  "carrying side slip and yaw rate (the grid VI has no such state).", "",
+                  "| case | vx m/s | ref-unsafe (h<0) | false-safe | false-unsafe | IoU | IoU h<0 | P95 m |",
+                  "|---|---|---|---|---|---|---|---|"]
+        for r in val.turning:
+            c = r.comparisons["learned|oracle"]
+            lines.append(f"| {r.obstacle} | {r.vx_mps:g} | {c.n_ref_unsafe} | {_fmt(c.false_safe_rate, True)} | "
+                         f"{_fmt(c.false_unsafe_rate, True)} | {c.iou:.2f} | {c.iou_free:.2f} | {c.boundary_p95_m:.2f} |")
+        lines += ["", f"![turning]({TURNING_PNG})", ""]
     if val.by_mu:
         lines += ["Boundaries at the other frictions (yaw 0):", ""]
         lines += [f"![mu {a:g}x{b:g}](reach_validation_mu_{_slug(Ellipse(a, b).label)}.png)" for a, b in cfg.ellipses_m]
@@ -359,8 +372,8 @@ def write_report(
     lines += [
         "## Limits of this validation",
         "",
-        "- Only slices with vy = r = 0 (steady straight running at the start); states with side slip or yaw rate "
-        "are not covered by the grid VI and not sampled here. The oracle itself takes any state.",
+        "- Slices with side slip or yaw rate (turning table) are compared with the oracle only: the grid VI has "
+        "vy = r = 0.",
         "- The oracle's unsafe set over-approximates the true CARS (finite library, onset now). Where the learned "
         "V_h calls a state safe that the oracle calls unsafe, a cleverer escape may exist; the library-convergence "
         "table bounds how much that matters. Its friction is one value; the networks know no friction.",
@@ -391,6 +404,10 @@ def write_all(val: Validation, out_dir: Path) -> Path:
     plot_rows(val, val.moving, Ellipse(*lead).outline(),
               f"CARS boundaries behind a moving lead (envelope {lead[0]:g} x {lead[1]:g} m), relative frame, yaw 0",
               out_dir / MOVING_PNG)
+    if val.turning:
+        first = Ellipse(*val.config.ellipses_m[0])
+        plot_rows(val, val.turning, first.outline(), f"CARS boundaries with vy, r != 0, {first.label}, yaw 0",
+                  out_dir / TURNING_PNG)
     for a, b in val.config.ellipses_m:
         ob = Ellipse(a, b)
         plot_rows(val, [r for r in val.by_mu if r.obstacle.startswith(ob.label)], ob.outline(),
