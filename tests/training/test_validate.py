@@ -99,6 +99,12 @@ def test_pipeline_catches_a_model_that_ignores_the_dynamics(tiny_run):
     assert c.boundary_p95_m > 2.0
     assert tiny_run.gamma_learner == 0.99 and tiny_run.h_clip_min == -20.0
     assert {r["mu"] for r in tiny_run.sensitivity} == {0.75}
+    # the turning slices (vy, r != 0) run the oracle on the slice's own body state
+    assert [(r.vx_mps, r.obstacle) for r in tiny_run.turning] == [
+        (12.5, "ellipse a=8 m, b=5 m, vy -0.4 m/s, r 0.2 rad/s"), (12.5, "ellipse a=8 m, b=5 m, vy 0.3 m/s, r -0.1 rad/s")]
+    turning = tiny_run.turning[0]
+    assert turning.comparisons["learned|oracle"].false_safe_rate == 1.0  # V = h misses the crescent there too
+    assert not np.array_equal(turning.unsafe["oracle"], tiny_run.slices[0].unsafe["oracle"])  # the body state matters
 
 
 def test_grid_vi_at_gamma_one_agrees_with_the_oracle_on_most_of_a_slice(tiny_run):
@@ -121,9 +127,13 @@ def test_report_files(tiny_run, tmp_path: Path):
     data = json.loads((tmp_path / METRICS_NAME).read_text())
     assert data["goal_met"] is False
     assert data["summary"]["learned|oracle"]["false_safe_worst"] == 1.0
+    assert len(data["turning"]) == 2 and "Turning or sliding car" in text
+    fam = {f["family"]: f for f in data["families"]}
+    assert fam["static ellipse a=8 m, b=5 m, μ 0.85"]["false_safe_worst"] == 1.0
+    assert {"static ellipse a=8 m, b=5 m, μ 0.75", "ellipse a=8 m, b=5 m, vy -0.4 m/s, r 0.2 rad/s"} <= set(fam)
     assert summary(tiny_run)["learned|oracle"]["false_safe_pooled"] == 1.0
     pngs = sorted(p.name for p in tmp_path.glob("*.png"))
-    assert "reach_fig2.png" in pngs and any(p.startswith("reach_validation_ellipse") for p in pngs)
+    assert "reach_fig2.png" in pngs and "reach_validation_turning.png" in pngs and any(p.startswith("reach_validation_ellipse") for p in pngs)
     for p in pngs:
         assert (tmp_path / p).stat().st_size > 10_000
         assert f"({p})" in text

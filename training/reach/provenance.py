@@ -12,7 +12,7 @@ def git_commit(path: Path | None = None) -> dict[str, Any]:
 
     git_dirty says whether tracked files differ from that commit (untracked files are ignored).
     """
-    root = path or Path(__file__).resolve().parents[3]
+    root = path or Path(__file__).resolve().parents[2]  # the repository root (training/reach/provenance.py)
     try:
         head = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True, check=True)
         status = subprocess.run(

@@ -39,8 +39,9 @@ from training.reach.oracle import LeadMotion, LibraryConfig, OracleConfig, Rollo
 from training.reach.shapes import Ellipse, Obstacle, TShape, circle
 
 VhFn = Callable[[NDArray[np.float64]], NDArray[np.float64]]
-GOAL_FALSE_SAFE = 0.02
+GOAL_FALSE_SAFE = 0.01  # issue 10: false-safe <= 1 %, IoU >= 0.9, P95 boundary distance <= 0.5 m on every slice
 GOAL_IOU = 0.90
+GOAL_P95_M = 0.5
 
 
 # ----------------------------------------------------------------------------------------------

@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 
 from training.reach.shapes import Ellipse
-from training.reach.validate import COMPARISONS, GOAL_FALSE_SAFE, GOAL_IOU, Validation
+from training.reach.validate import COMPARISONS, GOAL_FALSE_SAFE, GOAL_IOU, GOAL_P95_M, SetComparison, Validation
 
 REPORT_NAME = "reachability_validation.md"
 METRICS_NAME = "reachability_validation.json"
@@ -61,7 +61,38 @@ def goal_met(val: Validation) -> bool | None:
     s = summary(val).get("learned|oracle")
     if s is None:
         return None
-    return bool(s["false_safe_worst"] <= GOAL_FALSE_SAFE and s["iou_worst"] >= GOAL_IOU)
+    return bool(s["false_safe_worst"] <= GOAL_FALSE_SAFE and s["iou_worst"] >= GOAL_IOU
+                and s["boundary_p95_worst_m"] <= GOAL_P95_M)
+
+
+def families(val: Validation) -> list[dict[str, Any]]:
+    """Learned vs oracle per slice family: static per size at the nominal mu, static at each other mu,
+    each lead case, each turning body state; pooled and worst false-safe, IoU, P95."""
+    groups: dict[str, list[SetComparison]] = {}
+    for sl in val.slices:
+        if "learned|oracle" in sl.comparisons:
+            groups.setdefault(f"static {sl.obstacle}, μ {val.mu:g}", []).append(sl.comparisons["learned|oracle"])
+    for r in val.sensitivity:
+        c = SetComparison(**{k: r[k] for k in SetComparison.__dataclass_fields__})
+        groups.setdefault(f"static {r['obstacle']}, μ {r['mu']:g}", []).append(c)
+    for r in val.moving:  # one family per lead case, all frictions and speeds
+        groups.setdefault(r.obstacle.rsplit(", μ", 1)[0], []).append(r.comparisons["learned|oracle"])
+    for r in val.turning:
+        groups.setdefault(r.obstacle, []).append(r.comparisons["learned|oracle"])
+    out = []
+    for name, cs in groups.items():
+        n_ru = sum(c.n_ref_unsafe for c in cs)
+        out.append({
+            "family": name, "slices": len(cs), "n_ref_unsafe": n_ru,
+            "false_safe_pooled": sum(c.n_false_safe for c in cs) / n_ru if n_ru else math.nan,
+            "false_safe_worst": _nanmax([c.false_safe_rate for c in cs]),
+            "false_unsafe_worst": _nanmax([c.false_unsafe_rate for c in cs]),
+            "iou_mean": float(np.mean([c.iou for c in cs])), "iou_worst": float(np.min([c.iou for c in cs])),
+            "iou_free_mean": float(np.mean([c.iou_free for c in cs])),
+            "p95_median_m": float(np.median([c.boundary_p95_m for c in cs])),
+            "p95_worst_m": float(np.max([c.boundary_p95_m for c in cs])),
+        })
+    return out
 
 
 def metrics_json(val: Validation) -> dict[str, Any]:
@@ -74,6 +105,7 @@ def metrics_json(val: Validation) -> dict[str, Any]:
         "learned": val.learned,
         "goal_met": goal_met(val),
         "summary": summary(val),
+        "families": families(val),
         "slices": [
             {"obstacle": s.obstacle, "vx_mps": s.vx_mps, "yaw_rad": s.yaw_rad,
              "comparisons": {k: asdict(c) for k, c in s.comparisons.items()}}
@@ -277,7 +309,8 @@ def write_report(
         "outside the obstacle, i.e. the crescent in front of it where the verdict matters: much stricter.",
         "- **P95** = 95th percentile of the nearest-point distances between the two boundaries, both directions pooled.",
         "",
-        f"Goal (learned vs oracle, every slice): false-safe ≤ {100 * GOAL_FALSE_SAFE:g}% and IoU ≥ {GOAL_IOU:g}.",
+        f"Goal (learned vs oracle, every slice): false-safe ≤ {100 * GOAL_FALSE_SAFE:g}%, IoU ≥ {GOAL_IOU:g} and "
+        f"P95 ≤ {GOAL_P95_M:g} m.",
         "",
         "## Summary",
         "",
@@ -295,8 +328,20 @@ def write_report(
     met = goal_met(val)
     if met is not None:
         m = s["learned|oracle"]
-        lines += ["", f"**Goal {'met' if met else 'not met'}**: worst false-safe {_fmt(m['false_safe_worst'], True)} "
-                  f"(goal ≤ {100 * GOAL_FALSE_SAFE:g}%), worst IoU {_fmt(m['iou_worst'])} (goal ≥ {GOAL_IOU:g})."]
+        lines += ["", f"**Goal {'met' if met else 'not met'}** (the slices above at μ {val.mu:g}): worst false-safe "
+                  f"{_fmt(m['false_safe_worst'], True)} (goal ≤ {100 * GOAL_FALSE_SAFE:g}%), worst IoU "
+                  f"{_fmt(m['iou_worst'])} (goal ≥ {GOAL_IOU:g}), worst P95 {_fmt(m['boundary_p95_worst_m'])} m "
+                  f"(goal ≤ {GOAL_P95_M:g} m)."]
+    fam = families(val)
+    if fam:
+        lines += ["", "### Learned vs oracle per slice family", "",
+                  "| family | slices | ref-unsafe (h<0) | false-safe pooled / worst | false-unsafe worst | IoU mean / worst "
+                  "| IoU h<0 mean | P95 median / worst |", "|---|---|---|---|---|---|---|---|"]
+        for f in fam:
+            lines.append(f"| {f['family']} | {f['slices']} | {f['n_ref_unsafe']} | {_fmt(f['false_safe_pooled'], True)} / "
+                         f"{_fmt(f['false_safe_worst'], True)} | {_fmt(f['false_unsafe_worst'], True)} | "
+                         f"{_fmt(f['iou_mean'])} / {_fmt(f['iou_worst'])} | {_fmt(f['iou_free_mean'])} | "
+                         f"{_fmt(f['p95_median_m'])} / {_fmt(f['p95_worst_m'])} m |")
     lines += ["", "## Per slice", ""]
     for pred, ref, what in COMPARISONS:
         key = f"{pred}|{ref}"
