@@ -96,11 +96,6 @@ class FitConfig(BaseModel):
     boundary_scale: float = Field(0.5, gt=0.0)
     unsafe_weight: float = Field(2.0, ge=1.0, description="weight of an under-estimate of a positive label (false safe)")
     val_fraction: float = Field(0.03, gt=0.0, lt=0.5)
-    margin_quantile: float | None = Field(
-        0.99, gt=0.5, lt=1.0, description="after the fit, the output is raised by this quantile of (label - prediction) "
-        "over held-out rows just inside the CARS (0 < label < margin_band), so that at most 1 - q of them read safe; "
-        "None: no margin")
-    margin_band: float = Field(0.5, gt=0.0)
 
 
 class SuperviseConfig(BaseModel):
@@ -277,26 +272,14 @@ def regress(net: Any, x: NDArray[np.float64], y: NDArray[np.float64], steps: int
     with torch.no_grad():
         pv = torch.cat([net(xt[torch.as_tensor(val[i : i + 65536])])[:, 0] for i in range(0, n_val, 65536)]).numpy()
     yv = y[val]
-    margin = 0.0
-    # the margin from one half of the held-out rows (not the validation slices: the fit's own error just
-    # inside the boundary), the metrics below from the other half
-    first = (np.arange(n_val) % 2 == 0) & (yv > 0.0) & (yv < fit.margin_band)
-    if fit.margin_quantile is not None and first.any():
-        margin = max(0.0, float(np.quantile(yv[first] - pv[first], fit.margin_quantile)))
-        with torch.no_grad():
-            for m in net.heads if hasattr(net, "heads") else [net]:
-                m.out_offset += margin
-    second = np.arange(n_val) % 2 == 1
-    yv, pv = yv[second], pv[second] + margin
     near = np.abs(yv) < 1.0
     return {
-        f"{label}_margin": margin,
         f"{label}_val_mse": float(np.mean((pv - yv) ** 2)),
         f"{label}_val_mae_near_boundary": float(np.mean(np.abs(pv - yv)[near])) if near.any() else math.nan,
         f"{label}_val_sign_agreement": float(np.mean((pv > 0) == (yv > 0))),
         f"{label}_val_false_safe": float(np.mean(pv[yv > 0] <= 0)) if (yv > 0).any() else math.nan,
         f"{label}_val_false_unsafe": float(np.mean(pv[yv <= 0] > 0)) if (yv <= 0).any() else math.nan,
-        f"{label}_val_rows": float(len(yv)),
+        f"{label}_val_rows": float(n_val),
     }
 
 
