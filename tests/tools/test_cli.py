@@ -32,6 +32,7 @@ CASES: dict[str, tuple[list[str], str | None]] = {
     "sim": (["--clock", "virtual", "--interface", "virtual", "--channel", "t", "--duration", "0.1", "--quiet"], "sim"),
     "dataset": (["generate", "--out", "ds", "--episodes", "1", "--workers", "1", "--no-progress"], "sim"),
     "train-reach": (["--dataset", "ds"], "train"),
+    "train-reach-oracle": (["--out", "m3", "--workers", "1"], "train"),
     "validate-reach": (["--out", "v", "--quiet"], "sim"),
     "demo": (["--out", "demo"], "sim"),
     "calibrate": (["--models", "m", "--no-deploy"], "sim"),  # m: a copy of the shipped models (below)

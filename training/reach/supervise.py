@@ -405,6 +405,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
+    import torch  # noqa: F401  (a missing [train] extra is named before the labelling starts)
+
     raw: dict[str, Any] = json.loads(args.config.read_text()) if args.config else {}
     if args.seed is not None:
         raw["seed"] = args.seed
