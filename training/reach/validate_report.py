@@ -14,12 +14,13 @@ from typing import Any
 import numpy as np
 
 from training.reach.shapes import Ellipse
-from training.reach.validate import COMPARISONS, GOAL_FALSE_SAFE, GOAL_IOU, Validation
+from training.reach.validate import COMPARISONS, GOAL_FALSE_SAFE, GOAL_IOU, GOAL_P95_M, SetComparison, Validation
 
 REPORT_NAME = "reachability_validation.md"
 METRICS_NAME = "reachability_validation.json"
 FIG2_NAME = "reach_fig2.png"
 MOVING_PNG = "reach_validation_moving.png"
+TURNING_PNG = "reach_validation_turning.png"
 STYLE = {  # method -> (colour, line style, legend)
     "oracle": ("black", "-", "rollout oracle (full vehicle)"),
     "learned": ("tab:red", "--", "learned V_h = 0"),
@@ -60,7 +61,38 @@ def goal_met(val: Validation) -> bool | None:
     s = summary(val).get("learned|oracle")
     if s is None:
         return None
-    return bool(s["false_safe_worst"] <= GOAL_FALSE_SAFE and s["iou_worst"] >= GOAL_IOU)
+    return bool(s["false_safe_worst"] <= GOAL_FALSE_SAFE and s["iou_worst"] >= GOAL_IOU
+                and s["boundary_p95_worst_m"] <= GOAL_P95_M)
+
+
+def families(val: Validation) -> list[dict[str, Any]]:
+    """Learned vs oracle per slice family: static per size at the nominal mu, static at each other mu,
+    each lead case, each turning body state; pooled and worst false-safe, IoU, P95."""
+    groups: dict[str, list[SetComparison]] = {}
+    for sl in val.slices:
+        if "learned|oracle" in sl.comparisons:
+            groups.setdefault(f"static {sl.obstacle}, μ {val.mu:g}", []).append(sl.comparisons["learned|oracle"])
+    for r in val.sensitivity:
+        c = SetComparison(**{k: r[k] for k in SetComparison.__dataclass_fields__})
+        groups.setdefault(f"static {r['obstacle']}, μ {r['mu']:g}", []).append(c)
+    for r in val.moving:  # one family per lead case, all frictions and speeds
+        groups.setdefault(r.obstacle.rsplit(", μ", 1)[0], []).append(r.comparisons["learned|oracle"])
+    for r in val.turning:
+        groups.setdefault(r.obstacle, []).append(r.comparisons["learned|oracle"])
+    out = []
+    for name, cs in groups.items():
+        n_ru = sum(c.n_ref_unsafe for c in cs)
+        out.append({
+            "family": name, "slices": len(cs), "n_ref_unsafe": n_ru,
+            "false_safe_pooled": sum(c.n_false_safe for c in cs) / n_ru if n_ru else math.nan,
+            "false_safe_worst": _nanmax([c.false_safe_rate for c in cs]),
+            "false_unsafe_worst": _nanmax([c.false_unsafe_rate for c in cs]),
+            "iou_mean": float(np.mean([c.iou for c in cs])), "iou_worst": float(np.min([c.iou for c in cs])),
+            "iou_free_mean": float(np.mean([c.iou_free for c in cs])),
+            "p95_median_m": float(np.median([c.boundary_p95_m for c in cs])),
+            "p95_worst_m": float(np.max([c.boundary_p95_m for c in cs])),
+        })
+    return out
 
 
 def metrics_json(val: Validation) -> dict[str, Any]:
@@ -73,6 +105,7 @@ def metrics_json(val: Validation) -> dict[str, Any]:
         "learned": val.learned,
         "goal_met": goal_met(val),
         "summary": summary(val),
+        "families": families(val),
         "slices": [
             {"obstacle": s.obstacle, "vx_mps": s.vx_mps, "yaw_rad": s.yaw_rad,
              "comparisons": {k: asdict(c) for k, c in s.comparisons.items()}}
@@ -80,6 +113,7 @@ def metrics_json(val: Validation) -> dict[str, Any]:
         ],
         "friction_sensitivity": val.sensitivity,
         "moving": [{"case": r.obstacle, "vx_mps": r.vx_mps, **asdict(r.comparisons["learned|oracle"])} for r in val.moving],
+        "turning": [{"case": r.obstacle, "vx_mps": r.vx_mps, **asdict(r.comparisons["learned|oracle"])} for r in val.turning],
         "library_check": val.library_check,
         "grid_vi": val.vi_runs,
         "oracle_library": val.oracle_library,
@@ -275,7 +309,8 @@ def write_report(
         "outside the obstacle, i.e. the crescent in front of it where the verdict matters: much stricter.",
         "- **P95** = 95th percentile of the nearest-point distances between the two boundaries, both directions pooled.",
         "",
-        f"Goal (learned vs oracle, every slice): false-safe ≤ {100 * GOAL_FALSE_SAFE:g}% and IoU ≥ {GOAL_IOU:g}.",
+        f"Goal (learned vs oracle, every slice): false-safe ≤ {100 * GOAL_FALSE_SAFE:g}%, IoU ≥ {GOAL_IOU:g} and "
+        f"P95 ≤ {GOAL_P95_M:g} m.",
         "",
         "## Summary",
         "",
@@ -293,8 +328,20 @@ def write_report(
     met = goal_met(val)
     if met is not None:
         m = s["learned|oracle"]
-        lines += ["", f"**Goal {'met' if met else 'not met'}**: worst false-safe {_fmt(m['false_safe_worst'], True)} "
-                  f"(goal ≤ {100 * GOAL_FALSE_SAFE:g}%), worst IoU {_fmt(m['iou_worst'])} (goal ≥ {GOAL_IOU:g})."]
+        lines += ["", f"**Goal {'met' if met else 'not met'}** (the slices above at μ {val.mu:g}): worst false-safe "
+                  f"{_fmt(m['false_safe_worst'], True)} (goal ≤ {100 * GOAL_FALSE_SAFE:g}%), worst IoU "
+                  f"{_fmt(m['iou_worst'])} (goal ≥ {GOAL_IOU:g}), worst P95 {_fmt(m['boundary_p95_worst_m'])} m "
+                  f"(goal ≤ {GOAL_P95_M:g} m)."]
+    fam = families(val)
+    if fam:
+        lines += ["", "### Learned vs oracle per slice family", "",
+                  "| family | slices | ref-unsafe (h<0) | false-safe pooled / worst | false-unsafe worst | IoU mean / worst "
+                  "| IoU h<0 mean | P95 median / worst |", "|---|---|---|---|---|---|---|---|"]
+        for f in fam:
+            lines.append(f"| {f['family']} | {f['slices']} | {f['n_ref_unsafe']} | {_fmt(f['false_safe_pooled'], True)} / "
+                         f"{_fmt(f['false_safe_worst'], True)} | {_fmt(f['false_unsafe_worst'], True)} | "
+                         f"{_fmt(f['iou_mean'])} / {_fmt(f['iou_worst'])} | {_fmt(f['iou_free_mean'])} | "
+                         f"{_fmt(f['p95_median_m'])} / {_fmt(f['p95_worst_m'])} m |")
     lines += ["", "## Per slice", ""]
     for pred, ref, what in COMPARISONS:
         key = f"{pred}|{ref}"
@@ -345,6 +392,17 @@ def write_report(
             lines.append(f"| {r.obstacle} | {r.vx_mps:g} | {c.n_ref_unsafe} | {_fmt(c.false_safe_rate, True)} | "
                          f"{_fmt(c.false_unsafe_rate, True)} | {c.iou:.2f} | {c.iou_free:.2f} | {c.boundary_p95_m:.2f} |")
         lines += ["", f"![moving]({MOVING_PNG})", ""]
+    if val.turning:
+        lines += ["## Turning or sliding car: learned vs the oracle with vy, r != 0", "",
+                  "Static slices of the first ellipse at the nominal friction, yaw 0, the car's body state already "
+                  "carrying side slip and yaw rate (the grid VI has no such state).", "",
+                  "| case | vx m/s | ref-unsafe (h<0) | false-safe | false-unsafe | IoU | IoU h<0 | P95 m |",
+                  "|---|---|---|---|---|---|---|---|"]
+        for r in val.turning:
+            c = r.comparisons["learned|oracle"]
+            lines.append(f"| {r.obstacle} | {r.vx_mps:g} | {c.n_ref_unsafe} | {_fmt(c.false_safe_rate, True)} | "
+                         f"{_fmt(c.false_unsafe_rate, True)} | {c.iou:.2f} | {c.iou_free:.2f} | {c.boundary_p95_m:.2f} |")
+        lines += ["", f"![turning]({TURNING_PNG})", ""]
     if val.by_mu:
         lines += ["Boundaries at the other frictions (yaw 0):", ""]
         lines += [f"![mu {a:g}x{b:g}](reach_validation_mu_{_slug(Ellipse(a, b).label)}.png)" for a, b in cfg.ellipses_m]
@@ -359,8 +417,8 @@ def write_report(
     lines += [
         "## Limits of this validation",
         "",
-        "- Only slices with vy = r = 0 (steady straight running at the start); states with side slip or yaw rate "
-        "are not covered by the grid VI and not sampled here. The oracle itself takes any state.",
+        "- Slices with side slip or yaw rate (turning table) are compared with the oracle only: the grid VI has "
+        "vy = r = 0.",
         "- The oracle's unsafe set over-approximates the true CARS (finite library, onset now). Where the learned "
         "V_h calls a state safe that the oracle calls unsafe, a cleverer escape may exist; the library-convergence "
         "table bounds how much that matters. Its friction is one value; the networks know no friction.",
@@ -391,6 +449,10 @@ def write_all(val: Validation, out_dir: Path) -> Path:
     plot_rows(val, val.moving, Ellipse(*lead).outline(),
               f"CARS boundaries behind a moving lead (envelope {lead[0]:g} x {lead[1]:g} m), relative frame, yaw 0",
               out_dir / MOVING_PNG)
+    if val.turning:
+        first = Ellipse(*val.config.ellipses_m[0])
+        plot_rows(val, val.turning, first.outline(), f"CARS boundaries with vy, r != 0, {first.label}, yaw 0",
+                  out_dir / TURNING_PNG)
     for a, b in val.config.ellipses_m:
         ob = Ellipse(a, b)
         plot_rows(val, [r for r in val.by_mu if r.obstacle.startswith(ob.label)], ob.outline(),
