@@ -11,6 +11,7 @@ from training.sim.driver import (
     DriverParams,
     Obstacle,
     Phase,
+    course_meets_envelope,
     envelope_scale,
     tangent_preview,
 )
@@ -169,6 +170,40 @@ def test_phases_switch_once_at_perception_and_at_the_widest_point():
     x[0, :2] = [25.0, 6.0]  # back before the centre: no way back
     out = d.step(x, obs, [True], [0.5])
     assert out.phase[0] == Phase.RECOVERY and np.isnan(out.lambda_[0])
+
+
+def test_course_meets_envelope_looks_along_the_heading_line_ahead():
+    a, b = 8.0, 5.0
+    x = np.array([-30.0, -30.0, -30.0, -30.0, 20.0, 1.0, -30.0])
+    y = np.array([0.0, 4.9, 5.1, -12.0, 0.0, 1.0, -12.0])
+    yaw = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, np.arctan2(12.0, 30.0)])
+    meets = course_meets_envelope(x, y, yaw, a, b)
+    # on the axis; just inside / just outside the semi-axis; far beside; behind it going away;
+    # inside it; far beside but heading at its centre
+    assert meets.tolist() == [True, True, False, False, False, True, True]
+
+
+def test_an_obstacle_off_the_drivers_course_leaves_him_in_his_lane():
+    """Seen 12 m beside the lane (beyond lambda_max * b = 8 m), the obstacle does not start the
+    evasion: no phase change, no steering towards it, no braking; one on the course does."""
+    obs = Obstacle(np.array([[40.0, -12.0], [40.0, 0.0]]), np.zeros(2), np.full(2, 8.0), np.full(2, 5.0))
+    d, x = make([DriverParams(t_m_s=0.0, **LINEAR)] * 2, n=2, vh=-2.0)
+    out = d.step(x, obs, np.ones(2, bool), np.full(2, 0.3))
+    assert out.phase.tolist() == [Phase.CRUISE, Phase.COLLISION]
+    assert out.theta_rad[0] == 0.0 and out.v_target_mps[0] == 12.5
+    assert out.theta_rad[1] > 0.0 and out.v_target_mps[1] == 0.0  # left, and braking (V_h above -3)
+
+
+def test_evading_he_never_steers_towards_the_obstacle_beyond_his_lane():
+    """A low-insight driver (small lambda) beside an obstacle that his course meets: eqs 13-15's
+    tangent to the small envelope lies on the obstacle's side of him; he keeps his lane instead."""
+    obs = Obstacle(np.array([[20.0, -6.0]]), np.zeros(1), np.array([8.0]), np.array([5.0]))
+    d, x = make(DriverParams(t_m_s=0.0, lambda_min=0.5, k_lambda=1.0, **LINEAR), vh=-10.0)
+    out = d.step(x, obs, [True], [0.3])  # lambda = 1 * 0.3 / 10 -> lambda_min 0.5
+    assert out.phase[0] == Phase.COLLISION
+    raw = tangent_preview(-20.0, 6.0, 0.0, 8.0, 5.0, 0.5, 1.0, -1.0)
+    assert raw < 0.0  # the paper's preview would turn him right, towards the obstacle
+    assert out.theta_rad[0] == 0.0  # the lane preview: straight on
 
 
 def test_side_is_the_one_the_car_is_on_else_the_preferred_one():

@@ -318,8 +318,12 @@ class DriverModel:
         x_rel, y_rel, yaw_rel = feats[:, 0], feats[:, 1], feats[:, 2]
         vh = np.where(seen, np.asarray(self.vh_fn(feats), dtype=np.float64), np.nan)
 
-        # Phase switches (latched).
-        start = seen & (self.phase == _CRUISE)
+        # Phase switches (latched). The driver evades only an obstacle his course meets: his
+        # heading line in the obstacle frame crosses the ellipse scaled by lambda_max, the largest
+        # envelope he keeps. One seen far off his path he drives past in his lane (CRUISE), until
+        # his course meets it.
+        on_course = course_meets_envelope(x_rel, y_rel, yaw_rel, c.lambda_max * obstacle.a_m, c.lambda_max * obstacle.b_m)
+        start = seen & (self.phase == _CRUISE) & on_course
         if start.any():
             self.phase[start] = _COLLISION
             self._approach[start] = np.where(x_rel[start] > 0.0, 1.0, -1.0)
@@ -335,7 +339,14 @@ class DriverModel:
 
         lam = envelope_scale(cai_arr, vh, c.k_lambda, c.lambda_min, c.lambda_max)
         theta_c = tangent_preview(x_rel, y_rel, yaw_rel, obstacle.a_m, obstacle.b_m, lam, self._side, self._approach)
-        theta = np.where(colliding, theta_c, self._lane_preview(x)) + c.sigma_rad * self._next_noise()
+        theta_lane = self._lane_preview(x)
+        # Evading, he never steers towards the obstacle beyond what keeping his lane would: of the
+        # tangent preview and the lane preview, the one further to the avoidance side. A small
+        # lambda's tangent point lies on the obstacle's side of a car already clear of it (eqs 13-15
+        # would draw him into an obstacle beside his lane); on the path the tangent is the further.
+        car_side = self._side * np.where(np.cos(yaw_rel) < 0.0, -1.0, 1.0)  # +1: to the car's left
+        theta_c = car_side * np.maximum(car_side * theta_c, car_side * theta_lane)
+        theta = np.where(colliding, theta_c, theta_lane) + c.sigma_rad * self._next_noise()
         v_td = np.where(cruising, self._v_ori, np.where(vh <= c.vh_brake, c.alpha_vd * self._v_ori * cai_arr, 0.0))
 
         theta_p, v_target = self._delay(theta, v_td)
@@ -422,6 +433,19 @@ def envelope_scale(cai: ArrayLike, vh: ArrayLike, k_lambda: ArrayLike, lam_min: 
     safe = v < 0.0
     ratio = np.asarray(k_lambda) * np.asarray(cai) / np.where(safe, -v, 1.0)
     return np.where(safe, np.minimum(np.maximum(ratio, lo), hi), hi)
+
+
+def course_meets_envelope(x_rel: ArrayLike, y_rel: ArrayLike, yaw_rel: ArrayLike, a_m: ArrayLike,
+                          b_m: ArrayLike) -> NDArray[np.bool_]:
+    """Whether the car's heading line ahead (obstacle frame) enters the ellipse with semi-axes
+    a_m, b_m, or the car is inside it: min over s >= 0 of the ellipse's quadratic along the ray."""
+    x = np.asarray(x_rel, dtype=np.float64) / np.asarray(a_m, dtype=np.float64)
+    y = np.asarray(y_rel, dtype=np.float64) / np.asarray(b_m, dtype=np.float64)
+    dx = np.cos(yaw_rel) / np.asarray(a_m, dtype=np.float64)
+    dy = np.sin(yaw_rel) / np.asarray(b_m, dtype=np.float64)
+    quad = dx * dx + dy * dy  # > 0: a and b are finite
+    s = np.maximum(0.0, -(x * dx + y * dy) / quad)
+    return (x + s * dx) ** 2 + (y + s * dy) ** 2 <= 1.0
 
 
 def tangent_preview(
