@@ -187,16 +187,22 @@ def test_faults_and_mode_changes_are_logged_rate_limited_without_per_tick_record
 # -- the service as a process -------------------------------------------------------------
 
 _CHILD = r"""
-import json, sys, threading, can
+import json, pathlib, sys, threading, can
+from controller.can import CanCodec
 from tools import cli
-channel, out = sys.argv[1], sys.argv[2]
+channel, out, ticked, ticks = sys.argv[1], sys.argv[2], pathlib.Path(sys.argv[4]), int(sys.argv[5])
+command_id = CanCodec().spec("REACHSTEER_Command").frame_id
 listener = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
 frames, done = [], threading.Event()
 def pump():
+    commands = 0
     while not done.is_set():
         m = listener.recv(0.02)
         if m is not None:
             frames.append([m.arbitration_id, m.is_extended_id, list(m.data)])
+            commands += m.arbitration_id == command_id
+            if commands == ticks:  # one command per tick: the loop has ticked this often
+                ticked.touch()
 t = threading.Thread(target=pump, daemon=True)
 t.start()
 rc = cli.main(["run", "--config", sys.argv[3]])
@@ -218,14 +224,18 @@ def test_the_service_process_notifies_systemd_and_stops_with_an_inactive_frame(t
     rx.settimeout(30.0)
     env = dict(os.environ, NOTIFY_SOCKET=str(notify), WATCHDOG_USEC="100000", PYTHONPATH=str(REPO))
     env.pop("WATCHDOG_PID", None)
-    frames_file = tmp_path / "frames.json"
-    proc = subprocess.Popen([sys.executable, "-c", _CHILD, "svc-proc", str(frames_file), str(cfg)],
+    frames_file, ticked = tmp_path / "frames.json", tmp_path / "ticked"
+    proc = subprocess.Popen([sys.executable, "-c", _CHILD, "svc-proc", str(frames_file), str(cfg), str(ticked), "25"],
                             cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         assert rx.recv(256).startswith(b"READY=1")
         assert rx.recv(256) == b"WATCHDOG=1"
         assert rx.recv(256) == b"WATCHDOG=1"  # keeps coming from the loop
-        time.sleep(0.2)
+        # stop once the loop has sent 25 commands (a tick each), however slow the host: not after a fixed time
+        deadline = time.monotonic() + 30.0
+        while not ticked.exists() and time.monotonic() < deadline and proc.poll() is None:
+            time.sleep(0.01)
+        assert ticked.exists(), "the loop did not tick 25 times within 30 s"
         proc.send_signal(signal.SIGTERM)
         out, err = proc.communicate(timeout=30)
     finally:

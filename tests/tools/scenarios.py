@@ -22,7 +22,9 @@ from typing import Any
 import numpy as np
 import pytest
 
+from controller.can import CanCodec, MonitorConfig
 from controller.geometry import POLICY_FEATURES, POSE_FEATURES
+from controller.loop import REQUIRED_INPUTS
 from controller.manifest import load_manifest
 from controller.safety import INFORMATIONAL, FaultFlags, Mode
 from controller.safety.limits import SteerLimitsConfig
@@ -146,6 +148,49 @@ _REAL = 0xFFFF & ~int(INFORMATIONAL)
 _STALL_BITS = int(FaultFlags.DEADLINE_OVERRUN | FaultFlags.INPUT_TIMEOUT)  # all a host stall can cause
 _TIMEOUT = int(FaultFlags.INPUT_TIMEOUT)
 
+# The checks leave the start-up out: until then the controller is in FAULT for want of inputs.
+STARTUP_S = 0.5
+# What the start-up FAULT carries (controller/loop.py, safety/layer.py): no inputs yet (INPUT_TIMEOUT),
+# no measured angle or speed yet (INPUT_INVALID: NaN), the axle's INIT (ACTUATOR_FAULT), a late tick.
+_STARTUP_BITS = int(FaultFlags.INPUT_TIMEOUT | FaultFlags.INPUT_INVALID | FaultFlags.ACTUATOR_FAULT
+                    | FaultFlags.DEADLINE_OVERRUN)  # fmt: skip
+# From a late tick or a stall in the start-up to its end at most: every input valid again (the
+# monitor's recovery_frames of the slowest required input, OPERATOR_Arming at 100 ms), then the
+# recovery ticks, then a tick for the status to reach the simulator and one of margin.
+STARTUP_RESTART_S = (MonitorConfig().recovery_frames * max(CanCodec().spec(n).cycle_time_s for n in REQUIRED_INPUTS)
+                     + (RECOVERY_TICKS + 2) * 0.01)  # fmt: skip
+SLOW_TICK_S = 0.020  # the simulator's tick this much beyond its period: its inputs stopped like a stall's
+
+
+def _startup_disturbed(trace: Any, stalled: np.ndarray | None) -> np.ndarray:
+    """Per tick: the controller's start-up recovery was restarted by lateness that is no controller
+    defect: its own late tick (the status's overrun count rose), the simulator's late tick (its inputs
+    came late: the first ticks' warm-up, a lock-step wait) or a measured host stall."""
+    valid = trace.ctrl_mode >= 0
+    seen = np.maximum.accumulate(np.where(valid, trace.ctrl_overruns, 0))
+    out = valid & (trace.ctrl_overruns > np.r_[0, seen[:-1]])
+    out[1:] |= np.diff(trace.wall_s) - 0.01 >= SLOW_TICK_S
+    return out | stalled if stalled is not None else out
+
+
+def startup_ticks(trace: Any, stalled: np.ndarray | None = None) -> np.ndarray:
+    """The start-up FAULT (from the first tick to the first valid status that is not FAULT), where it
+    outlasts STARTUP_S only because a late tick or a stall restarted its recovery: its bits are the
+    start-up's alone and it ends within STARTUP_RESTART_S of the last such lateness in it. A start-up
+    that never ends, ends later, or latched any other fault is not among them."""
+    out = np.zeros(trace.steps, dtype=bool)
+    up = np.flatnonzero((trace.ctrl_mode >= 0) & (trace.ctrl_mode != Mode.FAULT))
+    if not up.size or trace.t_s[up[0]] <= STARTUP_S + 1e-9:
+        return out
+    end = up[0]
+    bits = trace.ctrl_fault_bits[:end]
+    if np.any((bits[bits >= 0] & _REAL) & ~_STARTUP_BITS):
+        return out
+    disturbed = np.flatnonzero(_startup_disturbed(trace, stalled)[:end])
+    if disturbed.size and trace.t_s[end] <= trace.t_s[disturbed[-1]] + STARTUP_RESTART_S + 1e-9:
+        out[:end] = True
+    return out
+
 
 def late_tick_ticks(trace: Any, slack_ticks: int, stalled: np.ndarray | None = None) -> np.ndarray:
     """The ticks a late controller tick alone explains: FAULT whose status names DEADLINE_OVERRUN
@@ -157,10 +202,12 @@ def late_tick_ticks(trace: Any, slack_ticks: int, stalled: np.ndarray | None = N
     `stalled` (the process tests: per tick, a host stall was measured just before it): also a
     FAULT whose real bits are DEADLINE_OVERRUN and INPUT_TIMEOUT alone, where INPUT_TIMEOUT first
     shows at a stalled tick: the controller woke from the stall to inputs that had gone stale
-    while nothing ran (the simulator's frames included), which it rightly calls timed out."""
+    while nothing ran (the simulator's frames included), which it rightly calls timed out.
+
+    And the start-up FAULT where lateness alone made it outlast STARTUP_S (startup_ticks)."""
     real = trace.ctrl_fault_bits & _REAL
     fault = trace.ctrl_mode == Mode.FAULT
-    late = fault & (real == _OVERRUN)
+    late = fault & ((real == _OVERRUN) | startup_ticks(trace, stalled))
     if stalled is not None:
         starts = np.flatnonzero(fault & ~np.r_[False, fault[:-1]])
         ends = np.flatnonzero(fault & ~np.r_[fault[1:], False]) + 1
@@ -210,8 +257,8 @@ def assert_healthy_intervention(summary: dict[str, Any], trace: Any, slack_ticks
     fault is."""
     c = summary["controller"]
     assert c["seen"] and c["engagement_share_after_event"] > 0.0
-    healthy = trace.t_s > 0.5
-    assert_no_fault_but_late_ticks(trace, 0.5, allow_late_ticks, stalled)
+    healthy = trace.t_s > STARTUP_S
+    assert_no_fault_but_late_ticks(trace, STARTUP_S, allow_late_ticks, stalled)
     active = trace.ctrl_mode == Mode.ACTIVE
     near = active.copy()
     for s in range(1, slack_ticks + 1):

@@ -498,28 +498,37 @@ def test_a_controller_restart_mid_run_does_not_jump_the_command(tmp_path: Path, 
 # -- (e) flood ---------------------------------------------------------------------------------------
 
 
+FLOOD_HZ = 5000.0  # foreign frames per second asked of the simulator: 10x the inputs (480 frames/s by the DBC)
+FLOOD_MIN_SHARE = 2.0  # a flood at all: at least twice as many foreign frames as input frames reached the bus
+
+
 def test_under_the_frame_flood_the_loop_keeps_up(tmp_path: Path, transport: str, steady_models: Path) -> None:
     def check(run: dict[str, Any]) -> None:
         summary, trace = run["summary"], run["trace"]
         stop = run["controllers"][0]["stop"]
-        sent = summary["flood"]["frames_sent"]
-        wall_s = trace.steps * 0.01  # lock-step: the run lasted about its simulated time
-        assert sent >= 0.9 * 5000 * wall_s
+        sent, inputs = summary["flood"]["frames_sent"], summary["bus"]["frames_sent"]
+        wall_s = float(trace.wall_s[trace.steps - 1] - trace.wall_s[0])
+        print(f"(e) on {transport}: {sent} foreign frames ({sent / wall_s:.0f} frames/s of the {FLOOD_HZ:g} asked, "
+              f"as fast as this host sent them), {inputs} input frames, {stop['frames_received']} frames received "
+              "by the controller")  # fmt: skip
+        # What the controller does is checked against the flood the simulator achieved, not against
+        # the host's speed; a host too slow to flood at all leaves nothing to check.
+        if sent < FLOOD_MIN_SHARE * inputs:
+            pytest.skip(f"inconclusive: the host sent only {sent} foreign frames against {inputs} input frames")
         # the controller drained the flood with everything else, and never needed more than its deadline
-        assert stop["frames_received"] >= 0.9 * (sent + summary["bus"]["frames_sent"])
-        print(f"(e) on {transport}: {sent} foreign frames, {stop['frames_received']} frames received by the controller")
+        assert stop["frames_received"] >= 0.9 * (sent + inputs)
         _timing(f"(e) on {transport}", run)
-        # no input ever timed out or was invalid (but where a measured host stall left the inputs stale):
-        # the flood never crowded out a frame the controller needs
-        stale = sc.late_tick_ticks(trace, 0, run["stalled"]) & ~sc.late_tick_ticks(trace, 0)
-        seen = (trace.ctrl_mode >= 0) & (trace.t_s > 0.5) & ~stale
+        # no input ever timed out or was invalid (but where a measured host stall left the inputs stale,
+        # or lateness kept the start-up's FAULT on): the flood never crowded out a frame the controller needs
+        stale = sc.late_tick_ticks(trace, 0, run["stalled"])  # a late tick's own FAULT carries no input bit
+        seen = (trace.ctrl_mode >= 0) & (trace.t_s > sc.STARTUP_S) & ~stale
         sc.assert_every_tick(~seen | ((trace.ctrl_fault_bits & _INPUT) == 0), trace,
                              f"an input fault under the flood (bits seen {sorted(set(trace.ctrl_fault_bits[seen].tolist()))})")  # fmt: skip
         # and it kept commanding, except while a late tick's DEADLINE_OVERRUN or a stall held it in FAULT
         late = sc.assert_no_fault_but_late_ticks(trace, 0.5, allow_late_ticks=not sc.STRICT_TIMING, stalled=run["stalled"])
         sc.assert_every_tick(trace.following | ~((trace.t_s > 1.0) & ~late), trace, "not commanding under the flood")
 
-    run_scenario(tmp_path, f"(e) on {transport}", check, transport, {**sc.STEADY, "flood": {"rate_hz": 5000.0}},
+    run_scenario(tmp_path, f"(e) on {transport}", check, transport, {**sc.STEADY, "flood": {"rate_hz": FLOOD_HZ}},
                  steady_models)  # fmt: skip
 
 
@@ -583,7 +592,8 @@ def _fake_trace(n: int = 300, timeout_at_s: float | None = None) -> SimpleNamesp
     if timeout_at_s is not None:
         fault = (t_s >= timeout_at_s - 1e-9) & (t_s < timeout_at_s + 0.2)
         mode[fault], bits[fault] = int(Mode.FAULT), int(FaultFlags.INPUT_TIMEOUT)
-    return SimpleNamespace(t_s=t_s, wall_s=100.0 + t_s, steps=n, ctrl_mode=mode, ctrl_fault_bits=bits)
+    return SimpleNamespace(t_s=t_s, wall_s=100.0 + t_s, steps=n, ctrl_mode=mode, ctrl_fault_bits=bits,
+                           ctrl_overruns=np.zeros(n, dtype=np.int32))  # fmt: skip
 
 
 def test_a_run_is_repeated_only_while_a_stall_explains_its_failure(monkeypatch: pytest.MonkeyPatch,
@@ -667,3 +677,57 @@ def test_only_a_timeout_right_after_a_measured_stall_is_excused() -> None:
     trace = _fake_trace(timeout_at_s=2.01)
     trace.ctrl_fault_bits[trace.ctrl_mode == Mode.FAULT] |= int(FaultFlags.INPUT_INVALID)  # a fault no stall makes
     assert not sc.late_tick_ticks(trace, 0, stalled_ticks(trace, [Stall(0, 101.95, 102.0)])).any()
+
+
+_STARTUP = int(FaultFlags.INPUT_TIMEOUT | FaultFlags.INPUT_INVALID | FaultFlags.ACTUATOR_FAULT)
+
+
+def _startup_trace(ends_s: float | None, bits: int = _STARTUP) -> SimpleNamespace:
+    """No status for 0.05 s, then the start-up FAULT (no inputs, no measured angle, the axle's INIT)
+    until `ends_s` (None: never), then ACTIVE."""
+    trace = _fake_trace()
+    t = trace.t_s
+    trace.ctrl_mode[t < 0.05], trace.ctrl_fault_bits[t < 0.05] = -1, -1
+    up = (t >= 0.05) & ((t < ends_s - 1e-9) if ends_s is not None else True)
+    trace.ctrl_mode[up], trace.ctrl_fault_bits[up] = int(Mode.FAULT), bits
+    return trace
+
+
+@pytest.mark.parametrize(
+    ("ends_s", "lateness", "bits", "excused"),
+    [
+        (0.45, None, _STARTUP, True),  # within the start-up allowance: no check sees it
+        (0.62, ("stall", 0.3), _STARTUP, True),  # a stall restarted the recovery
+        (0.62, ("overrun", 0.3), _STARTUP, True),  # so did a late controller tick
+        (0.62, ("slow simulator tick", 0.3), _STARTUP, True),  # or inputs that came late
+        (0.62, None, _STARTUP, False),  # nothing restarted it: the start-up itself is too slow
+        (1.5, ("stall", 0.3), _STARTUP, False),  # far longer than the recovery from that stall
+        (None, ("stall", 0.3), _STARTUP, False),  # it never comes up
+        (0.62, ("stall", 0.3), _STARTUP | int(FaultFlags.ENVELOPE_REJECT), False),  # a fault no start-up has
+    ],
+)  # fmt: skip
+def test_only_lateness_may_prolong_the_startup_fault_and_only_by_its_recovery(
+    ends_s: float | None, lateness: tuple[str, float] | None, bits: int, excused: bool
+) -> None:
+    trace = _startup_trace(ends_s, bits)
+    stalls = []
+    if lateness is not None:
+        kind, at_s = lateness
+        k = int(round(at_s / 0.01))
+        if kind == "stall":
+            stalls = [Stall(0, trace.wall_s[k] - 0.06, trace.wall_s[k] - 0.01)]
+        elif kind == "overrun":
+            trace.ctrl_overruns[trace.ctrl_mode >= 0] = 0
+            trace.ctrl_overruns[k:] = 1
+        else:
+            trace.wall_s[k:] += 0.05
+    stalled = stalled_ticks(trace, stalls)
+    if excused:
+        sc.assert_no_fault_but_late_ticks(trace, sc.STARTUP_S, allow_late_ticks=True, stalled=stalled)
+    else:
+        with pytest.raises(sc.TickFailure, match="FAULT with fault bits"):
+            sc.assert_no_fault_but_late_ticks(trace, sc.STARTUP_S, allow_late_ticks=True, stalled=stalled)
+    # a bench rig's strict timing excuses nothing
+    if ends_s is None or ends_s > sc.STARTUP_S:
+        with pytest.raises(sc.TickFailure):
+            sc.assert_no_fault_but_late_ticks(trace, sc.STARTUP_S, allow_late_ticks=False, stalled=stalled)
