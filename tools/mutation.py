@@ -23,7 +23,8 @@ the fault bits against docs/safety.md by a test) and lines marked `# pragma: no 
 
 Each mutant runs against only the tests whose coverage reaches the mutated lines (per-test
 coverage contexts of one run of the configured tests), fastest first and as many as fit
-`test_budget_s` of their measured run time (conservative: a mutant only a slower test would
+`test_budget_s` of their CPU time measured in that run (tools/mutation_cputime.py: not the wall
+clock, which the load on shared cores stretches; conservative: a mutant only a slower test would
 kill counts as survived), stopping at the first failure (pytest -x), hypothesis derandomised, under a timeout: in a forked child of a process
 that collected the tests once, with the mutated function's code swapped in place, or, where a
 code swap cannot express the mutant (a class attribute, a changed closure), in a fresh
@@ -374,9 +375,9 @@ def load_config(path: Path) -> Config:
 @dataclasses.dataclass
 class Coverage:
     lines: dict[str, dict[int, set[str]]]  # file -> line -> test node ids that executed it
-    durations_s: dict[str, float]  # test node id -> its run time in the coverage run
+    durations_s: dict[str, float]  # test node id -> its CPU time in the coverage run
 
-    budget_s: float = math.inf  # of the coverage run's test time per mutant
+    budget_s: float = math.inf  # of the coverage run's test CPU time per mutant
     _reach_cache: dict[str, dict[str, int]] = dataclasses.field(default_factory=dict)
 
     def _reach(self, file: str) -> dict[str, int]:
@@ -416,9 +417,8 @@ def _norm(name: str) -> str:
 
 
 def coverage_map(config: Config, files: tuple[str, ...], jobs: int, workdir: Path) -> Coverage:
-    """One run of the configured tests with per-test coverage contexts, split over `jobs` processes."""
-    import xml.etree.ElementTree as ET
-
+    """One run of the configured tests with per-test coverage contexts, split over `jobs` processes;
+    each test's CPU time (tools/mutation_cputime.py: the budget's choice does not shrink with the load)."""
     from coverage import CoverageData
 
     test_files = sorted({str(p.relative_to(ROOT)) for t in config.tests for p in _test_files(ROOT / t)})
@@ -429,16 +429,17 @@ def coverage_map(config: Config, files: tuple[str, ...], jobs: int, workdir: Pat
         chunk = test_files[i::jobs]
         if not chunk:
             continue
-        data, junit = workdir / f"coverage.{i}", workdir / f"junit.{i}.xml"
-        env = dict(os.environ, COVERAGE_FILE=str(data), PYTHONPATH=str(ROOT), OMP_NUM_THREADS="1")
+        data, times = workdir / f"coverage.{i}", workdir / f"cputime.{i}.json"
+        env = dict(os.environ, COVERAGE_FILE=str(data), PYTHONPATH=str(ROOT), OMP_NUM_THREADS="1",
+                   REACHSTEER_MUTATION_CPUTIME=str(times))  # fmt: skip
         cmd = [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-p", "no:xdist", "-o", "addopts=",
-               f"--cov={ROOT / 'controller'}", f"--cov-config={rc}", "--cov-context=test", "--cov-report=",
-               f"--junitxml={junit}", *chunk]
+               "-p", "tools.mutation_cputime", f"--cov={ROOT / 'controller'}", f"--cov-config={rc}",
+               "--cov-context=test", "--cov-report=", *chunk]  # fmt: skip
         procs.append((subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT),
-                      data, junit))
+                      data, times))
     lines: dict[str, dict[int, set[str]]] = {f: defaultdict(set) for f in files}
     durations: dict[str, float] = {}
-    for proc, data, junit in procs:
+    for proc, data, times in procs:
         log = proc.communicate()[0].decode(errors="replace")
         if proc.returncode != 0:
             raise SystemExit(f"the unmutated tests fail (exit {proc.returncode}); fix them first:\n{log[-3000:]}")
@@ -448,15 +449,9 @@ def coverage_map(config: Config, files: tuple[str, ...], jobs: int, workdir: Pat
             for line, contexts in (cov.contexts_by_lineno(str(ROOT / f)) or {}).items():
                 lines[f][line].update(c.rsplit("|", 1)[0] for c in contexts if c)
                 lines[f].setdefault(line, set())
-        for case in ET.parse(junit).getroot().iter("testcase"):
-            durations[(case.get("classname", ""), case.get("name", ""))] = float(case.get("time", 0.0))  # type: ignore[index]
-    by_node = {}
-    for per_line in lines.values():
-        for tests in per_line.values():
-            for node in tests:
-                path, _, name = node.rpartition("::")
-                classname = path.replace(".py::", ".").replace(".py", "").replace("/", ".").replace("::", ".")
-                by_node[node] = durations.get((classname, name), 1.0)  # type: ignore[call-overload]
+        durations.update(json.loads(times.read_text(encoding="utf-8")))
+    by_node = {node: durations.get(node, 1.0) for per_line in lines.values() for tests in per_line.values()
+               for node in tests}  # fmt: skip
     return Coverage(lines, by_node, config.test_budget_s)
 
 

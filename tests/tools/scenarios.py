@@ -134,6 +134,26 @@ class TickFailure(AssertionError):
         self.t_s = t_s
 
 
+class OutcomeFailure(AssertionError):
+    """A check of the run's outcome (a collision, the size of the intervention) that failed: it
+    needs the controller in the loop from `from_s` to `to_s` (simulated; the event to the collision
+    or the end). The HIL tests hold it only against the host stalls that took the controller out
+    of the loop in that window."""
+
+    def __init__(self, message: str, from_s: float, to_s: float) -> None:
+        super().__init__(f"{message} (the controller needed from t = {from_s:.2f} s to {to_s:.2f} s)")
+        self.from_s, self.to_s = from_s, to_s
+
+
+def assert_outcome(ok: bool, message: str, summary: dict[str, Any], *, until_collision: bool = False) -> None:
+    """An OutcomeFailure unless `ok`; its window starts at the event and ends at the collision
+    (`until_collision`, where there was one) or at the end of the run."""
+    if not ok:
+        o = summary["outcome"]
+        end = o["t_collision_s"] if until_collision and o["t_collision_s"] is not None else o["duration_s"]
+        raise OutcomeFailure(message, o["t_event_s"], end)
+
+
 def assert_every_tick(ok: np.ndarray, trace: Any, message: str) -> None:
     """`ok` holds at every tick, else a TickFailure at the first tick where it does not."""
     bad = np.flatnonzero(~np.asarray(ok, dtype=bool))

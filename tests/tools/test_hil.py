@@ -22,9 +22,13 @@ on the clock the simulator stamps each tick with. Then:
 - a scenario whose checks fail anyway is run again (at most `ATTEMPTS` runs) only when a stall
   explains the failure: a check that fails at a tick, when that tick comes right after a stall
   or lies in a stretch a stall put the controller out of the loop (FAULT or no status, and
-  `STALL_RECOVERY_S` after it: `disturbed_ticks`); a check over the whole run (a collision, a
-  frame count), when a stall put the controller out of the loop somewhere in it. Each re-run is
-  a HostStallRerun warning, with the failure and the stall.
+  `STALL_RECOVERY_S` after it: `disturbed_ticks`); an outcome (a collision, the intervention's
+  size: scenarios.OutcomeFailure), when a stall put the controller out of the loop in the window
+  the outcome needed it (the event to the collision or the end); another check over the whole run
+  (a frame count), when a stall put it out of the loop somewhere in it. Each re-run is a
+  HostStallRerun warning, with the failure and the stall;
+- the start-up FAULT (its bits the start-up's) may outlast the checks' 0.5 s only by the recovery
+  from a late tick, a late simulator tick or a measured stall in it (scenarios.startup_ticks).
 Every check is unchanged; a failure no stall explains fails at once (a defect does not go away
 with the stall: test_a_controller_defect_fails_despite_the_stall_logic). A tick's failure that
 a stall explains in every run fails after the last; an outcome of the whole run that does so
@@ -228,6 +232,16 @@ def disturbed_ticks(run: dict[str, Any]) -> np.ndarray:
     return out
 
 
+def _stretches_overlapping(mask: np.ndarray, window: np.ndarray) -> np.ndarray:
+    """The runs of True in `mask` that share a tick with `window`."""
+    starts = np.flatnonzero(mask & ~np.r_[False, mask[:-1]])
+    ends = np.flatnonzero(mask & ~np.r_[mask[1:], False]) + 1
+    out = np.zeros_like(mask)
+    for a, b in zip(starts, ends):
+        out[a:b] = window[a:b].any()
+    return out
+
+
 def explaining_stall(error: AssertionError, run: dict[str, Any]) -> Stall | None:
     """The longest measured host stall that explains the failure (module docstring), or None."""
     trace = run["trace"]
@@ -242,7 +256,11 @@ def explaining_stall(error: AssertionError, run: dict[str, Any]) -> Stall | None
                 a -= 1
             ticks[a : k + 1] = run["stalled"][a : k + 1]
     else:  # a check over the whole run: the stalls that put the controller out of the loop
-        ticks = disturbed_ticks(run) & run["stalled"]
+        disturbed = disturbed_ticks(run)
+        if isinstance(error, sc.OutcomeFailure):  # the outcome's: only those out of the loop in its window
+            window = (trace.t_s >= error.from_s - 1e-9) & (trace.t_s <= error.to_s + 1e-9)
+            disturbed = _stretches_overlapping(disturbed, window)
+        ticks = disturbed & run["stalled"]
     wall = trace.wall_s[ticks]
     stalls = [s for s in run["stalls"] if s.length_s >= STALL_EXPLAINS_S
               and np.any((s.to_s >= wall - STALL_TIMEOUT_WINDOW_S) & (s.from_s <= wall + STALL_WINDOW_AFTER_S))]  # fmt: skip
@@ -381,7 +399,9 @@ def test_low_insight_driver_with_shared_control(tmp_path: Path, transport: str, 
         assert len(commands) == stop["ticks"] + 1  # + the final inactive command
         assert {m.arbitration_id for m in frames if m.is_rx} == set(INPUT_IDS)
         if sc.real_models_dir() is not None:  # needs the trained V_h/Q_h: the fixture cannot avoid the obstacle
-            assert summary["outcome"]["collided"] is False
+            o = summary["outcome"]
+            sc.assert_outcome(not o["collided"], f"collided at {o['t_collision_s']} s (h_max {o['h_max']:.3f})",
+                              summary, until_collision=True)  # fmt: skip
 
     run_scenario(tmp_path, f"(a) on {transport}", check, transport, sc.SCENARIO_A, scenario_models, record=True)
 
@@ -396,9 +416,12 @@ def test_high_insight_driver_with_shared_control(tmp_path: Path, transport: str,
                                        stalled=run["stalled"])  # fmt: skip
         sc.assert_commands_in_envelope(_commands(run["out"]))
         if sc.real_models_dir() is not None:  # needs the trained V_h/Q_h
-            assert summary["outcome"]["collided"] is False
-            assert summary["steering"]["mnsad_after_event"] < sc.MNSAD_SMALL_MAX  # the machine's change stays small
-            assert summary["controller"]["gamma_mean_while_following"] < 0.3
+            o, mnsad, gamma = summary["outcome"], summary["steering"]["mnsad_after_event"], \
+                summary["controller"]["gamma_mean_while_following"]
+            sc.assert_outcome(not o["collided"], f"collided at {o['t_collision_s']} s", summary, until_collision=True)
+            # the machine's change stays small
+            sc.assert_outcome(mnsad < sc.MNSAD_SMALL_MAX, f"M.N.S.A.D. {mnsad:.3f} >= {sc.MNSAD_SMALL_MAX}", summary)
+            sc.assert_outcome(gamma < 0.3, f"mean gamma while following {gamma:.3f} >= 0.3", summary)
 
     run_scenario(tmp_path, f"(b) on {transport}", check, transport, sc.SCENARIO_B, scenario_models)
 
@@ -662,6 +685,11 @@ def _fake_run(stalls: list[Stall], timeout_at_s: float | None = None) -> dict[st
         (Stall(0, 101.95, 102.0), AssertionError("collided"), None, False),  # no FAULT: it disturbed nothing
         (Stall(0, 101.5, 101.55), AssertionError("collided"), 2.01, False),  # a FAULT, but not the stall's
         (Stall(0, 101.99, 102.0), AssertionError("collided"), 2.01, False),  # too short
+        # an outcome that needed the controller in a window (the event to the collision): only a
+        # stall that put it out of the loop there (the FAULT 2.01-2.21 s and 0.3 s of recovery)
+        (Stall(0, 101.95, 102.0), sc.OutcomeFailure("collided", 1.5, 2.9), 2.01, True),
+        (Stall(0, 101.95, 102.0), sc.OutcomeFailure("collided", 2.6, 2.9), 2.01, False),  # back in the loop by then
+        (Stall(0, 101.95, 102.0), sc.OutcomeFailure("collided", 0.0, 1.9), 2.01, False),  # after the outcome's window
     ],
 )  # fmt: skip
 def test_which_stall_explains_which_failure(stall: Stall, error: AssertionError, timeout_at_s: float | None,

@@ -682,6 +682,7 @@ def _late_tick_at(t_s: float, rig: InProcessRig) -> None:
     """What Controller.run does after a tick that finished past the next deadline (the rig ticks
     without deadlines): DEADLINE_OVERRUN on the next tick."""
     if abs(rig.sim.now_s - t_s) < 1e-6 and rig.controller is not None:
+        rig.controller.overruns += 1
         rig.controller._pending |= int(FaultFlags.DEADLINE_OVERRUN)
 
 
@@ -703,6 +704,25 @@ def test_a_late_ticks_fault_and_recovery_are_told_apart_from_any_other_fault(ste
     drop = {**sc.fault("drop", start_s=2.05), "duration_s": 0.1}
     res, _ = _run({**sc.STEADY, "faults": [drop]}, steady_models, lambda rig: _late_tick_at(2.0, rig))
     with pytest.raises(AssertionError, match="INPUT"):
+        sc.assert_no_fault_but_late_ticks(res.trace, 0.5, allow_late_ticks=True)
+
+
+def test_a_late_tick_may_prolong_the_start_up_but_an_input_fault_may_not(steady_models: Path) -> None:
+    """The start-up FAULT carries the start-up's bits (no inputs, no measured angle, the axle's INIT),
+    so a late tick in it is latched with them. Where the late tick alone made it outlast 0.5 s it is
+    excused (scenarios.startup_ticks); an input lost in the start-up, not late, is not."""
+    res, _ = _run(sc.STEADY, steady_models, lambda rig: _late_tick_at(0.35, rig))
+    tr = res.trace
+    up = np.flatnonzero((tr.ctrl_mode >= 0) & (tr.ctrl_mode != Mode.FAULT))[0]  # the first status out of FAULT
+    assert 0.5 < tr.t_s[up] <= 0.35 + sc.STARTUP_RESTART_S  # prolonged by the late tick's recovery
+    with pytest.raises(sc.TickFailure, match="INPUT_TIMEOUT.*DEADLINE_OVERRUN|DEADLINE_OVERRUN.*INPUT"):
+        sc.assert_no_fault_but_late_ticks(tr, 0.5, allow_late_ticks=False)
+    sc.assert_no_fault_but_late_ticks(tr, 0.5, allow_late_ticks=True)
+
+    drop = {**sc.fault("drop", start_s=0.3), "duration_s": 0.1}  # INS_Motion times out in the start-up
+    res, _ = _run({**sc.STEADY, "faults": [drop]}, steady_models)
+    assert res.trace.t_s[np.flatnonzero((res.trace.ctrl_mode >= 0) & (res.trace.ctrl_mode != Mode.FAULT))[0]] > 0.5
+    with pytest.raises(sc.TickFailure, match="INPUT_TIMEOUT"):
         sc.assert_no_fault_but_late_ticks(res.trace, 0.5, allow_late_ticks=True)
 
 

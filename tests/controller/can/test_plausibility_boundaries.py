@@ -11,21 +11,21 @@ import math
 import pytest
 from pydantic import ValidationError
 
-from controller.can import MonitorConfig, RxFault
+from controller.can import CanCodec, InputMonitor, MonitorConfig, RxFault
 from controller.can.monitor import plausibility_checks
 from tests.controller.can.test_monitor import Rig
 
 CONFIG = MonitorConfig(max_obstacle_speed_mps=50.0, friction_mu_range=(0.25, 1.25))
-CHECKS = plausibility_checks(CONFIG)
 
 
 def _motion(vx_mps: float, vy_mps: float, valid: int = 1) -> tuple[str, str] | None:
-    return CHECKS["PERCEPTION_ObstacleMotion"]({"obstacle_vx_mps": vx_mps, "obstacle_vy_mps": vy_mps,
+    # the checks are made per call, not once at import: they are closures over the configuration
+    return plausibility_checks(CONFIG)["PERCEPTION_ObstacleMotion"]({"obstacle_vx_mps": vx_mps, "obstacle_vy_mps": vy_mps,
                                                 "obstacle_valid": valid, "obstacle_id": 1})  # fmt: skip
 
 
 def _friction(mu: float, valid: int = 1) -> tuple[str, str] | None:
-    return CHECKS["ESC_Friction"]({"friction_mu": mu, "friction_valid": valid})
+    return plausibility_checks(CONFIG)["ESC_Friction"]({"friction_mu": mu, "friction_valid": valid})
 
 
 def test_obstacle_speed_is_the_length_of_the_velocity_vector_and_its_limit_is_allowed():
@@ -64,8 +64,26 @@ def test_the_monitor_rejects_implausible_motion_and_friction_frames():
     assert rig.send("ESC_Friction", friction_mu=0.3, dt_s=0.1) is RxFault.NONE
 
 
-def test_the_monitor_configuration_cannot_be_changed_after_validation():
-    config = MonitorConfig()
+def test_the_monitor_configuration_cannot_be_changed_under_a_running_monitor():
+    monitor = InputMonitor(CanCodec(), MonitorConfig())
     with pytest.raises(ValidationError, match="frozen"):
-        config.timeout_cycles = 1  # type: ignore[misc]
-    assert config.timeout_cycles == 5
+        monitor.config.timeout_cycles = 1  # type: ignore[misc]
+    assert monitor.config.timeout_cycles == 5
+
+
+def test_rx_state_counts_accepted_rejected_frames_and_counter_errors_from_zero():
+    """Named after _RxState and _accept: the mutation runner tries the tests named after a mutated
+    function first, and these counts are otherwise checked only by the slow replay test."""
+    rig = Rig()
+    start = rig.monitor.status("INS_Pose")
+    assert (start.accepted_count, start.rejected_count, start.counter_errors, start.valid) == (0, 0, 0, False)
+    assert rig.send("INS_Pose", dt_s=0.01) is RxFault.NONE
+    st = rig.monitor.status("INS_Pose")
+    assert (st.accepted_count, st.rejected_count, st.counter_errors) == (1, 0, 0)
+    repeat = (rig.vehicle._tx_counter["INS_Pose"] - 1) % 16  # the counter of the frame just sent
+    assert rig.send("INS_Pose", counter=repeat, dt_s=0.01) is RxFault.COUNTER_REPEAT
+    st = rig.monitor.status("INS_Pose")
+    assert (st.accepted_count, st.rejected_count, st.counter_errors) == (1, 1, 1)
+    assert rig.send("INS_Pose", dt_s=0.01) is RxFault.NONE
+    st = rig.monitor.status("INS_Pose")
+    assert (st.accepted_count, st.rejected_count, st.counter_errors) == (2, 1, 0)  # an accepted frame forgives one
