@@ -586,24 +586,32 @@ def test_a_frozen_rig_is_measured_and_only_its_own_faults_are_excused(tmp_path: 
         sc.assert_no_fault_but_late_ticks(trace, 0.5, allow_late_ticks=True)
 
 
+# After the failing tick of the broken controller below (1.2 s, later where natural stalls excuse
+# ticks): the simulator's first ticks take 0.2-0.9 s of wall time, so a freeze 2 s after the
+# controller was seen came at t = 1.4 s, and under heavy load (a FAULT every 0.3 s) the first
+# tick no stall excused came after it and was rightly the freeze's. 3 s in a 4 s run: t >= 2.1 s.
+DEFECT_FREEZE = {"after_s": 3.0, "for_s": 0.3}
+
+
 def test_a_controller_defect_fails_despite_the_stall_logic(tmp_path: Path, transport: str, steady_models: Path) -> None:
     """A controller whose activation threshold is broken (V_h = -5 never reaches 0: it never
     intervenes) fails, although every run has a long measured stall (a freeze) in it."""
     broken = {"authority": {"vh_activation": 0.0}}
     with warnings.catch_warnings(record=True) as reruns, pytest.raises(AssertionError, match="not commanding the steady"):
         warnings.simplefilter("always", HostStallRerun)
-        run_scenario(tmp_path, f"steady, broken threshold on {transport}", _steady_check, transport, sc.STEADY,
-                     steady_models, controller_extra=broken, freeze=FREEZE)  # fmt: skip
+        run_scenario(tmp_path, f"steady, broken threshold on {transport}", _steady_check, transport,
+                     {**sc.STEADY, "duration_s": 4.0}, steady_models, controller_extra=broken,
+                     freeze=DEFECT_FREEZE)  # fmt: skip
     first = json.loads((tmp_path / "attempt1" / "out" / "result.json").read_text())
     assert max(b - a for w in first["witnesses"] for a, b in w["stalls"]) >= 0.25  # the freeze was measured
-    # and (0.8 s after the failing tick) explained nothing: only a natural stall may have had the run
-    # repeated (reported). The freeze is told apart by its length (the witnesses measure 302-307 ms for
-    # it) and its time (FREEZE after_s after the controller was seen, the trace starting shortly
-    # before): the VM's own stalls reach 400 ms, so the length alone would not do.
+    # and (after the failing tick) explained nothing: only a natural stall may have had the run
+    # repeated (reported). The freeze is told apart by its length (the witnesses measure 302-326 ms for
+    # it) and its time (DEFECT_FREEZE after_s after the controller was seen, the trace starting
+    # shortly before): the VM's own stalls reach 400 ms, so the length alone would not do.
     named = [(int(ms), float(t)) for w in reruns
              for ms, t in re.findall(r"host stall of (\d+) ms on cpu \d+ at ([+-][\d.]+) s", str(w.message))]
-    freeze_ms = FREEZE["for_s"] * 1e3
-    assert not [(ms, t) for ms, t in named if abs(ms - freeze_ms) <= 30 and abs(t - FREEZE["after_s"]) <= 1.5], \
+    freeze_ms = DEFECT_FREEZE["for_s"] * 1e3
+    assert not [(ms, t) for ms, t in named if abs(ms - freeze_ms) <= 30 and abs(t - DEFECT_FREEZE["after_s"]) <= 1.0], \
         [str(w.message) for w in reruns]
 
 
