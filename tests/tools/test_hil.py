@@ -446,29 +446,50 @@ def test_each_injected_fault_releases_the_command_within_its_timeout(tmp_path: P
     faults = _fault_schedule()
     end = faults[-1]["start_s"] + faults[-1]["duration_s"] + 0.3
 
+    confirmed: set[str] = set()  # the faults whose checks passed in a run
+
+    def check_fault(trace: Trace, late: np.ndarray, f: dict[str, Any]) -> None:
+        before = (trace.t_s > f["start_s"] - 0.2) & (trace.t_s < f["start_s"])
+        sc.assert_every_tick(trace.following | ~(before & ~late), trace, f"not intervening before {f}")
+        timeout = 5 * CODEC.spec(f["message"]).cycle_time_s
+        assert f["frames_hit"] > 0  # frames, or ticks for the actuator
+        released = f["command_released_after_s"]
+        if released is None or released > timeout + 0.05:
+            raise sc.TickFailure(f"command not released within {timeout} s + 1 tick of {f}", f["start_s"])
+        # the controller names this fault (not a late tick's FAULT) within the timeout, and lets go at once
+        bits = _ACTUATOR if f["kind"] == "actuator" else _INPUT
+        named = np.flatnonzero((trace.ctrl_mode == Mode.FAULT) & ((trace.ctrl_fault_bits & bits) != 0)
+                               & (trace.t_s >= f["start_s"] - 1e-9))  # fmt: skip
+        if not (named.size and trace.t_s[named[0]] - f["start_s"] <= timeout + 0.05):
+            raise sc.TickFailure(f"the controller did not name {f} within its timeout", f["start_s"])
+        if trace.following[named[0] + 1]:  # its command of that tick is inactive
+            raise sc.TickFailure(f"a command followed in the tick the controller named {f}", float(trace.t_s[named[0] + 1]))
+
     def check(run: dict[str, Any]) -> None:
         trace = run["trace"]
         _timing(f"(c) on {transport}", run)
         late = sc.late_tick_ticks(trace, 2, run["stalled"]) if not sc.STRICT_TIMING else np.zeros(trace.steps, dtype=bool)
         if late.any():
             print(f"  {int(np.sum(late))} ticks around a late tick's or a stall's FAULT left out of 'intervening before the fault'")
+        # Each fault stands alone (RECOVER_S apart): one whose checks a measured stall made fail is
+        # checked again in the next run, one that passed is not; a failure no stall explains fails at once.
+        explained = []
         for f in run["summary"]["faults"]:
-            before = (trace.t_s > f["start_s"] - 0.2) & (trace.t_s < f["start_s"])
-            sc.assert_every_tick(trace.following | ~(before & ~late), trace, f"not intervening before {f}")
-            timeout = 5 * CODEC.spec(f["message"]).cycle_time_s
-            assert f["frames_hit"] > 0  # frames, or ticks for the actuator
-            released = f["command_released_after_s"]
-            if released is None or released > timeout + 0.05:
-                raise sc.TickFailure(f"command not released within {timeout} s + 1 tick of {f}", f["start_s"])
-            # the controller names this fault (not a late tick's FAULT) within the timeout, and lets go at once
-            bits = _ACTUATOR if f["kind"] == "actuator" else _INPUT
-            named = np.flatnonzero((trace.ctrl_mode == Mode.FAULT) & ((trace.ctrl_fault_bits & bits) != 0)
-                                   & (trace.t_s >= f["start_s"] - 1e-9))  # fmt: skip
-            if not (named.size and trace.t_s[named[0]] - f["start_s"] <= timeout + 0.05):
-                raise sc.TickFailure(f"the controller did not name {f} within its timeout", f["start_s"])
-            if trace.following[named[0] + 1]:  # its command of that tick is inactive
-                raise sc.TickFailure(f"a command followed in the tick the controller named {f}", float(trace.t_s[named[0] + 1]))
+            key = f"{f['kind']} at {f['start_s']} s"
+            if key in confirmed:
+                continue
+            try:
+                check_fault(trace, late, f)
+            except sc.TickFailure as e:
+                if explaining_stall(e, run) is None:
+                    raise
+                explained.append(e)
+                continue
+            confirmed.add(key)
+        print(f"(c) on {transport}, attempt {run['attempt']}: {len(confirmed)} of {len(faults)} faults passed so far")
         assert set(run["summary"]["controller"]["fault_bits_seen"]) >= {"INPUT_TIMEOUT", "INPUT_INVALID", "ACTUATOR_FAULT"}
+        if explained:
+            raise explained[0]
 
     run_scenario(tmp_path, f"(c) on {transport}", check, transport, {**sc.STEADY, "duration_s": end, "faults": faults},
                  steady_models)  # fmt: skip
