@@ -88,15 +88,32 @@ class HostStallRerun(UserWarning):
     """A HIL scenario ran again because a measured host stall explains its failure."""
 
 
+SIMULATOR = -1  # the `cpu` of a stall the simulator measured on itself: its own step took that long
+
+
 @dataclass(frozen=True)
 class Stall:
-    cpu: int
+    cpu: int  # the witness's CPU, or SIMULATOR
     from_s: float  # CLOCK_MONOTONIC
     to_s: float
 
     @property
     def length_s(self) -> float:
         return self.to_s - self.from_s
+
+    @property
+    def where(self) -> str:
+        return "the simulator" if self.cpu == SIMULATOR else f"cpu {self.cpu}"
+
+
+def simulator_stalls(trace: Trace) -> list[Stall]:
+    """The simulator's steps that took STALL_EXPLAINS_S or more of its own time (normally 1-2 ms):
+    the host ran it little then (it runs at SCHED_FIFO 70, preempted only by the controller and the
+    witnesses), and its frames came that late. The witnesses miss such a stall when it comes in
+    pieces shorter than STALL_EXPLAINS_S (seen: 15 + 17 + 10 + 8 ms on both CPUs within 37 ms,
+    the simulator's step 40 ms, and the controller's inputs timed out)."""
+    slow = np.flatnonzero(trace.step_time_s[: trace.steps] >= STALL_EXPLAINS_S)
+    return [Stall(SIMULATOR, float(trace.wall_s[k]), float(trace.wall_s[k] + trace.step_time_s[k])) for k in slow]
 
 
 @functools.cache
@@ -200,8 +217,9 @@ def run_hil(tmp_path: Path, transport: str, sim_raw: dict[str, Any], models_dir:
     summary = json.loads((out / "sim.out").read_text())
     controllers = [_records(out / f"controller{i}.out") for i in range(len(result["controllers"]))]
     assert result["witnesses"] and all(w["realtime"] for w in result["witnesses"]), logs
-    stalls = sorted((Stall(w["cpu"], a, b) for w in result["witnesses"] for a, b in w["stalls"]), key=lambda x: x.from_s)
     trace = Trace.load(out / "trace.npz")
+    stalls = sorted([*(Stall(w["cpu"], a, b) for w in result["witnesses"] for a, b in w["stalls"]),
+                     *simulator_stalls(trace)], key=lambda x: x.from_s)  # fmt: skip
     return {"summary": summary, "trace": trace, "controllers": controllers, "out": out, "result": result,
             "stalls": stalls, "stalled": stalled_ticks(trace, stalls)}  # fmt: skip
 
@@ -278,7 +296,7 @@ def stall_report(run: dict[str, Any]) -> str:
     longest = max(stalls, key=lambda s: s.length_s, default=None)
     text = f"host stalls >= 5 ms: {len(stalls)}, >= {STALL_EXPLAINS_S * 1e3:.0f} ms: {len(big)}"
     if longest is not None:
-        text += f", longest {longest.length_s * 1e3:.0f} ms on cpu {longest.cpu} at {longest.from_s - t0:+.2f} s"
+        text += f", longest {longest.length_s * 1e3:.0f} ms on {longest.where} at {longest.from_s - t0:+.2f} s"
     text += f"; simulator ticks late by >= {STALL_EXPLAINS_S * 1e3:.0f} ms: {late.size}"
     return text + (f" (longest {late.max() * 1e3:.0f} ms)" if late.size else "")
 
@@ -305,7 +323,7 @@ def run_scenario(tmp_path: Path, name: str, check: Callable[[dict[str, Any]], No
                 raise
             t0 = float(run["trace"].wall_s[0])
             why = (f"{name}, attempt {attempt} of {ATTEMPTS}: {str(e).splitlines()[0]}; explained by a host stall of "
-                   f"{stall.length_s * 1e3:.0f} ms on cpu {stall.cpu} at {stall.from_s - t0:+.2f} s")  # fmt: skip
+                   f"{stall.length_s * 1e3:.0f} ms on {stall.where} at {stall.from_s - t0:+.2f} s")  # fmt: skip
             if attempt == ATTEMPTS and isinstance(e, sc.TickFailure):
                 raise AssertionError(f"{why}, and it failed in every attempt") from e
             if attempt == ATTEMPTS:  # an outcome of the whole run, and the controller out of the loop every time
@@ -598,7 +616,7 @@ def test_a_frozen_rig_is_measured_and_only_its_own_faults_are_excused(tmp_path: 
                        first_attempt={"freeze": FREEZE})  # fmt: skip
     frozen = (run["earlier"] + [run])[0]
     trace, t_frozen = frozen["trace"], frozen["result"]["frozen_at"]
-    for cpu in {s.cpu for s in frozen["stalls"]} | {w["cpu"] for w in frozen["result"]["witnesses"]}:
+    for cpu in {w["cpu"] for w in frozen["result"]["witnesses"]}:
         assert any(s.cpu == cpu and s.length_s >= 0.25 and abs(s.from_s - t_frozen) < 0.05 for s in frozen["stalls"])
     after = np.flatnonzero(trace.wall_s >= t_frozen + FREEZE["for_s"])[:10]
     timed_out = after[(trace.ctrl_mode[after] == Mode.FAULT) & ((trace.ctrl_fault_bits[after] & _INPUT) != 0)]
@@ -630,7 +648,7 @@ def test_a_controller_defect_fails_despite_the_stall_logic(tmp_path: Path, trans
     # it) and its time (DEFECT_FREEZE after_s after the controller was seen, the trace starting
     # shortly before): the VM's own stalls reach 400 ms, so the length alone would not do.
     named = [(int(ms), float(t)) for w in reruns
-             for ms, t in re.findall(r"host stall of (\d+) ms on cpu \d+ at ([+-][\d.]+) s", str(w.message))]
+             for ms, t in re.findall(r"host stall of (\d+) ms on (?:cpu \d+|the simulator) at ([+-][\d.]+) s", str(w.message))]
     freeze_ms = DEFECT_FREEZE["for_s"] * 1e3
     assert not [(ms, t) for ms, t in named if abs(ms - freeze_ms) <= 30 and abs(t - DEFECT_FREEZE["after_s"]) <= 1.0], \
         [str(w.message) for w in reruns]
@@ -645,7 +663,7 @@ def _fake_trace(n: int = 300, timeout_at_s: float | None = None) -> SimpleNamesp
         fault = (t_s >= timeout_at_s - 1e-9) & (t_s < timeout_at_s + 0.2)
         mode[fault], bits[fault] = int(Mode.FAULT), int(FaultFlags.INPUT_TIMEOUT)
     return SimpleNamespace(t_s=t_s, wall_s=100.0 + t_s, steps=n, ctrl_mode=mode, ctrl_fault_bits=bits,
-                           ctrl_overruns=np.zeros(n, dtype=np.int32))  # fmt: skip
+                           ctrl_overruns=np.zeros(n, dtype=np.int32), step_time_s=np.full(n, 0.001))  # fmt: skip
 
 
 def test_a_run_is_repeated_only_while_a_stall_explains_its_failure(monkeypatch: pytest.MonkeyPatch,
@@ -788,3 +806,15 @@ def test_only_lateness_may_prolong_the_startup_fault_and_only_by_its_recovery(
     if ends_s is None or ends_s > sc.STARTUP_S:
         with pytest.raises(sc.TickFailure):
             sc.assert_no_fault_but_late_ticks(trace, sc.STARTUP_S, allow_late_ticks=False, stalled=stalled)
+
+
+def test_a_simulator_step_that_took_long_is_a_measured_stall() -> None:
+    trace = _fake_trace(timeout_at_s=2.01)  # an INPUT_TIMEOUT FAULT at 2.01 s
+    trace.step_time_s[199] = 0.04  # t = 1.99 s: the simulator's own step took 40 ms
+    stalls = simulator_stalls(trace)
+    assert stalls == [Stall(SIMULATOR, 101.99, 101.99 + 0.04)] and stalls[0].where == "the simulator"
+    fault = trace.ctrl_mode == Mode.FAULT
+    assert np.all(sc.late_tick_ticks(trace, 0, stalled_ticks(trace, stalls))[fault])
+    assert explaining_stall(sc.TickFailure("FAULT", 2.05), {**_fake_run(stalls, 2.01), "stalls": stalls}) == stalls[0]
+    trace.step_time_s[199] = 0.015  # shorter than two periods: a late tick's at most
+    assert not simulator_stalls(trace)
