@@ -59,6 +59,13 @@ FAULT_AT_S = 1.6
 # (benchmarks/measure_intervention.py): (b) 0.33-0.34, 0.30-0.36 at friction 0.75 / 0.9, 4x the
 # noise or in the demo's scene over 6 s; (a) 1.4-1.5; (b) with gamma_min 0.9 (takes over) 1.0.
 MNSAD_SMALL_MAX = 0.5
+# (b)'s mean machine weight while following. The machine engages engage_lead_s = 0.65 s before the
+# learned CARS boundary (docs/shared_control.md: 0.3 s lost a fifth of the CAI 0.3 cases), before
+# the capable driver's T_m = 0.3 s reaction shows in Q_h, and the reachability floor holds gamma
+# up while his own angle is still short of the safe level: 0.31 in process. The property is the
+# ordering (test_vsim: at most half the CAI 0.3 driver's gamma in the same scene) and a small
+# steering change (MNSAD_SMALL_MAX); 0.4 bounds the absolute level, where the HIL run has no (a).
+GAMMA_CAPABLE_MAX = 0.4
 
 # One of each injected fault on a required input; the window outlasts every timeout (5 cycles).
 FAULTS: dict[str, dict[str, Any]] = {

@@ -439,7 +439,8 @@ def test_high_insight_driver_with_shared_control(tmp_path: Path, transport: str,
             sc.assert_outcome(not o["collided"], f"collided at {o['t_collision_s']} s", summary, until_collision=True)
             # the machine's change stays small
             sc.assert_outcome(mnsad < sc.MNSAD_SMALL_MAX, f"M.N.S.A.D. {mnsad:.3f} >= {sc.MNSAD_SMALL_MAX}", summary)
-            sc.assert_outcome(gamma < 0.3, f"mean gamma while following {gamma:.3f} >= 0.3", summary)
+            sc.assert_outcome(gamma < sc.GAMMA_CAPABLE_MAX, f"mean gamma while following {gamma:.3f} >= "
+                              f"{sc.GAMMA_CAPABLE_MAX}", summary)  # fmt: skip
 
     run_scenario(tmp_path, f"(b) on {transport}", check, transport, sc.SCENARIO_B, scenario_models)
 

@@ -600,8 +600,9 @@ def test_a_high_insight_driver_with_shared_control_avoids_with_little_interventi
     assert shared_a.summary["steering"]["mnsad_after_event"] > 2 * sc.MNSAD_SMALL_MAX
     # the insight term (CAI, eq 9) gives the capable driver clearly less machine authority
     # than the low-insight driver of the same scene gets
+    gamma_a = shared_a.summary["controller"]["gamma_mean_while_following"]
     gamma_b = s["controller"]["gamma_mean_while_following"]
-    assert gamma_b < 0.3
+    assert gamma_b < 0.5 * gamma_a and gamma_b < sc.GAMMA_CAPABLE_MAX, (gamma_a, gamma_b)
     assert gamma_b < 0.6 * shared_a.summary["controller"]["gamma_mean_while_following"]
 
 
