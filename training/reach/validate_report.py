@@ -270,6 +270,18 @@ def _fmt(x: float, pct: bool = False) -> str:
     return f"{100 * x:.1f}%" if pct else f"{x:.2f}"
 
 
+def _slice_table(title: str, intro: str, rows: Any, tag: str, png: str) -> list[str]:
+    """One markdown section: learned vs oracle per slice, then its plot."""
+    lines = [f"## {title}", "", intro, "",
+             "| case | vx m/s | ref-unsafe (h<0) | false-safe | false-unsafe | IoU | IoU h<0 | P95 m |",
+             "|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        c = r.comparisons["learned|oracle"]
+        lines.append(f"| {r.obstacle} | {r.vx_mps:g} | {c.n_ref_unsafe} | {_fmt(c.false_safe_rate, True)} | "
+                     f"{_fmt(c.false_unsafe_rate, True)} | {c.iou:.2f} | {c.iou_free:.2f} | {c.boundary_p95_m:.2f} |")
+    return lines + ["", f"![{tag}]({png})", ""]
+
+
 def write_report(
     val: Validation, out_dir: Path, slice_plots: list[Path], fig2: Path | None, fig2_captions: list[str]
 ) -> Path:
@@ -381,28 +393,16 @@ def write_report(
                          f"{_fmt(float(np.mean([r['iou_free'] for r in rows_mu])))} |")
         lines.append("")
     if val.moving:
-        lines += ["## Moving obstacles: learned vs the oracle behind a lead car", "",
-                  "The oracle knows the lead's future (cruising, or braking from now on at the case's deceleration "
-                  "until it stands); the learned V_h sees only its present velocity (obstacle_vx_mps). An escape "
-                  "behind a moving lead is also ending the horizon behind it without closing in.", "",
-                  "| case | vx m/s | ref-unsafe (h<0) | false-safe | false-unsafe | IoU | IoU h<0 | P95 m |",
-                  "|---|---|---|---|---|---|---|---|"]
-        for r in val.moving:
-            c = r.comparisons["learned|oracle"]
-            lines.append(f"| {r.obstacle} | {r.vx_mps:g} | {c.n_ref_unsafe} | {_fmt(c.false_safe_rate, True)} | "
-                         f"{_fmt(c.false_unsafe_rate, True)} | {c.iou:.2f} | {c.iou_free:.2f} | {c.boundary_p95_m:.2f} |")
-        lines += ["", f"![moving]({MOVING_PNG})", ""]
+        lines += _slice_table("Moving obstacles: learned vs the oracle behind a lead car",
+                              "The oracle knows the lead's future (cruising, or braking from now on at the case's "
+                              "deceleration until it stands); the learned V_h sees only its present velocity "
+                              "(obstacle_vx_mps). An escape behind a moving lead is also ending the horizon behind it "
+                              "without closing in.", val.moving, "moving", MOVING_PNG)
     if val.turning:
-        lines += ["## Turning or sliding car: learned vs the oracle with vy, r != 0", "",
-                  "Static slices of the first ellipse at the nominal friction, yaw 0, the car's body state already "
-                  "carrying side slip and yaw rate (the grid VI has no such state).", "",
-                  "| case | vx m/s | ref-unsafe (h<0) | false-safe | false-unsafe | IoU | IoU h<0 | P95 m |",
-                  "|---|---|---|---|---|---|---|---|"]
-        for r in val.turning:
-            c = r.comparisons["learned|oracle"]
-            lines.append(f"| {r.obstacle} | {r.vx_mps:g} | {c.n_ref_unsafe} | {_fmt(c.false_safe_rate, True)} | "
-                         f"{_fmt(c.false_unsafe_rate, True)} | {c.iou:.2f} | {c.iou_free:.2f} | {c.boundary_p95_m:.2f} |")
-        lines += ["", f"![turning]({TURNING_PNG})", ""]
+        lines += _slice_table("Turning or sliding car: learned vs the oracle with vy, r != 0",
+                              "Static slices of the first ellipse at the nominal friction, yaw 0, the car's body state "
+                              "already carrying side slip and yaw rate (the grid VI has no such state).", val.turning,
+                              "turning", TURNING_PNG)
     if val.by_mu:
         lines += ["Boundaries at the other frictions (yaw 0):", ""]
         lines += [f"![mu {a:g}x{b:g}](reach_validation_mu_{_slug(Ellipse(a, b).label)}.png)" for a, b in cfg.ellipses_m]
