@@ -291,3 +291,50 @@ def test_with_the_filter_the_command_is_the_nearest_safe_angle():
     u_m = f.step(u_d, GRID, RIDGE_Q).u_m_rad
     g = reachability_floor(0.1, u_m, u_d, GRID, RIDGE_Q, level)
     assert float(blend(g, u_m, u_d)) == pytest.approx(u_m, abs=1e-9)
+
+
+@pytest.mark.parametrize("sign", [1.0, -1.0])
+def test_floor_finds_the_crossing_inside_a_grid_segment_on_either_side(sign):
+    """Level -0.45 lies between grid points (Q_h -0.4 at 0.09, -0.5 at 0.1): from the blend at
+    0.09 toward u_m = 0.2 the level is crossed at 0.095, so the weight is 0.475 exactly; mirrored
+    (the grid's points are then met in descending order)."""
+    g = reachability_floor(0.45, sign * 0.2, 0.0, GRID, RIDGE_Q, -0.45)
+    assert g == pytest.approx(0.475, abs=1e-12)
+
+
+@pytest.mark.parametrize("sign", [1.0, -1.0])
+def test_floor_from_an_unsafe_driver_across_the_ridge(sign):
+    """The driver at -0.05 (Q_h 0, unsafe), u_m at 0.2: eq 10's blend at 0.3 lies at 0.025, still
+    unsafe; the safe edge is 0.1, so the weight is 0.15 / 0.25 = 0.6. (A blend computed on the
+    wrong side of u_d would land at -0.125, inside the safe set, and keep 0.3.)"""
+    g = reachability_floor(0.3, sign * 0.2, sign * -0.05, GRID, RIDGE_Q, -0.5)
+    assert g == pytest.approx(0.6, abs=1e-12)
+
+
+def test_floor_passes_a_non_finite_weight_through():
+    assert math.isnan(reachability_floor(math.nan, 0.2, 0.0, GRID, RIDGE_Q, -0.5))
+    assert reachability_floor(0.3, 0.2, math.nan, GRID, RIDGE_Q, -0.5) == 0.3  # no driver angle: eq 10's weight
+
+
+def test_floor_on_the_same_side_near_the_edge():
+    """u_d just short of the safe edge (-0.095; edge -0.1) and u_m beyond it: eq 10's blend at 0.02
+    is still unsafe, the smallest weight reaches the edge exactly: 0.005 / 0.105."""
+    g = reachability_floor(0.02, -0.2, -0.095, GRID, RIDGE_Q, -0.5)
+    assert g == pytest.approx(0.005 / 0.105, abs=1e-12)
+
+
+def _smallest_safe_weight(g0: float, u_m: float, u_d: float, q: np.ndarray, level: float) -> float:
+    """Brute force on a fine grid of weights: the reference the exact crossing must meet."""
+    for w in np.linspace(g0, 1.0, 200_001):
+        if float(np.interp(u_d + w * (u_m - u_d), GRID, q)) <= level:
+            return float(w)
+    return g0
+
+
+@pytest.mark.parametrize("sign", [1.0, -1.0])
+def test_floor_follows_a_curved_q_through_every_grid_point(sign):
+    """A curved Q_h (a parabola: its slope changes at every grid point) crossed between grid
+    points on either side: the floor equals the brute-force smallest safe weight."""
+    q = 0.5 - 30.0 * GRID**2
+    g = reachability_floor(0.1, sign * 0.2, 0.0, GRID, q, -0.5)
+    assert g == pytest.approx(_smallest_safe_weight(0.1, sign * 0.2, 0.0, q, -0.5), abs=1e-5)
