@@ -614,20 +614,11 @@ class _Loop:
                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
                     running[proc] = (m, time.monotonic(), tests, path)
             time.sleep(0.002)
-            for handle, (m, t0, tests, path) in list(running.items()):
-                code = _poll(handle)
-                elapsed = time.monotonic() - t0
-                if code is None and elapsed <= self.timeout_s:
-                    continue
-                del running[handle]
-                if code is None:
-                    _kill(handle)
-                    self.results.append(Result(m, "timeout", elapsed, len(tests), path))
-                elif code == _UNPATCHABLE_EXIT and path == "fast":
+            for (m, _, tests, path), code, elapsed in _finished(running, self.timeout_s):
+                if code == _UNPATCHABLE_EXIT and path == "fast":
                     queue.insert(0, (m, tests, "slow"))
                     continue
-                else:
-                    self.results.append(Result(m, "survived" if code == 0 else "killed", elapsed, len(tests), path))
+                self.results.append(Result(m, _status(code), elapsed, len(tests), path))
                 bar.update()
         bar.close()
         return True
@@ -656,6 +647,26 @@ def _poll(handle: Any) -> int | None:
         done, status = os.waitpid(handle, os.WNOHANG)
         return os.waitstatus_to_exitcode(status) if done else None
     return handle.poll()
+
+
+def _finished(running: dict[Any, Any], timeout_s: float) -> list[tuple[Any, int | None, float]]:
+    """The children in `running` (handle -> entry, entry[1] its start time) that exited or ran past
+    timeout_s, removed from it, the latter killed: (entry, exit code or None, seconds)."""
+    out = []
+    for handle, entry in list(running.items()):
+        code = _poll(handle)
+        elapsed = time.monotonic() - entry[1]
+        if code is None and elapsed <= timeout_s:
+            continue
+        del running[handle]
+        if code is None:
+            _kill(handle)
+        out.append((entry, code, elapsed))
+    return out
+
+
+def _status(code: int | None) -> str:
+    return "timeout" if code is None else "survived" if code == 0 else "killed"
 
 
 def _kill(handle: Any) -> None:
@@ -697,16 +708,8 @@ def run_fresh(mutants: list[Mutant], cov: Coverage, config: Config, jobs: int, p
                     os._exit(3)
             running[pid] = (m, time.monotonic(), len(tests))
         time.sleep(0.002)
-        for pid, (m, t0, n) in list(running.items()):
-            code = _poll(pid)
-            elapsed = time.monotonic() - t0
-            if code is None and elapsed <= config.timeout_s:
-                continue
-            del running[pid]
-            if code is None:
-                _kill(pid)
-            status = "timeout" if code is None else "survived" if code == 0 else "killed"
-            results.append(Result(m, status, elapsed, n, "fresh"))
+        for (m, _, n), code, elapsed in _finished(running, config.timeout_s):
+            results.append(Result(m, _status(code), elapsed, n, "fresh"))
             bar.update()
     bar.close()
     return results

@@ -325,10 +325,9 @@ def test_floor_on_the_same_side_near_the_edge():
 
 def _smallest_safe_weight(g0: float, u_m: float, u_d: float, q: np.ndarray, level: float) -> float:
     """Brute force on a fine grid of weights: the reference the exact crossing must meet."""
-    for w in np.linspace(g0, 1.0, 200_001):
-        if float(np.interp(u_d + w * (u_m - u_d), GRID, q)) <= level:
-            return float(w)
-    return g0
+    w = np.linspace(g0, 1.0, 200_001)
+    safe = np.interp(u_d + w * (u_m - u_d), GRID, q) <= level
+    return float(w[np.argmax(safe)]) if safe.any() else g0
 
 
 @pytest.mark.parametrize("sign", [1.0, -1.0])
