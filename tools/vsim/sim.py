@@ -24,6 +24,7 @@ The clock is injected (`wall_clock`), and the recording's time base is the simul
 
 from __future__ import annotations
 
+import functools
 import time
 from collections import Counter
 from collections.abc import Callable
@@ -105,8 +106,9 @@ class VehicleSimulator:
         # The driver cannot demand more than the contract carries: the vehicle gets what the bus says.
         limits = (max(-self.vehicle_params.max_brake_torque_nm, torque.minimum),
                   min(self.vehicle_params.max_drive_torque_nm, torque.maximum))  # fmt: skip
-        self.driver = DriverModel(config.driver, 1, self.period_s, vh_fn or driver_vh(config), config.seed, limits,
-                                  config.scenario.mu)
+        self._new_driver = functools.partial(DriverModel, config.driver, 1, self.period_s, vh_fn or driver_vh(config),
+                                             config.seed, limits, config.scenario.mu)  # fmt: skip
+        self.driver = self._new_driver()
         self._x = self.scenario.initial_state()
         self.driver.reset(self._x, self.scenario.v0_mps)
         self.meter = OutcomeMeter(self._x)
@@ -308,6 +310,7 @@ class VehicleSimulator:
                 self.step(self.now_s)
             return self.result()
         self.flood_in_step = False
+        self._warm_up()
         if self.config.wait_for_controller_s > 0.0:
             self._wait_for_controller(self.config.wait_for_controller_s)
         self._wall0_s = self._wall()
@@ -326,6 +329,20 @@ class VehicleSimulator:
                     if not self._new_command:
                         self.counts["lockstep_timeouts"] += 1
         return self.result()
+
+    def _warm_up(self) -> None:
+        """Run one tick's kernels once on throwaway copies before t = 0. Their first call compiles
+        (numba) or initialises (onnxruntime): 0.2-0.9 s in a fresh process, which inside the paced
+        run was a stall of the simulator's own making over the controller's start-up."""
+        x = vehicle.step(self._x.copy(), np.zeros(2), self.vehicle_params, self.period_s, mu=self.scenario.mu)
+        obstacle = self.scenario.obstacle(0.0)
+        self.scenario.event(0.0, x, obstacle)
+        driver = self._new_driver()
+        driver.reset(x, self.scenario.v0_mps)
+        for perceived in (False, True):
+            ds = driver.step(x, obstacle, np.array([perceived]), self._cai)
+        h_ellipse(ds.features[:, 0], ds.features[:, 1], obstacle.a_m, obstacle.b_m)
+        OutcomeMeter(x).update(0.0, x, np.full(1, -1.0), np.ones(1, dtype=bool), np.ones(1, dtype=bool))
 
     def _wait(self, deadline_s: float, *, until_command: bool) -> None:
         """Receive (and flood) until the wall-clock deadline; with until_command, until the
