@@ -67,6 +67,21 @@ class LoopConfig(_Section):
         description="the interface delivers our own frames back (udp_multicast does): an exact copy of the "
         "last frame sent under one of our IDs is taken as that echo, anything else under our IDs stays a conflict",
     )
+    clock: Literal["monotonic", "simulation"] = Field(
+        "monotonic",
+        description="the loop's time: CLOCK_MONOTONIC (the car), or the vehicle simulator's published time "
+        "(controller.simclock: lock-step against tools/vsim, so a host freeze pauses both sides; simulation "
+        "buses only)",
+    )
+    simulation_clock_path: Path | None = Field(
+        None, description="clock = simulation: the file the simulator publishes its time in (its clock_path)"
+    )
+
+    @model_validator(mode="after")
+    def _clock_source(self) -> LoopConfig:
+        if self.clock == "simulation" and self.simulation_clock_path is None:
+            raise ValueError("clock 'simulation' needs simulation_clock_path (the simulator's clock_path)")
+        return self
 
 
 class ModelsConfig(_Section):
@@ -122,6 +137,21 @@ class ControllerConfig(_Section):
         if not isinstance(v, dict):
             raise ValueError("must be a table of can.Bus keyword arguments")
         return v
+
+    @field_validator("loop")
+    @classmethod
+    def _simulation_clock_only_on_a_simulated_bus(cls, v: LoopConfig, info: Any) -> LoopConfig:
+        bus = info.data.get("bus")
+        if v.clock == "simulation" and bus is not None and not _simulated_bus(bus):
+            raise ValueError(f"clock 'simulation' runs only on a simulated bus (virtual, udp_multicast, vcan*), "
+                             f"not on {bus.interface} {bus.channel!r}")  # fmt: skip
+        return v
+
+
+def _simulated_bus(bus: BusConfig) -> bool:
+    if bus.interface == "socketcan":
+        return str(bus.channel).startswith("vcan")
+    return bus.interface in ("virtual", "udp_multicast")
 
 
 _Model = TypeVar("_Model", bound=BaseModel)

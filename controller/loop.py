@@ -36,6 +36,7 @@ from controller.logs import EventLog
 from controller.models import Inference, Models
 from controller.recorder import BusRecorder
 from controller.safety import INFORMATIONAL, CarsShield, FaultFlags, Mode, SafetyLayer, finite_or_zero
+from controller.simclock import SimulationClock
 
 POSE, MOTION, DRIVER, SBW = "INS_Pose", "INS_Motion", "DRIVER_Input", "SBW_Feedback"
 CENTRE, SHAPE, ARMING = "PERCEPTION_ObstacleCentre", "PERCEPTION_ObstacleShape", "OPERATOR_Arming"
@@ -144,7 +145,10 @@ class Controller:
         self.config = config
         self.bus = bus
         self.recorder = recorder  # records every frame drained (at the tick's time) and sent
-        self.clock: Clock = clock or MonotonicClock()
+        if clock is None:  # the configured one: the car's monotonic clock, or the simulator's (lock-step)
+            path = config.loop.simulation_clock_path
+            clock = SimulationClock(path) if config.loop.clock == "simulation" and path else MonotonicClock()
+        self.clock: Clock = clock
         self.period_s = config.loop.period_s
         self.codec = codec or CanCodec(config.dbc)
         check_value_tables(self.codec)

@@ -186,9 +186,10 @@ def _toml(d: dict[str, Any], prefix: str = "") -> str:
 
 def run_hil(tmp_path: Path, transport: str, sim_raw: dict[str, Any], models_dir: Path, *,
             controller_extra: dict[str, Any] | None = None, restart: dict[str, float] | None = None,
-            freeze: dict[str, float] | None = None, record: bool = False,
+            freeze: dict[str, float] | None = None, record: bool = False, simulation_clock: bool = False,
             timeout_s: float = 60.0) -> dict[str, Any]:  # fmt: skip
-    """One run of the scenario; `record`: the controller records the bus to out/controller.asc."""
+    """One run of the scenario; `record`: the controller records the bus to out/controller.asc;
+    `simulation_clock`: lock-step time (controller.simclock), a host freeze pauses both sides."""
     tmp_path.mkdir(parents=True, exist_ok=True)
     out = tmp_path / "out"
     if record:
@@ -196,10 +197,17 @@ def run_hil(tmp_path: Path, transport: str, sim_raw: dict[str, Any], models_dir:
     # as deployed (deploy/controller.toml): SCHED_FIFO 80 and mlockall, so other processes on these 2 cores cannot delay a tick
     controller_cfg = {**sc.controller_raw(models_dir, _bus(transport)), "realtime": {"sched_fifo_priority": 80, "mlockall": True},
                       **(controller_extra or {})}  # fmt: skip
+    loop: dict[str, Any] = {}
     if transport == "udp_multicast":  # the interface hears its own frames (and filters only in software)
-        controller_cfg["loop"] = {"own_echo": True}
+        loop["own_echo"] = True
     sim_cfg = {"clock": "lockstep", "wait_for_controller_s": 30.0, **sim_raw, "bus": _bus(transport),
                "trace_path": str(out / "trace.npz"), "record": {"path": str(out / "sim.blf")}}  # fmt: skip
+    if simulation_clock:
+        loop |= {"clock": "simulation", "simulation_clock_path": str(tmp_path / "clock")}
+        # the answer to each tick is awaited through a host freeze (it stops both sides, for up to 0.4 s)
+        sim_cfg |= {"clock_path": str(tmp_path / "clock"), "lockstep_timeout_s": 1.0}
+    if loop:
+        controller_cfg["loop"] = loop
     (tmp_path / "controller.toml").write_text(_toml(controller_cfg))
     (tmp_path / "sim.toml").write_text(_toml(sim_cfg))
     plan = {"transport": transport, "controller_config": str(tmp_path / "controller.toml"),
@@ -421,7 +429,8 @@ def test_low_insight_driver_with_shared_control(tmp_path: Path, transport: str, 
             sc.assert_outcome(not o["collided"], f"collided at {o['t_collision_s']} s (h_max {o['h_max']:.3f})",
                               summary, until_collision=True)  # fmt: skip
 
-    run_scenario(tmp_path, f"(a) on {transport}", check, transport, sc.SCENARIO_A, scenario_models, record=True)
+    run_scenario(tmp_path, f"(a) on {transport}", check, transport, sc.SCENARIO_A, scenario_models, record=True,
+                 simulation_clock=True)  # fmt: skip
 
 
 def test_high_insight_driver_with_shared_control(tmp_path: Path, transport: str, scenario_models: Path) -> None:
@@ -442,7 +451,7 @@ def test_high_insight_driver_with_shared_control(tmp_path: Path, transport: str,
             sc.assert_outcome(gamma < sc.GAMMA_CAPABLE_MAX, f"mean gamma while following {gamma:.3f} >= "
                               f"{sc.GAMMA_CAPABLE_MAX}", summary)  # fmt: skip
 
-    run_scenario(tmp_path, f"(b) on {transport}", check, transport, sc.SCENARIO_B, scenario_models)
+    run_scenario(tmp_path, f"(b) on {transport}", check, transport, sc.SCENARIO_B, scenario_models, simulation_clock=True)
 
 
 # -- (c) each injected fault, one after the other in one run ---------------------------------------
@@ -624,6 +633,24 @@ def test_a_frozen_rig_is_measured_and_only_its_own_faults_are_excused(tmp_path: 
     assert timed_out.size and np.all(frozen["stalled"][timed_out[0]])
     with pytest.raises(sc.TickFailure, match="INPUT_TIMEOUT"):  # the same check, blind to the stall
         sc.assert_no_fault_but_late_ticks(trace, 0.5, allow_late_ticks=True)
+
+
+SIM_FREEZE = {"after_s": 0.5, "for_s": 0.3}  # lock-step runs faster than real time: early, in a longer run
+
+
+def test_on_the_simulation_clock_a_frozen_rig_pauses_both_sides(tmp_path: Path, transport: str,
+                                                                 steady_models: Path) -> None:  # fmt: skip
+    """The same freeze on lock-step time (controller.simclock): the controller's time stands with
+    the simulation's, so it never faults and commands throughout, with no stall excused. This is
+    why (a) and (b) run on it: their outcome is then checked in every run, not only in undisturbed
+    ones; the tests above keep CLOCK_MONOTONIC, whose timing they are about."""
+    run = run_hil(tmp_path, transport, {**sc.STEADY, "duration_s": 8.0}, steady_models, freeze=SIM_FREEZE,
+                  simulation_clock=True)  # fmt: skip
+    trace, t_frozen = run["trace"], run["result"]["frozen_at"]
+    gaps = np.diff(trace.wall_s)
+    assert gaps.max() >= 0.25 and trace.wall_s[np.argmax(gaps)] <= t_frozen <= trace.wall_s[-1]  # it froze the run
+    sc.assert_no_fault_but_late_ticks(trace, 0.5, allow_late_ticks=False)
+    sc.assert_every_tick(trace.following | (trace.t_s <= 1.2), trace, "not commanding the steady intervention")
 
 
 # After the failing tick of the broken controller below (1.2 s, later where natural stalls excuse

@@ -818,3 +818,9 @@ def test_a_failing_interface_is_counted_not_raised() -> None:
     with VehicleSimulator(cfg, _DeadBus()) as sim:
         res = sim.run()
     assert res.summary["bus"]["receive_errors"] == res.trace.steps
+
+
+def test_the_simulator_publishes_its_clock_only_in_lockstep() -> None:
+    with pytest.raises(ConfigError, match="clock_path needs clock = 'lockstep'"):
+        parse_sim_config({"clock": "realtime", "clock_path": "/dev/shm/x"})
+    assert parse_sim_config({"clock": "lockstep", "clock_path": "/dev/shm/x"}).clock_path == Path("/dev/shm/x")

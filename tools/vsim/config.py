@@ -152,6 +152,10 @@ class SimConfig(_Section):
     lockstep_timeout_s: float = Field(
         0.02, gt=0.0, le=1.0, description="lockstep: step anyway when no command came for this long (wall time)"
     )
+    clock_path: Path | None = Field(
+        None, description="lockstep: publish each tick's simulated time here, after its frames, for a controller "
+        "with loop.clock = simulation (controller.simclock; e.g. under /dev/shm)",
+    )
     wait_for_controller_s: float = Field(
         10.0, ge=0.0, le=600.0, description="realtime/lockstep: wait this long for the controller's first frame (0: start at once)"
     )
@@ -189,6 +193,13 @@ class SimConfig(_Section):
     def _arming_order(self) -> SimConfig:
         if self.arming.stop_s is not None and self.arming.stop_s <= self.arming.start_s:
             raise ValueError(f"arming.stop_s ({self.arming.stop_s}) must be after arming.start_s ({self.arming.start_s})")
+        return self
+
+    @model_validator(mode="after")
+    def _clock_path_in_lockstep(self) -> SimConfig:
+        if self.clock_path is not None and self.clock != "lockstep":
+            raise ValueError(f"clock_path needs clock = 'lockstep' (got {self.clock!r}): the controller on the "
+                             "simulation clock answers each tick, and only lockstep waits for that answer")  # fmt: skip
         return self
 
     def vehicle_params(self) -> VehicleParams:

@@ -39,6 +39,7 @@ from controller.can import CONTROLLER_NODE, CanCodec, InputMonitor, RxFault
 from controller.geometry import h_ellipse
 from controller.loop import AUTHORITY, STATUS
 from controller.recorder import BusRecorder
+from controller.simclock import SimulationClockWriter
 from tools.vsim.actuator import COMMAND, ActuatorParams, SteerByWire
 from tools.vsim.config import SimConfig
 from tools.vsim.ecus import EcuSet, World
@@ -130,6 +131,7 @@ class VehicleSimulator:
             recorder = BusRecorder(config.record.path, max_bytes=config.record.max_bytes)  # type: ignore[union-attr]
         self.recorder = recorder
         self._record_flood = config.record.include_flood if config.record is not None else True
+        self._clock = SimulationClockWriter(config.clock_path) if config.clock_path is not None else None
         self._wall = wall_clock
 
         self.flood_in_step = True  # run() takes the flood over in paced modes
@@ -193,6 +195,8 @@ class VehicleSimulator:
             friction_mu=float(self.scenario.mu[0]),
         )  # fmt: skip
         self._transmit(k, now_s, world)
+        if self._clock is not None:  # after the tick's frames: a controller on this clock finds them queued
+            self._clock.publish(now_s)
         self._write_trace(k, now_s, ds, h[0], obstacle.xy_m[0], visible, armed)
 
         self._t_last_s, self._wall_last_s = now_s, self._wall()
@@ -394,6 +398,8 @@ class VehicleSimulator:
         return SimResult(summary, trace)
 
     def close(self) -> None:
+        if self._clock is not None:
+            self._clock.close()
         if self._owns_recorder and self.recorder is not None:
             self.recorder.close()
         if self._owns_bus:
