@@ -9,7 +9,7 @@ import pytest
 
 from tools.evaluate.cases import Case, GridSpec, SampleSpec, grid_cases, sample_cases
 from tools.evaluate.harness import DRIVER_ALONE, HarnessConfig, made_worse, run_cases
-from tools.evaluate.report import goals, stats, write_tables
+from tools.evaluate.report import goals, markdown, stats, write_tables
 from tools.evaluate.stats import wilson
 
 
@@ -78,3 +78,21 @@ def test_harness_runs_the_real_controller_on_a_tiny_case_set(tmp_path):
     assert "## Goals" in md and "| sudden obstacle, avoidable | filter | 1 |" in md
     assert len(paths["csv"].read_text(encoding="utf-8").splitlines()) == 1 + 2 * len(rows)
     assert json.loads(paths["json"].read_text(encoding="utf-8"))["rows"][1]["case"]["kind"] == "obstacle_far"
+
+
+def test_a_samples_sizes_are_broken_down_by_their_semi_axes_a_grids_by_size():
+    def rows(sizes: list[tuple[float, float]]) -> list[dict]:
+        out = []
+        for i, (a, b) in enumerate(sizes):
+            r = _row(i, True, False)
+            r["case"] = Case(case_id=i, obstacle_a_m=a, obstacle_b_m=b).model_dump()
+            r["factors"] = Case(case_id=i, obstacle_a_m=a, obstacle_b_m=b).factors()
+            out.append(r)
+        return out
+
+    meta = {"label": "t", "duration_s": 8.0, "wall_s": 1.0, "workers": 1, "cpu_s": 1.0, "load_start": "", "load_end": ""}
+    sample = markdown(rows([(5.0 + 0.1 * i, 3.0 + 0.05 * i) for i in range(12)]), ["filter"], meta)
+    assert "by size_m" not in sample and "by obstacle_a_m" in sample and "by obstacle_b_m" in sample
+    assert sample.count("| obstacle_a_m [") == 6  # tertiles x (driver alone, filter)
+    grid = markdown(rows([(8.0, 5.0), (6.5, 4.5)] * 3), ["filter"], meta)
+    assert "by size_m" in grid and "by obstacle_a_m" not in grid and "| size_m 8x5 |" in grid

@@ -50,6 +50,7 @@ class Case(BaseModel):
     def factors(self) -> dict[str, Any]:
         return {
             "kind": self.kind, "size_m": f"{self.obstacle_a_m:g}x{self.obstacle_b_m:g}",
+            "obstacle_a_m": self.obstacle_a_m, "obstacle_b_m": self.obstacle_b_m,
             "offset_m": self.obstacle_y_m, "v0_mps": self.v0_mps, "mu": self.mu, "cai": self.cai,
             "t_m_s": self.t_m_s, "k_lambda": self.k_lambda, "gap_m": self.gap_m,
         }  # fmt: skip

@@ -149,8 +149,13 @@ def markdown(rows: list[Row], sources: Sequence[str], meta: dict[str, Any]) -> s
           f"load average at start {meta['load_start']}, at end {meta['load_end']}.", "",
           "## Goals", "", *goal_lines(rows, sources), "", "## Overall", "", *table_lines(groups, sources), ""]  # fmt: skip
     avoidable = groups[0][1]
-    for factor in ("cai", "v0_mps", "mu", "size_m", "offset_m", "t_m_s", "k_lambda", "gap_m"):
-        if len({r["factors"][factor] for r in avoidable}) < 2:
+    for factor in ("cai", "v0_mps", "mu", "size_m", "obstacle_a_m", "obstacle_b_m", "offset_m", "t_m_s", "k_lambda",
+                   "gap_m"):  # fmt: skip
+        levels = {r["factors"][factor] for r in avoidable}
+        # the grid's sizes are categories; a sample's (one per case) are broken down by their semi-axes
+        redundant = factor == "size_m" and len(levels) > MAX_LEVELS
+        same_as_size = factor in ("obstacle_a_m", "obstacle_b_m") and len(levels) <= MAX_LEVELS
+        if len(levels) < 2 or redundant or same_as_size:
             continue
         md += [f"## Sudden obstacle (avoidable) by {factor}", ""]
         md += table_lines([(f"{factor} {lab}", [r for r in avoidable if sel(r)]) for lab, sel in _levels(avoidable, factor)],
