@@ -421,7 +421,9 @@ def write_report(
         "vy = r = 0.",
         "- The oracle's unsafe set over-approximates the true CARS (finite library, onset now). Where the learned "
         "V_h calls a state safe that the oracle calls unsafe, a cleverer escape may exist; the library-convergence "
-        "table bounds how much that matters. Its friction is one value; the networks know no friction.",
+        "table bounds how much that matters. Its friction is one value"
+        + ("; the friction sensitivity table compares the networks with it at other μ." if val.sensitivity
+           else "; these networks know no friction."),
         "- The reduced model behind the grid VI escapes a little more easily than the full vehicle (no actuator or "
         "yaw lag, full μg laterally), so vi_1 vs oracle shows a systematic false-safe share: that is the model "
         "reduction, not an error of either code. The discount-bias row compares two runs on the same model and grid.",
