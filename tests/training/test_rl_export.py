@@ -3,6 +3,7 @@ the evaluation's common random numbers."""
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -96,15 +97,91 @@ def test_train_rl_command_runs_and_exports(tmp_path: Path) -> None:
                "--pretrain-steps", "5", "--hidden", "16", "--batch-size", "32", "--log-every", "160",
                "--out-dir", str(tmp_path / "run"), "--no-progress", "--export", str(tmp_path / "models")])
     assert rc == 0 and (tmp_path / "run" / "summary.json").is_file() and (tmp_path / "run" / "learning_curve.png").is_file()
-    assert load_models(tmp_path / "models", require_policy=True).policy is not None
+    first = load_models(tmp_path / "models", require_policy=True).policy
+    assert first is not None and first.entry.training.validation["train_steps"] == 320
+    # a finished run exports again from its checkpoint (--resume, nothing left to train): the same
+    # network, with the recipe and an eval-rl table's metrics of a named source in the manifest
+    table = tmp_path / "table1_cai03.json"
+    table.write_text(json.dumps({"results": {"reach": {"metrics": {"success_rate": 0.75, "success_ci95": [0.5, 0.9],
+                                                                   "episodes": 4, "members": {}}}}}))
+    rc = main(["train-rl", "--total-timesteps", "320", "--num-envs", "4", "--learning-starts", "160", "--hidden", "16",
+               "--out-dir", str(tmp_path / "run"), "--resume", "--no-progress", "--export", str(tmp_path / "again"),
+               "--recipe", "the recipe", "--export-metrics", f"{table}:reach"])  # fmt: skip
+    again = load_models(tmp_path / "again", require_policy=True).policy
+    assert rc == 0 and again.entry.sha256 == first.entry.sha256
+    v = again.entry.training.validation
+    assert v["table1_cai03.success_rate"] == 0.75 and v["table1_cai03.success_ci95_lo"] == 0.5
+    assert v["train_steps"] == 320 and again.entry.training.config["recipe"] == "the recipe"
+    with pytest.raises(SystemExit, match="no source"):
+        main(["train-rl", "--total-timesteps", "320", "--num-envs", "4", "--hidden", "16", "--out-dir", str(tmp_path / "run"),
+              "--resume", "--no-progress", "--export", str(tmp_path / "bad"), "--export-metrics", f"{table}:argmin"])
 
 
 def test_learning_curves_mean_and_standard_error(tmp_path: Path) -> None:
-    from training.rl.plots import learning_curves
+    from training.rl.plots import curve_stats, learning_curves
 
     def run(method: str, seed: int, offset: float) -> dict:
         curve = [{"episodes": 10 * k, "episodic_return": -50.0 + 5 * k + offset} for k in range(1, 6)]
         return {"args": {"method": method, "seed": seed}, "curve": curve}
 
-    out = learning_curves([run("reach", 1, 0.0), run("reach", 2, 2.0), run("state", 1, -3.0)], tmp_path / "f8.png")
+    runs = [run("reach", 1, 0.0), run("reach", 2, 2.0), run("state", 1, -3.0)]
+    runs[1]["curve"] = [{**r, "episodes": r["episodes"] + 5} for r in runs[1]["curve"]]  # seeds end episodes apart
+    out = learning_curves(runs, tmp_path / "f8.png")
     assert out.stat().st_size > 1000
+    stats = curve_stats(runs)
+    reach = stats["reach"]
+    assert reach.seeds == 2 and reach.episodes[0] == 15.0 and reach.episodes[-1] == 50.0
+    # each seed interpolated on the common grid: seed 1 -50 + 0.5 e, seed 2 (5 episodes later) -50 + 0.5 (e - 5) + 2
+    k = int(np.argmin(np.abs(reach.episodes - 20.0)))
+    e = reach.episodes[k]
+    y1, y2 = -50.0 + 0.5 * e, -50.0 + 0.5 * (e - 5.0) + 2.0
+    assert reach.mean[k] == pytest.approx((y1 + y2) / 2) and reach.se[k] == pytest.approx(abs(y1 - y2) / 2)
+    assert stats["state"].seeds == 1 and np.isnan(stats["state"].se).all()
+
+
+def _run_folder(d: Path, method: str, hidden: int, seed: int) -> Path:
+    from training.rl.env import OBSERVATION_FEATURES
+
+    torch.manual_seed(seed)
+    d.mkdir(parents=True)
+    (d / "args.json").write_text(json.dumps({"method": method, "hidden": hidden, "seed": seed}))
+    torch.save({"actor": Actor(len(OBSERVATION_FEATURES[method]), 1, hidden).state_dict()}, d / "checkpoint.pt")
+    return d
+
+
+def test_run_folders_of_one_method_split_the_cars_and_meet_the_same_episodes(tmp_path: Path) -> None:
+    from training.rl.evaluate import car_blocks, member_metrics, resolve
+
+    cfg = EnvConfig(scenario={"duration_s": 0.3, "gap_m": (20.0, 30.0)})
+    dirs = [_run_folder(tmp_path / f"state-s{s}", "state", 8, s) for s in (1, 2)]
+    src = resolve("m1=run:" + ",".join(str(d) for d in dirs), cfg)
+    assert src.name == "m1" and src.method == "state" and src.members == ["state-s1", "state-s2"]
+    r = evaluate(src.act, cfg.model_copy(update={"method": src.method}), cars=3, episodes_per_car=2, seed=5)
+    d = evaluate(driver_source, cfg, cars=3, episodes_per_car=2, seed=5)
+    keys = ("cai", "mu", "v0_mps", "t_m_s", "car")
+    assert sorted([e[k] for k in keys] for e in r["episodes"]) == sorted([e[k] for k in keys] for e in d["episodes"])
+    members = member_metrics(r, src.members, 3)
+    assert [m["episodes"] for m in members.values()] == [4, 2] and [len(b) for b in car_blocks(3, 2)] == [2, 1]
+    # each block is its own run's actor: car 2 alone equals an evaluation with run 2 alone
+    alone = evaluate(resolve(f"run:{dirs[1]}", cfg).act, cfg.model_copy(update={"method": "state"}), cars=3,
+                     episodes_per_car=2, seed=5)  # fmt: skip
+    mine = [e["return"] for e in r["episodes"] if e["car"] == 2]
+    assert mine == pytest.approx([e["return"] for e in alone["episodes"] if e["car"] == 2], rel=1e-6)  # batch-size float noise
+    other = evaluate(resolve(f"run:{dirs[0]}", cfg).act, cfg.model_copy(update={"method": "state"}), cars=3,
+                     episodes_per_car=2, seed=5)  # fmt: skip
+    assert mine != pytest.approx([e["return"] for e in other["episodes"] if e["car"] == 2], rel=1e-6)
+    with pytest.raises(ValueError, match="one method"):
+        resolve(f"run:{dirs[0]},{_run_folder(tmp_path / 'reach-s1', 'reach', 8, 1)}", cfg)
+
+
+def test_robustness_table_counts_cars_entries(tmp_path: Path) -> None:
+    from training.rl.evaluate import robustness_figure, robustness_markdown
+
+    def m(entries: int) -> dict:
+        return {"cars_entries": entries, "collisions": 0, "success_rate": 1 - entries / 10, "episodes": 10}
+
+    cells = [{"t_m_s": t, "k_lambda": k, "results": {"reach": m(int(t > 0.5)), "argmin": m(0)}}
+             for t in (0.3, 0.75) for k in (8.0, 25.0)]  # fmt: skip
+    text = robustness_markdown(cells, "cmd")
+    assert "**2** CARS entries in 40 | **0** CARS entries in 40" in text and "| 0.75 | 25.0 | 1 / 0 / 90.0 % |" in text
+    assert robustness_figure(cells, tmp_path / "f13.png").stat().st_size > 1000

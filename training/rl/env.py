@@ -279,6 +279,8 @@ class _Cars:
         self.ep_vh_max = np.full(n, -np.inf)
         self.ep_change_rad = np.zeros(n)  # sum |delta_f - delta_d| after the driver's detection (M.N.S.A.D.)
         self.ep_driver_rad = np.zeros(n)  # sum |delta_d| after it
+        self.ep_paper_sum = np.zeros(n)  # sum of |delta_f - delta_d| / (|delta_f| + |delta_d|) over engaged ticks after it
+        self.ep_paper_ticks = np.zeros(n, dtype=np.int64)
         self.ep_x_detect = np.full(n, np.nan)  # X at the detection (M.F.D.)
         self.ep_x_max = np.full(n, -np.inf)
         # the pending tick's controller quantities (computed with the observation)
@@ -334,6 +336,8 @@ class _Cars:
         self.ep_vh_max[rows] = -np.inf
         self.ep_change_rad[rows] = 0.0
         self.ep_driver_rad[rows] = 0.0
+        self.ep_paper_sum[rows] = 0.0
+        self.ep_paper_ticks[rows] = 0
         self.ep_x_detect[rows] = np.nan
         self.ep_x_max[rows] = -np.inf
         self._controller_inputs(rows)
@@ -396,10 +400,16 @@ class _Cars:
                     gamma[i] = reachability_floor(float(gamma[i]), float(u_m[i]), float(delta_d[i]), grid, q,
                                                   safe_level(self.config.filter, q))  # fmt: skip
         target = np.where(self.intervening, blend(gamma, u_m, delta_d), delta_d)
-        applied = self._safety(target, delta_d)
+        applied, active = self._safety(target, delta_d)
         after = self.perceived  # this tick's angles count once the driver has detected the obstacle
-        self.ep_change_rad += np.where(after, np.abs(applied - delta_d), 0.0)
+        change = np.abs(applied - delta_d)
+        self.ep_change_rad += np.where(after, change, 0.0)
         self.ep_driver_rad += np.where(after, np.abs(delta_d), 0.0)
+        # the harness's paper-style M.N.S.A.D. (tools/evaluate/harness.py): engaged ticks after detection
+        denom = np.abs(applied) + np.abs(delta_d)
+        paper = after & active & (denom > 1e-6)
+        self.ep_paper_sum += np.where(paper, change / np.where(paper, denom, 1.0), 0.0)
+        self.ep_paper_ticks += paper
         self.x = vehicle.step(self.x, np.stack([applied, torque_d], axis=-1), self.vp, DT_S, mu=self.scen.mu)
         self.measured = applied
         u_m_prev = self.u_m_prev.copy()
@@ -435,14 +445,16 @@ class _Cars:
         self.ep_vh_max = np.maximum(self.ep_vh_max, self.vh)
         return reward, terminated, truncated, terms
 
-    def _safety(self, target: F64, delta_d: F64) -> F64:
+    def _safety(self, target: F64, delta_d: F64) -> tuple[F64, NDArray[np.bool_]]:
         """Each car's safety layer; the shield's Q_h rows of all cars that may be ACTIVE this
-        tick (intervening, or commanding last tick: a hand-back) in one batch."""
+        tick (intervening, or commanding last tick: a hand-back) in one batch. Returns the applied
+        angles and which cars' commands were active."""
         n = self.n
         bounds = self.angle_bounds()
         maybe = [i for i in range(n) if bounds[i] is not None and (self.intervening[i] or self.layers[i].mode is Mode.ACTIVE)]
         rows = self.shield_rows(target, bounds, maybe)
         applied = delta_d.copy()
+        on = np.zeros(n, dtype=bool)
         for i in range(n):
             s = self.layers[i].update(
                 armed=True, intervene=bool(self.intervening[i]), faults=0, measured_angle_rad=float(self.measured[i]),
@@ -456,10 +468,11 @@ class _Cars:
             if mode in (Mode.FAULT, Mode.OFF):
                 self.triggers[i].reset()  # as the controller: a new engagement needs V_h above the threshold
             if active:
+                on[i] = True
                 applied[i] = s.command_angle_rad
                 self.ep_active[i] += 1
                 self.ep_shield[i] += int(bool(s.faults & FaultFlags.SHIELD_ACTIVE))
-        return applied
+        return applied, on
 
     def _raw_command(self, angle_rad: float) -> int:
         """The raw value the codec would put on the wire for this command angle (its rounding)."""
@@ -506,6 +519,8 @@ class _Cars:
             # the project's M.N.S.A.D. (tools/vsim/summary.py): sum |delta_f - delta_d| / sum |delta_d| after
             # the detection; M.F.D.: the largest forward distance after it (the lane is +X). NaN without one.
             "mnsad": float(self.ep_change_rad[i] / self.ep_driver_rad[i]) if self.ep_driver_rad[i] > 0 else math.nan,
+            # paper-style (the harness's): mean over the engaged ticks after detection of |d_f - d_d| / (|d_f| + |d_d|), 0 without
+            "mnsad_paper": float(self.ep_paper_sum[i] / self.ep_paper_ticks[i]) if self.ep_paper_ticks[i] else 0.0,
             "mfd_m": float(self.ep_x_max[i] - self.ep_x_detect[i]), "shield_ticks": int(self.ep_shield[i]),
             "cai": e.cai, "detection_vh": e.detection_vh, "mu": e.scenario.mu, "v0_mps": e.scenario.v0_mps, "t_m_s": e.driver.t_m_s,
             "k_lambda": e.driver.k_lambda,

@@ -42,7 +42,29 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="sweep runner without --address: local processes (default) or a local Ray instance")
     parser.add_argument("--address", help="sweep on this Ray cluster (ray.init(address=...))")
     parser.add_argument("--workers", type=int, default=2, help="sweep: runs at once on this machine")
-    parser.add_argument("--export", type=Path, help="single run: write policy.onnx + manifest (with V_h, Q_h) here")
+    parser.add_argument("--export", type=Path, help="single run: write policy.onnx + manifest (with V_h, Q_h) here "
+                        "(with --resume on a finished run: export its checkpoint without training)")
+    parser.add_argument("--recipe", help="--export: the command that rebuilds this policy, into its manifest")
+    parser.add_argument("--export-metrics", action="append", default=[], metavar="JSON:SOURCE",
+                        help="--export: an eval-rl OUT.json and the source in it whose metrics go into the manifest "
+                        "(validation, keys prefixed by the file's stem); repeat")
+
+
+def eval_metrics(specs: list[str]) -> dict[str, float]:
+    """The scalar metrics of source SOURCE in each eval-rl JSON:SOURCE, keys STEM.metric."""
+    out: dict[str, float] = {}
+    for spec in specs:
+        path, _, source = spec.rpartition(":")
+        if not path:
+            raise SystemExit(f"--export-metrics {spec!r}: expected JSON:SOURCE")
+        results = json.loads(Path(path).read_text())["results"]
+        if source not in results:
+            raise SystemExit(f"--export-metrics: no source {source!r} in {path} (has {sorted(results)})")
+        m = results[source]["metrics"]
+        stem = Path(path).stem
+        out.update({f"{stem}.{k}": float(v) for k, v in m.items() if isinstance(v, (int, float))})
+        out.update({f"{stem}.success_ci95_lo": m["success_ci95"][0], f"{stem}.success_ci95_hi": m["success_ci95"][1]})
+    return out
 
 
 def main(ns: argparse.Namespace) -> int:
@@ -70,7 +92,9 @@ def main(ns: argparse.Namespace) -> int:
     if ns.export is not None:
         from training.rl.export import export_policy
 
-        path = export_policy(res.agent.actor, args, ns.export, metrics=res.metrics)
+        metrics = {**res.metrics, "train_steps": res.global_step, "train_episodes": res.episodes,
+                   "train_cars_entries": res.cars_entries, **eval_metrics(ns.export_metrics)}  # fmt: skip
+        path = export_policy(res.agent.actor, args, ns.export, metrics=metrics, recipe=ns.recipe)
         log.info("exported", manifest=str(path))
     log.info("done", steps=res.global_step, episodes=res.episodes, cars_entries=res.cars_entries, wall_s=round(res.wall_s, 1))
     return 0
