@@ -1,8 +1,10 @@
 """Controller tick latency and real-time behaviour, each beside the bare ONNX inference time.
 
-Networks: random tanh MLPs of a realistic size (2 x 256 hidden; no trained model is shipped),
-V_h [1, 8], Q_h [1, 10] and [grid+1, 10], policy [1, 15]. The scenario keeps the controller
-ACTIVE with the CARS shield evaluating its grid every tick: the most expensive tick.
+Networks: random tanh MLPs of a realistic size (2 x 256 hidden), V_h [1, 8], Q_h [1, 10] and
+[grid+1, 10], policy [1, 15]; with --models DIR the networks of that folder instead (the shipped
+models/: V_h, Q_h and the SAC policy, whose inference then runs every tick; a random policy
+where the folder has none). The scenario keeps the controller ACTIVE with the CARS shield
+evaluating its grid every tick: the most expensive tick.
 
 1. Free-running: >= 100,000 ticks of `Controller.step()` (receive-drain -> update -> send on
    python-can's in-process virtual bus) back to back; the vehicle's frames for the next tick
@@ -13,7 +15,7 @@ ACTIVE with the CARS shield evaluating its grid every tick: the most expensive t
    frames are queued in the slack after each tick): tick start jitter against the absolute
    deadline, period, compute time, overruns.
 
-    PYTHONPATH=$PWD python benchmarks/bench_controller.py [--ticks 100000] [--soak-s 60] [--rt]
+    PYTHONPATH=$PWD python benchmarks/bench_controller.py [--ticks 100000] [--soak-s 60] [--rt] [--models models]
 """
 
 from __future__ import annotations
@@ -30,12 +32,14 @@ from pathlib import Path
 
 import can
 import numpy as np
+import onnx
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from controller.config import parse_config  # noqa: E402
 from controller.geometry import POLICY_FEATURES, QH_FEATURES, VH_FEATURES  # noqa: E402
 from controller.loop import Controller, MonotonicClock  # noqa: E402
+from controller.manifest import MANIFEST_NAME, load_manifest  # noqa: E402
 from controller.models import Inference, load_models  # noqa: E402
 from controller.rt import RealtimeConfig, apply_realtime, freeze_gc  # noqa: E402
 from controller.safety import Mode  # noqa: E402
@@ -57,13 +61,17 @@ def _pct(samples_s: np.ndarray) -> dict[str, float]:
     }
 
 
-def _models(directory: Path, hidden: tuple[int, ...]):
-    om.write_models(
-        directory,
-        om.mlp(len(VH_FEATURES), hidden, seed=1, features=VH_FEATURES),
-        om.mlp(len(QH_FEATURES), hidden, seed=2, features=QH_FEATURES),
-        om.mlp(len(POLICY_FEATURES), hidden, seed=3, features=POLICY_FEATURES),
-    )
+def _models(directory: Path, hidden: tuple[int, ...], source: Path | None = None):
+    """Random networks, or those of `source` (its manifest's files; a random policy where it has none)."""
+    if source is None:
+        nets = (om.mlp(len(VH_FEATURES), hidden, seed=1, features=VH_FEATURES),
+                om.mlp(len(QH_FEATURES), hidden, seed=2, features=QH_FEATURES))  # fmt: skip
+        policy = None
+    else:
+        manifest = load_manifest(source / MANIFEST_NAME)
+        nets = (onnx.load(source / manifest.vh.file), onnx.load(source / manifest.qh.file))
+        policy = onnx.load(source / manifest.policy.file) if manifest.policy is not None else None
+    om.write_models(directory, *nets, policy or om.mlp(len(POLICY_FEATURES), hidden, seed=3, features=POLICY_FEATURES))
     return load_models(directory, require_policy=True)
 
 
@@ -244,7 +252,8 @@ def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--ticks", type=int, default=100_000, help="free-running ticks per bus (0: soak only)")
     p.add_argument("--soak-s", type=float, default=60.0)
-    p.add_argument("--hidden", type=int, nargs="+", default=[256, 256])
+    p.add_argument("--hidden", type=int, nargs="+", default=[256, 256], help="random networks' hidden layers")
+    p.add_argument("--models", type=Path, help="this folder's V_h, Q_h and policy instead of random networks")
     p.add_argument("--rt", action="store_true", help="SCHED_FIFO 80 + mlockall + the last CPU, as deployed")
     p.add_argument("--bus", choices=["virtual", "direct", "both"], default="both",
                    help="free-running on python-can's virtual bus, on a zero-copy in-process bus, or both")
@@ -255,12 +264,12 @@ def main() -> int:
         cfg = RealtimeConfig(sched_fifo_priority=80, mlockall=True, cpu_affinity=(max(os.sched_getaffinity(0)),))
         realtime = [o.__dict__ for o in apply_realtime(cfg)]
     with tempfile.TemporaryDirectory() as d:
-        models = _models(Path(d), tuple(args.hidden))
+        models = _models(Path(d), tuple(args.hidden), args.models)
         result = {
             "machine": {"python": platform.python_version(), "cpus": os.cpu_count(), "platform": platform.platform(),
                         "load_avg_1m_at_start": os.getloadavg()[0]},
             "command": " ".join(sys.argv),
-            "hidden": args.hidden,
+            "networks": {"models": str(args.models), **models.hashes()} if args.models else {"hidden": args.hidden},
             "realtime": realtime,
         }
         for kind in (["virtual", "direct"] if args.bus == "both" else [args.bus]) if args.ticks > 0 else []:
