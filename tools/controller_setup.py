@@ -9,7 +9,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from controller.config import ConfigError, ControllerConfig, load_config, parse_config
-from controller.manifest import MANIFEST_NAME, ManifestError, load_manifest
+from controller.manifest import MANIFEST_NAME, ManifestError
 from controller.models import Models, load_models
 
 # The machine action without a shipped policy: the Q_h argmin. Chosen by the harness (success first,
@@ -42,9 +42,9 @@ def load_controller(
 ) -> tuple[ControllerConfig, Models]:
     """Config (the file, or the defaults) and its models (`models_dir`, else the config's, else models/).
 
-    Without a config file the action source is the policy when the manifest lists one, else
-    the least-restrictive reachability filter (docs/shared_control.md); a config file's choice
-    is kept as written.
+    Without a config file the action source is DEFAULT_MACHINE_SOURCE (the one the harness chose,
+    docs/shared_control.md and docs/rl.md), whether or not the manifest lists a policy; a config
+    file's choice is kept as written.
     """
     try:
         config = load_config(config_path) if config_path is not None else parse_config({"bus": _PLACEHOLDER_BUS})
@@ -58,7 +58,7 @@ def load_controller(
             "or pass --models DIR"
         )
     try:
-        if config_path is None and load_manifest(manifest_path).policy is None:
+        if config_path is None:
             config = config.model_copy(
                 update={"models": config.models.model_copy(update={"action_source": DEFAULT_MACHINE_SOURCE})}
             )

@@ -91,6 +91,13 @@ def real_models_dir() -> Path | None:
     return d if (d / "manifest.json").is_file() else None
 
 
+def real_policy() -> bool:
+    d = real_models_dir()
+    return d is not None and load_manifest(d / "manifest.json").policy is not None
+
+
+needs_real_policy = pytest.mark.skipif(not real_policy(), reason="no trained policy in models/manifest.json")
+
 needs_real_models = pytest.mark.skipif(
     real_models_dir() is None,
     reason="needs the trained V_h/Q_h (models/manifest.json absent): the fixture networks cannot avoid the obstacle",
@@ -117,14 +124,16 @@ def steady_models(directory: Path) -> Path:
 
 def controller_raw(models_dir: Path, bus: dict[str, Any]) -> dict[str, Any]:
     """The controller configuration of every scenario (as a TOML-shaped dict)."""
-    # the policy where the models have one (the fixtures); else the default machine action of the
-    # tools (no trained policy is shipped yet). The fixture networks live on the paper's V_h
-    # scale, the defaults on the shipped networks': fixtures get the paper's authority settings.
+    # the fixtures' analytic policy where they have one; the trained networks run the tools'
+    # configured default machine action (whether or not a policy is shipped: test_vsim runs the
+    # shipped policy on its own). The fixture networks live on the paper's V_h scale, the
+    # defaults on the shipped networks': fixtures get the paper's authority settings.
     manifest = load_manifest(models_dir / "manifest.json")
-    source = "policy" if manifest.policy is not None else DEFAULT_MACHINE_SOURCE
+    fixture = bool(manifest.vh.training.config.get("fixture"))
+    source = "policy" if fixture and manifest.policy is not None else DEFAULT_MACHINE_SOURCE
     raw = {"bus": bus, "models": {"dir": str(models_dir), "action_source": source},
            "safety": {"modes": {"recovery_ticks": RECOVERY_TICKS}}}
-    if manifest.vh.training.config.get("fixture"):
+    if fixture:
         raw["authority"] = dict(om.PAPER_AUTHORITY)
     return raw
 

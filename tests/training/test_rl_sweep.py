@@ -44,3 +44,20 @@ def test_two_run_sweep_on_local_ray_equals_local_processes(tmp_path: Path) -> No
     assert len(ray_res) == 2 and _strip(ray_res) == _strip(proc_res)
     assert _strip(ray_res)[0] != _strip(ray_res)[1]  # the seeds differ
     assert (tmp_path / "ray" / "reach-s2" / "progress.csv").is_file()
+
+
+@pytest.mark.slow
+def test_a_sweep_run_equals_the_single_run_of_its_seed(tmp_path: Path) -> None:
+    """The shipped policy comes from a sweep run; models/reproduce.sh rebuilds it with the single-run
+    command of its seed: both are `train.run` of the same args but the folder and the progress bar."""
+    import torch
+
+    from training.rl.train import run
+
+    (swept,) = run_sweep(_tiny(tmp_path / "sweep"), [3], ["reach"], workers=1)
+    single = run(Args(**{**_tiny(tmp_path / "single").__dict__, "seed": 3, "progress": True}))
+    actor = single.agent.actor.state_dict()
+    swept_actor = torch.load(tmp_path / "sweep" / "reach-s3" / "checkpoint.pt", weights_only=False)["actor"]
+    assert all(torch.equal(actor[k], swept_actor[k]) for k in actor)
+    same = ("episodes", "episodic_return", "alpha", "qf_loss", "actor_loss")  # JSON: NaN (no episode yet) reads equal
+    assert json.dumps([[r[k] for k in same] for r in swept["curve"]]) == json.dumps([[r[k] for k in same] for r in single.log_rows])
