@@ -185,3 +185,26 @@ def test_robustness_table_counts_cars_entries(tmp_path: Path) -> None:
     text = robustness_markdown(cells, "cmd")
     assert "**2** CARS entries in 40 | **0** CARS entries in 40" in text and "| 0.75 | 25.0 | 1 / 0 / 90.0 % |" in text
     assert robustness_figure(cells, tmp_path / "f13.png").stat().st_size > 1000
+
+
+def test_table1_joins_files_of_the_same_episodes_and_states_the_ordering(tmp_path: Path) -> None:
+    from training.rl.table1 import load_cell, main
+
+    def m(success: float, mnsad: float) -> dict:
+        return {"metrics": {"episodes": 10, "success_rate": success, "success_ci95": [0.0, 1.0], "cars_entries": 0,
+                            "collisions": 0, "mfd_mean_m": 20.0, "mnsad_mean": mnsad, "mnsad_paper_mean": mnsad,
+                            "mean_return": -1.0}}  # fmt: skip
+
+    layout = "reachsteer eval-rl --cai 0.3 --cars 4 --seed 1 --out x"
+    a, b, c = tmp_path / "a.json", tmp_path / "b.json", tmp_path / "c.json"
+    a.write_text(json.dumps({"command": f"{layout} --source argmin", "results": {"argmin": m(1.0, 0.5)}}))
+    b.write_text(json.dumps({"command": f"{layout} --source reach=run:x", "results": {
+        "reach": m(0.9, 0.2), "potential": m(0.9, 0.3), "state": m(0.95, 0.1)}}))
+    c.write_text(json.dumps({"command": "reachsteer eval-rl --cai 0.7 --cars 4 --seed 1", "results": {"driver": m(1, 0)}}))
+    assert list(load_cell([a, b])) == ["state", "potential", "reach", "argmin"]
+    with pytest.raises(ValueError, match="different episodes"):
+        load_cell([a, c])
+    assert main(["--cell", f"CAI 0.3={a},{b}", "--out", str(tmp_path / "t1")]) == 0
+    text = (tmp_path / "t1.md").read_text()
+    assert "does not hold (by success, then M.N.S.A.D.: state > reach > potential)" in text
+    assert "| CAI 0.3 | Method 1 (SAC on the state) | 10 | 95.0 % (0.0-100.0) |" in text
