@@ -61,3 +61,33 @@ def test_a_sweep_run_equals_the_single_run_of_its_seed(tmp_path: Path) -> None:
     assert all(torch.equal(actor[k], swept_actor[k]) for k in actor)
     same = ("episodes", "episodic_return", "alpha", "qf_loss", "actor_loss")  # JSON: NaN (no episode yet) reads equal
     assert json.dumps([[r[k] for k in same] for r in swept["curve"]]) == json.dumps([[r[k] for k in same] for r in single.log_rows])
+
+
+@pytest.mark.slow
+def test_the_checkpoint_at_k_steps_of_a_longer_run_is_the_end_of_a_k_step_run(tmp_path: Path, monkeypatch) -> None:
+    """So a longer run's k-step checkpoint (and its log rows up to k) stands for a k-step run of that seed."""
+    import torch
+
+    from training.rl import sac
+    from training.rl.train import run
+
+    short = _tiny(tmp_path / "short")
+    long = Args(**{**short.__dict__, "total_timesteps": 2 * short.total_timesteps, "out_dir": str(tmp_path / "long"),
+                   "checkpoint_every": short.total_timesteps})  # fmt: skip
+    end = run(short)
+    first: list[dict] = []  # the long run's first checkpoint, read before the next one overwrites it
+    save = sac._save
+
+    def save_and_read(path, *a, **k):  # noqa: ANN001, ANN002, ANN003
+        save(path, *a, **k)
+        if not first:
+            first.append(torch.load(path, weights_only=False))
+
+    monkeypatch.setattr(sac, "_save", save_and_read)
+    run(long)
+    (at_k,) = first
+    assert at_k["global_step"] == short.total_timesteps
+    actor = end.agent.actor.state_dict()
+    assert all(torch.equal(actor[k], at_k["actor"][k]) for k in actor)
+    same = ("episodes", "episodic_return", "alpha", "qf_loss")
+    assert json.dumps([[r[k] for k in same] for r in at_k["log_rows"]]) == json.dumps([[r[k] for k in same] for r in end.log_rows])
