@@ -102,16 +102,20 @@ def test_train_rl_command_runs_and_exports(tmp_path: Path) -> None:
     # a finished run exports again from its checkpoint (--resume, nothing left to train): the same
     # network, with the recipe and an eval-rl table's metrics of a named source in the manifest
     table = tmp_path / "table1_cai03.json"
+    seed7 = {"success_rate": 0.5, "success_ci95": [0.2, 0.8], "episodes": 2}
     table.write_text(json.dumps({"results": {"reach": {"metrics": {"success_rate": 0.75, "success_ci95": [0.5, 0.9],
-                                                                   "episodes": 4, "members": {}}}}}))
+                                                                   "episodes": 4, "members": {"reach-s7": seed7}}}}}))
+    (tmp_path / "protocol.json").write_text(table.read_text())
     rc = main(["train-rl", "--total-timesteps", "320", "--num-envs", "4", "--learning-starts", "160", "--hidden", "16",
                "--out-dir", str(tmp_path / "run"), "--resume", "--no-progress", "--export", str(tmp_path / "again"),
-               "--recipe", "the recipe", "--export-metrics", f"{table}:reach"])  # fmt: skip
+               "--recipe", "the recipe", "--export-metrics", f"{table}:reach",
+               "--export-metrics", f"{tmp_path / 'protocol.json'}:reach/reach-s7"])  # fmt: skip
     again = load_models(tmp_path / "again", require_policy=True).policy
     assert rc == 0 and again.entry.sha256 == first.entry.sha256
     v = again.entry.training.validation
     assert v["table1_cai03.success_rate"] == 0.75 and v["table1_cai03.success_ci95_lo"] == 0.5
     assert v["train_steps"] == 320 and again.entry.training.config["recipe"] == "the recipe"
+    assert v["protocol.success_rate"] == 0.5 and v["protocol.episodes"] == 2  # the one run of a several-run source
     with pytest.raises(SystemExit, match="no source"):
         main(["train-rl", "--total-timesteps", "320", "--num-envs", "4", "--hidden", "16", "--out-dir", str(tmp_path / "run"),
               "--resume", "--no-progress", "--export", str(tmp_path / "bad"), "--export-metrics", f"{table}:argmin"])

@@ -45,22 +45,24 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--export", type=Path, help="single run: write policy.onnx + manifest (with V_h, Q_h) here "
                         "(with --resume on a finished run: export its checkpoint without training)")
     parser.add_argument("--recipe", help="--export: the command that rebuilds this policy, into its manifest")
-    parser.add_argument("--export-metrics", action="append", default=[], metavar="JSON:SOURCE",
-                        help="--export: an eval-rl OUT.json and the source in it whose metrics go into the manifest "
-                        "(validation, keys prefixed by the file's stem); repeat")
+    parser.add_argument("--export-metrics", action="append", default=[], metavar="JSON:SOURCE[/MEMBER]",
+                        help="--export: an eval-rl OUT.json and the source (or the run of a several-run source) in it "
+                        "whose metrics go into the manifest (validation, keys prefixed by the file's stem); repeat")
 
 
 def eval_metrics(specs: list[str]) -> dict[str, float]:
-    """The scalar metrics of source SOURCE in each eval-rl JSON:SOURCE, keys STEM.metric."""
+    """The scalar metrics of source SOURCE (or of run MEMBER of a several-run source: SOURCE/MEMBER)
+    in each eval-rl JSON:SOURCE, keys STEM.metric."""
     out: dict[str, float] = {}
     for spec in specs:
         path, _, source = spec.rpartition(":")
         if not path:
-            raise SystemExit(f"--export-metrics {spec!r}: expected JSON:SOURCE")
+            raise SystemExit(f"--export-metrics {spec!r}: expected JSON:SOURCE[/MEMBER]")
         results = json.loads(Path(path).read_text())["results"]
-        if source not in results:
+        name, _, member = source.partition("/")
+        if name not in results or (member and member not in results[name]["metrics"].get("members", {})):
             raise SystemExit(f"--export-metrics: no source {source!r} in {path} (has {sorted(results)})")
-        m = results[source]["metrics"]
+        m = results[name]["metrics"]["members"][member] if member else results[name]["metrics"]
         stem = Path(path).stem
         out.update({f"{stem}.{k}": float(v) for k, v in m.items() if isinstance(v, (int, float))})
         out.update({f"{stem}.success_ci95_lo": m["success_ci95"][0], f"{stem}.success_ci95_hi": m["success_ci95"][1]})
