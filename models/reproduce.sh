@@ -16,10 +16,11 @@ $TRAIN --recipe "bash models/reproduce.sh, i.e. $GEN && $TRAIN"
 reachsteer calibrate --models models --deploy deploy/controller.toml
 # The SAC policy of the machine action (docs/rl.md), trained against the V_h/Q_h above (a retrained
 # V_h drops it: the policy takes V_h as an input) and exported into models/ (policy.onnx, the
-# manifest's policy entry). The shipped one is seed SEED_TBD of the seed x method sweep
-# (`reachsteer train-rl --seeds 1 2 3 --methods reach state potential --total-timesteps 150000
-# --out-dir runs/rl/sweep`), exported from its checkpoint; a sweep run equals the single run of its
-# seed (tests/training/test_rl_sweep.py), which this line trains from nothing (about 3 min of one
-# idle core, 10-15 min on a loaded one; without --resume it starts over).
-POLICY="reachsteer train-rl --seed SEED_TBD --method reach --total-timesteps 150000 --out-dir runs/rl/policy --no-progress --export models"
+# manifest's policy entry). The shipped one is seed 2 of the seed x method sweep of docs/rl.md
+# (100,000 steps per run; this seed's run was the 100,000-step checkpoint of a 150,000-step sweep
+# run), exported from that checkpoint with `train-rl --resume --export`. A sweep run equals the
+# single run of its seed, and a run's checkpoint at k steps the end of a k-step run
+# (tests/training/test_rl_sweep.py): this line trains it from nothing (about 2 min of an idle
+# core, 5-10 min on a loaded one; without --resume it starts over).
+POLICY="reachsteer train-rl --seed 2 --method reach --total-timesteps 100000 --out-dir runs/rl/policy --no-progress --export models"
 $POLICY --recipe "bash models/reproduce.sh, i.e. $POLICY"

@@ -621,6 +621,32 @@ def test_a_machine_that_takes_over_fails_the_small_intervention_bound(scenario_m
     assert s["steering"]["mnsad_after_event"] > 1.3 * sc.MNSAD_SMALL_MAX
 
 
+@sc.needs_real_policy
+def test_the_shipped_policy_runs_scenarios_a_and_b_on_the_virtual_bus(scenario_models: Path) -> None:
+    """action_source = "policy" with the shipped networks (the SAC policy of docs/rl.md): the
+    controller runs it every tick, the CARS shield and the envelope still guard it, and both
+    drivers avoid. Measured (benchmarks/measure_shared_scenarios.py --action-source policy):
+    (a) M.N.S.A.D. 1.50, gamma 0.81; (b) M.N.S.A.D. 0.95, gamma 0.57: the capable driver gets
+    less machine than the low-insight one, but more than scenario (b)'s small-intervention bound
+    (sc.MNSAD_SMALL_MAX 0.5) that the default machine action keeps (0.24): the policy is not the
+    default (docs/rl.md)."""
+    raw = sc.controller_raw(scenario_models, {"interface": "virtual"})
+    models = {**raw["models"], "action_source": "policy"}
+    runs = {}
+    for name, scenario in (("a", sc.SCENARIO_A), ("b", sc.SCENARIO_B)):
+        rig = InProcessRig(parse_sim_config(scenario), _factory(scenario_models, models=models))
+        with rig:
+            res = rig.run()
+        sc.assert_healthy_intervention(res.summary, res.trace)
+        assert "POLICY_FALLBACK" not in res.summary["controller"]["fault_bits_seen"], name  # the policy's own u_m
+        assert res.summary["outcome"]["collided"] is False, name
+        runs[name] = res.summary
+    mnsad = {k: s["steering"]["mnsad_after_event"] for k, s in runs.items()}
+    gamma = {k: s["controller"]["gamma_mean_while_following"] for k, s in runs.items()}
+    assert mnsad["b"] < mnsad["a"] and gamma["b"] < gamma["a"], (mnsad, gamma)
+    assert mnsad["a"] > 2 * sc.MNSAD_SMALL_MAX  # the low-insight driver needs the machine's steering
+
+
 @pytest.mark.parametrize("name", sorted(sc.FAULTS))
 def test_an_injected_fault_makes_the_command_inactive_within_the_timeout(steady_models: Path, name: str) -> None:
     res, rig = _run({**sc.STEADY, "faults": [sc.fault(name)]}, steady_models)
