@@ -31,14 +31,15 @@ class MethodCurve(NamedTuple):
     seeds: int
 
 
-def curve_stats(summaries: list[dict[str, Any]]) -> dict[str, MethodCurve]:
-    """summaries: train.summary() of each run (args.method, args.seed, curve rows)."""
+def curve_stats(summaries: list[dict[str, Any]], min_step: int = 0) -> dict[str, MethodCurve]:
+    """summaries: train.summary() of each run (args.method, args.seed, curve rows); rows logged
+    before env step min_step are left out."""
     by_method: dict[str, list[list[dict[str, float]]]] = defaultdict(list)
     for s in summaries:
         by_method[s["args"]["method"]].append(s["curve"])
     out: dict[str, MethodCurve] = {}
     for method, curves in sorted(by_method.items()):
-        rows = [[r for r in c if math.isfinite(r["episodic_return"])] for c in curves]
+        rows = [[r for r in c if math.isfinite(r["episodic_return"]) and r.get("global_step", 0) >= min_step] for c in curves]
         rows = [r for r in rows if r]
         if not rows:
             continue
@@ -58,16 +59,21 @@ def learning_curves(summaries: list[dict[str, Any]], path: Path | str, title: st
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(7, 4))
-    for method, c in curve_stats(summaries).items():
-        ax.plot(c.episodes, c.mean, label=f"{method} ({c.seeds} seed{'s' if c.seeds > 1 else ''})")
-        if c.seeds > 1:
-            ax.fill_between(c.episodes, c.mean - c.se, c.mean + c.se, alpha=0.25)
-    ax.set_xlabel("episodes (all cars)")
-    ax.set_ylabel("average episode return (training policy)")
-    ax.set_title(title or "SAC learning curves (mean ± standard error over seeds)")
-    ax.grid(alpha=0.3)
-    ax.legend()
+    # right panel: from twice the random-action phase on (an episode that began under random
+    # actions ends up to one episode length later), where the learned policy alone is on the scale
+    starts = [int(s["args"].get("learning_starts", 0)) for s in summaries]
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    for ax, min_step, sub in ((axes[0], 0, "all episodes"), (axes[1], 2 * max(starts), "after the random-action phase")):
+        for method, c in curve_stats(summaries, min_step).items():
+            ax.plot(c.episodes, c.mean, label=f"{method} ({c.seeds} seed{'s' if c.seeds > 1 else ''})")
+            if c.seeds > 1:
+                ax.fill_between(c.episodes, c.mean - c.se, c.mean + c.se, alpha=0.25)
+        ax.set_xlabel("episodes (all cars)")
+        ax.set_title(sub, fontsize=10)
+        ax.grid(alpha=0.3)
+        ax.legend()
+    axes[0].set_ylabel("average episode return (training policy)")
+    fig.suptitle(title or "SAC learning curves (mean ± standard error over seeds)")
     path = Path(path)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
