@@ -105,13 +105,16 @@ class ScenarioRanges(BaseModel):
     on) until V_h reaches the episode's detection value, drawn uniformly from detection_vh =
     [-15, 0], and then takes a value drawn from cai. Read so, the moment of detection is the
     urgency; a fixed early detection would let every driver of this model stop in time (eq 20
-    brakes to a stand once V_h > -3), and the machine would have nothing to do. Table I's
-    evaluation triggers at V_h = -10: detection_vh = (-10, -10). The numbers are on the shipped
-    V_h's scale (models/manifest.json of 2026-12-12, h clipped at -20), the calibration the
-    controller's defaults use: authority.c_caa = 15 (CAA reaches 1 at V_h = -15) and
-    vh_activation = -10 (the machine's trigger). V_h = -15 lies 35-45 m before the obstacle at
-    12.5-15 m/s; the episode starts further away (gap_m), outside the window. The machine sees
-    the obstacle from the start (perception is exact); only the driver's attention is modelled."""
+    brakes to a stand once V_h > -3), and the machine would have nothing to do. The window
+    [-15, 0] is on the shipped V_h's scale (models/manifest.json of 2026-12-12, h clipped at -20):
+    wider than the paper's [-15, 0] mapped by models/calibration.json ([-9.62, 0], 1.5 s before
+    the learned CARS boundary at 12.5 m/s), so a third of the episodes detect earlier than the
+    paper's earliest. Table I's evaluation triggers at the calibrated equivalent of the paper's
+    V_h = -10, calibration.json's vh_activation: detection_vh = (-4.96, -4.96), 1 s before the
+    boundary (docs/rl.md). The controller's authority is the calibrated one (Models.authority).
+    V_h = -15 lies 35-45 m before the obstacle at 12.5-15 m/s; the episode starts further away
+    (gap_m), outside the window. The machine sees the obstacle from the start (perception is
+    exact); only the driver's attention is modelled."""
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
