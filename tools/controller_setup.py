@@ -12,9 +12,11 @@ from controller.config import ConfigError, ControllerConfig, load_config, parse_
 from controller.manifest import MANIFEST_NAME, ManifestError
 from controller.models import Models, load_models
 
-# The machine action without a shipped policy: the Q_h argmin. Chosen by the harness (success first,
-# then M.N.S.A.D.): on the held-out sample (seed 11, 120 cases) it saved 100.0 % / 90.9 % of the
-# avoidable CAI 0.3 / 0.7 cases against the filter's 88.9 % / 90.9 % (docs/shared_control.md).
+# The machine action of the tools, the scenarios and deploy/controller.toml: the Q_h argmin. Chosen by
+# the harness (success first, then M.N.S.A.D.): on the held-out sample (seed 11, 120 cases) it saved
+# 100.0 % / 90.9 % of the avoidable CAI 0.3 / 0.7 cases against the filter's 88.9 % / 90.9 % and the
+# shipped SAC policy's 66.7 % / 77.3 % (docs/shared_control.md, docs/rl.md); "policy" and "filter"
+# stay one switch away.
 DEFAULT_MACHINE_SOURCE = "reachability"
 
 # Required by the schema, never opened by the offline tools.
