@@ -71,7 +71,8 @@ def learning_curves(summaries: list[dict[str, Any]], path: Path | str, title: st
         ax.set_xlabel("episodes (all cars)")
         ax.set_title(sub, fontsize=10)
         ax.grid(alpha=0.3)
-        ax.legend()
+        if ax.lines:
+            ax.legend()
     axes[0].set_ylabel("average episode return (training policy)")
     fig.suptitle(title or "SAC learning curves (mean ± standard error over seeds)")
     path = Path(path)
