@@ -159,7 +159,7 @@ def test_run_folders_of_one_method_split_the_cars_and_meet_the_same_episodes(tmp
     cfg = EnvConfig(scenario={"duration_s": 0.3, "gap_m": (20.0, 30.0)})
     dirs = [_run_folder(tmp_path / f"state-s{s}", "state", 8, s) for s in (1, 2)]
     src = resolve("m1=run:" + ",".join(str(d) for d in dirs), cfg)
-    assert src.name == "m1" and src.method == "state" and src.members == ["state-s1", "state-s2"]
+    assert src.name == "m1" and src.method == "state" and src.members == ("state-s1", "state-s2")
     r = evaluate(src.act, cfg.model_copy(update={"method": src.method}), cars=3, episodes_per_car=2, seed=5)
     d = evaluate(driver_source, cfg, cars=3, episodes_per_car=2, seed=5)
     keys = ("cai", "mu", "v0_mps", "t_m_s", "car")

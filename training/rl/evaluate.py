@@ -150,7 +150,7 @@ def episode_metrics(eps: list[dict[str, Any]]) -> dict[str, Any]:
     }  # fmt: skip
 
 
-def member_metrics(result: dict[str, Any], members: list[str], n_cars: int) -> dict[str, dict[str, Any]]:
+def member_metrics(result: dict[str, Any], members: tuple[str, ...], n_cars: int) -> dict[str, dict[str, Any]]:
     """Per run of a several-run source: the metrics of its car block's episodes."""
     blocks = car_blocks(n_cars, len(members))
     return {m: episode_metrics([e for e in result["episodes"] if e["car"] in b]) for m, b in zip(members, blocks)}
@@ -165,7 +165,7 @@ class Resolved(NamedTuple):
     name: str
     act: Source
     method: Method  # the observation the source takes (argmin and driver ignore it)
-    members: list[str] = []  # the run folders of a several-run source, one per car block
+    members: tuple[str, ...] = ()  # the run folders of a several-run source, one per car block
 
 
 def resolve(spec: str, config: EnvConfig) -> Resolved:
@@ -181,7 +181,7 @@ def resolve(spec: str, config: EnvConfig) -> Resolved:
     if body.startswith("run:"):
         dirs = [Path(d) for d in body.split(":", 1)[1].split(",")]
         act, method = run_source(dirs)
-        return Resolved(name or ",".join(d.name for d in dirs), act, method, [d.name for d in dirs] if len(dirs) > 1 else [])
+        return Resolved(name or ",".join(d.name for d in dirs), act, method, tuple(d.name for d in dirs) if len(dirs) > 1 else ())
     raise ValueError(f"unknown source {spec!r}: [NAME=]policy:DIR, run:DIR[,DIR...], argmin or driver")
 
 
