@@ -147,7 +147,8 @@ def generate(name: str, case: dict[str, Any], out: Path, work: Path) -> tuple[di
           f"diff {'-' if diff is None else 'matched ' + str(diff['compared_ticks'])}", file=sys.stderr)  # fmt: skip
     return {
         "log": case["file"], "expected": expected.name, "what": case["what"], "models": case["models"],
-        "models_sha256": models.hashes(), "controller_config": {k: v for k, v in raw.items() if k not in ("bus", "models")},
+        "models_sha256": models.hashes(), "controller_config": {**{k: v for k, v in raw.items() if k not in ("bus", "models")},
+                                                          "models": {k: v for k, v in raw["models"].items() if k != "dir"}},
         "ticks_from": result.summary["ticks_from"], "ticks": len(result.table),
         "diff_ticks": None if diff is None else diff["compared_ticks"], "frames": result.summary["frames"],
     }, problems  # fmt: skip

@@ -87,7 +87,9 @@ class LoopConfig(_Section):
 class ModelsConfig(_Section):
     dir: Path | None = Field(None, description="folder with manifest.json; default: the installed models/")
     action_source: Literal["policy", "reachability", "filter"] = Field(
-        "policy",
+        # the argmin: it saved the most cars of the three on the held-out harness cases (docs/shared_control.md,
+        # docs/rl.md); the shipped policy is one switch away
+        "reachability",
         description="machine action u_m: the RL policy, the argmin of Q_h over the steering grid "
         "(needs no policy; also the fallback when the policy's output is not finite), or the "
         "least-restrictive reachability filter (controller.filter: the safe angle nearest the driver's)",

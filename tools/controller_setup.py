@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from controller.config import ConfigError, ControllerConfig, load_config, parse_config
+from controller.config import ConfigError, ControllerConfig, ModelsConfig, load_config, parse_config
 from controller.manifest import MANIFEST_NAME, ManifestError
 from controller.models import Models, load_models
 
@@ -17,7 +17,7 @@ from controller.models import Models, load_models
 # 100.0 % / 90.9 % of the avoidable CAI 0.3 / 0.7 cases against the filter's 88.9 % / 90.9 % and the
 # shipped SAC policy's 66.7 % / 77.3 % (docs/shared_control.md, docs/rl.md); "policy" and "filter"
 # stay one switch away.
-DEFAULT_MACHINE_SOURCE = "reachability"
+DEFAULT_MACHINE_SOURCE: str = ModelsConfig.model_fields["action_source"].default
 
 # Required by the schema, never opened by the offline tools.
 _PLACEHOLDER_BUS = {"interface": "virtual", "channel": "reachsteer-offline"}
@@ -44,9 +44,9 @@ def load_controller(
 ) -> tuple[ControllerConfig, Models]:
     """Config (the file, or the defaults) and its models (`models_dir`, else the config's, else models/).
 
-    Without a config file the action source is DEFAULT_MACHINE_SOURCE (the one the harness chose,
-    docs/shared_control.md and docs/rl.md), whether or not the manifest lists a policy; a config
-    file's choice is kept as written.
+    Without a config file (or one silent on it) the action source is the controller's default,
+    DEFAULT_MACHINE_SOURCE (the one the harness chose, docs/shared_control.md and docs/rl.md),
+    whether or not the manifest lists a policy; a config file's choice is kept as written.
     """
     try:
         config = load_config(config_path) if config_path is not None else parse_config({"bus": _PLACEHOLDER_BUS})
@@ -60,10 +60,6 @@ def load_controller(
             "or pass --models DIR"
         )
     try:
-        if config_path is None:
-            config = config.model_copy(
-                update={"models": config.models.model_copy(update={"action_source": DEFAULT_MACHINE_SOURCE})}
-            )
         models = load_models(directory, require_policy=config.models.action_source == "policy")
     except ManifestError as e:
         raise SetupError(f"models refused: {e}") from None

@@ -35,7 +35,8 @@ def deep_merge(base: dict, over: dict) -> dict:
 
 def config(**over: Any):
     base = {"bus": {"interface": "virtual", "channel": "unused"}, "safety": {"modes": {"recovery_ticks": RECOVERY}},
-            "authority": {**om.PAPER_AUTHORITY, "reachability_floor": False}}  # eqs 8-11 as the paper; the floor: below
+            "authority": {**om.PAPER_AUTHORITY, "reachability_floor": False},  # eqs 8-11 as the paper; the floor: below
+            "models": {"action_source": "policy"}}  # the fixtures' policy network (the default is the argmin)
     return parse_config(deep_merge(base, over))
 
 
