@@ -141,6 +141,8 @@ def test_learning_curves_mean_and_standard_error(tmp_path: Path) -> None:
     y1, y2 = -50.0 + 0.5 * e, -50.0 + 0.5 * (e - 5.0) + 2.0
     assert reach.mean[k] == pytest.approx((y1 + y2) / 2) and reach.se[k] == pytest.approx(abs(y1 - y2) / 2)
     assert stats["state"].seeds == 1 and np.isnan(stats["state"].se).all()
+    ablation = {**run("reach", 3, 0.0), "args": {"method": "reach", "seed": 3, "reach_init": False}}
+    assert set(curve_stats([*runs, ablation])) == {"reach", "reach_no_init", "state"}  # the ablation is its own curve
 
 
 def _run_folder(d: Path, method: str, hidden: int, seed: int) -> Path:

@@ -31,12 +31,19 @@ class MethodCurve(NamedTuple):
     seeds: int
 
 
+def method_label(args: dict[str, Any]) -> str:
+    """The run's method; `reach` without the reachability-aware initialisation is its own (the ablation)."""
+    if args["method"] == "reach" and not args.get("reach_init", True):
+        return "reach_no_init"
+    return str(args["method"])
+
+
 def curve_stats(summaries: list[dict[str, Any]], min_step: int = 0) -> dict[str, MethodCurve]:
     """summaries: train.summary() of each run (args.method, args.seed, curve rows); rows logged
     before env step min_step are left out."""
     by_method: dict[str, list[list[dict[str, float]]]] = defaultdict(list)
     for s in summaries:
-        by_method[s["args"]["method"]].append(s["curve"])
+        by_method[method_label(s["args"])].append(s["curve"])
     out: dict[str, MethodCurve] = {}
     for method, curves in sorted(by_method.items()):
         rows = [[r for r in c if math.isfinite(r["episodic_return"]) and r.get("global_step", 0) >= min_step] for c in curves]

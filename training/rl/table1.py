@@ -17,7 +17,9 @@ from typing import Any
 
 # source name in eval-rl -> the row's label (the paper's names where it has them)
 LABELS = {"state": "Method 1 (SAC on the state)", "potential": "Method 2 (SAC + potential field)",
-          "reach": "ours (reachability-aware SAC)", "argmin": "Q_h argmin (not learned)",
+          "reach": "ours (reachability-aware SAC)",
+          "reach_no_init": "ours without the reachability-aware initialisation (ablation)",
+          "argmin": "Q_h argmin (not learned)",
           "driver": "u_m = u_d (not learned)"}  # fmt: skip
 ORDER = list(LABELS)
 
