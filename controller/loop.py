@@ -146,8 +146,8 @@ class Controller:
         self.bus = bus
         self.recorder = recorder  # records every frame drained (at the tick's time) and sent
         if clock is None:  # the configured one: the car's monotonic clock, or the simulator's (lock-step)
-            path = config.loop.simulation_clock_path
-            clock = SimulationClock(path) if config.loop.clock == "simulation" and path else MonotonicClock()
+            path = config.loop.simulation_clock_path  # set whenever clock = simulation (LoopConfig checks it)
+            clock = SimulationClock(path) if config.loop.clock == "simulation" and path is not None else MonotonicClock()
         self.clock: Clock = clock
         self.period_s = config.loop.period_s
         self.codec = codec or CanCodec(config.dbc)

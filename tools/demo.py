@@ -178,6 +178,7 @@ def write_report(out_dir: Path, runs: list[DemoRun], config: ControllerConfig, m
                                  title=f"{SCENARIO_TEXT}\n{models_text(models)}"))  # fmt: skip
     paths["episodes"] = plot_episodes([(r.label, r.trajectory) for r in runs], out_dir / "episodes.png", title=SCENARIO_TEXT)
     table = summary_table(runs)
+    authority = models.authority(config.authority)  # as the controller runs it: the calibrated thresholds
     md = [
         "# reachsteer demo: sudden obstacle, low-insight driver",
         "",
@@ -192,9 +193,8 @@ def write_report(out_dir: Path, runs: list[DemoRun], config: ControllerConfig, m
         "The engaged share counts ticks with an active command, however little it changed.",
         "",
         f"Machine action: {config.models.action_source} (docs/shared_control.md); intervention while V_h > "
-        f"{models.authority(config.authority).vh_activation:g} and Q_h(x, u_d) > "
-        f"{models.authority(config.authority).qh_driver_engage:g}"
-        + "; gamma floored so the blend stays safe wherever u_m is" * config.authority.reachability_floor + ".",
+        f"{authority.vh_activation:g} and Q_h(x, u_d) > {authority.qh_driver_engage:g}"
+        + "; gamma floored so the blend stays safe wherever u_m is" * authority.reachability_floor + ".",
         "",
         f"Networks: {models.directory} (" + ", ".join(f"{k} {v[:12]}" for k, v in models.hashes().items()) + ")"
         + (". These are the FIXTURE networks of the tests, not trained ones." if is_fixture(models) else ""),
