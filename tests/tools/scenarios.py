@@ -27,7 +27,7 @@ from controller.geometry import POLICY_FEATURES, POSE_FEATURES
 from controller.loop import REQUIRED_INPUTS
 from controller.manifest import load_manifest
 from controller.safety import INFORMATIONAL, FaultFlags, Mode
-from controller.safety.limits import SteerLimitsConfig
+from controller.safety.limits import Envelope, SteerLimitsConfig
 from controller.resources import share_dir
 from tests.controller import onnx_models as om
 from tools.controller_setup import DEFAULT_MACHINE_SOURCE
@@ -263,11 +263,41 @@ def late_tick_ticks(trace: Any, slack_ticks: int, stalled: np.ndarray | None = N
     return out
 
 
+_ENGAGE_BLOCKED = int(FaultFlags.ENGAGE_BLOCKED)
+_ENVELOPE = Envelope(SteerLimitsConfig().build(), 0.01)  # the scenarios run the controller's default limits
+_ANGLE_LSB_RAD = 1e-4  # SBW_Feedback's angle resolution: what the controller measured may differ by this
+
+
+def blocked_reengagement_ticks(trace: Any, excused: np.ndarray) -> np.ndarray:
+    """The ticks right after each `excused` stretch (a late tick's or a stall's FAULT) in which
+    the envelope, not the controller, kept the command off: the FAULT handed the axle back to the
+    driver, and the controller may engage again only once the measured angle is back inside the
+    envelope's bound at its speed (controller/safety/layer.py, ENGAGE_BLOCKED). Each such tick is
+    STANDBY with ENGAGE_BLOCKED in its status, and the trace's own angle confirms it: outside the
+    bound at the tick or the one before (the status answers the previous tick's feedback). The
+    stretch ends at the first tick that is not such, with two ticks of slack (status and command a
+    tick apart, the axle's take-over). A controller that stays off for any other reason is not
+    among them."""
+    bound = np.array([_ENVELOPE.angle_bound_rad(float(v)) or 0.0 for v in trace.x[: trace.steps, 3]])
+    outside = np.abs(trace.delta_actual_rad[: trace.steps]) > bound + _ANGLE_LSB_RAD
+    outside[1:] |= outside[:-1].copy()
+    blocked = ((trace.ctrl_mode == Mode.STANDBY) & ((trace.ctrl_fault_bits & _ENGAGE_BLOCKED) != 0) & outside)
+    out = np.zeros(trace.steps, dtype=bool)
+    for k in np.flatnonzero(excused[:-1] & ~excused[1:]) + 1:  # the first tick after each excused stretch
+        j = k
+        while j < trace.steps and blocked[j]:
+            j += 1
+        if j > k:
+            out[k : min(j + 2, trace.steps)] = True
+    return out
+
+
 def assert_no_fault_but_late_ticks(trace: Any, after_s: float, allow_late_ticks: bool,
                                    stalled: np.ndarray | None = None) -> np.ndarray:  # fmt: skip
     """No FAULT after `after_s`, except (with allow_late_ticks) one a late tick or a measured host
     stall alone explains (late_tick_ticks). Returns the ticks to leave out of the functional
-    checks (empty without allow_late_ticks)."""
+    checks (empty without allow_late_ticks): those, and the re-engagement the envelope held off
+    after them (blocked_reengagement_ticks)."""
     late = late_tick_ticks(trace, 0, stalled) if allow_late_ticks else np.zeros(trace.steps, dtype=bool)
     fault = (trace.ctrl_mode == Mode.FAULT) & (trace.t_s > after_s)
     bad = np.flatnonzero(fault & ~late)
@@ -275,6 +305,7 @@ def assert_no_fault_but_late_ticks(trace: Any, after_s: float, allow_late_ticks:
         raise TickFailure(f"FAULT with fault bits {FaultFlags(int(trace.ctrl_fault_bits[bad[0]]) & 0xFFFF)!r}",
                           float(trace.t_s[bad[0]]))  # fmt: skip
     excused = late_tick_ticks(trace, 2, stalled) if allow_late_ticks else late
+    excused |= blocked_reengagement_ticks(trace, excused)
     if excused.any():
         print(f"  {int(np.sum(late))} ticks in FAULT after a late tick or a host stall; "
               f"{int(np.sum(excused))} ticks left out of the functional checks")  # fmt: skip

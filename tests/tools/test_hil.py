@@ -497,6 +497,7 @@ def test_each_injected_fault_releases_the_command_within_its_timeout(tmp_path: P
         trace = run["trace"]
         _timing(f"(c) on {transport}", run)
         late = sc.late_tick_ticks(trace, 2, run["stalled"]) if not sc.STRICT_TIMING else np.zeros(trace.steps, dtype=bool)
+        late |= sc.blocked_reengagement_ticks(trace, late)
         if late.any():
             print(f"  {int(np.sum(late))} ticks around a late tick's or a stall's FAULT left out of 'intervening before the fault'")
         # Each fault stands alone (RECOVER_S apart): one whose checks a measured stall made fail is
@@ -690,8 +691,11 @@ def _fake_trace(n: int = 300, timeout_at_s: float | None = None) -> SimpleNamesp
     if timeout_at_s is not None:
         fault = (t_s >= timeout_at_s - 1e-9) & (t_s < timeout_at_s + 0.2)
         mode[fault], bits[fault] = int(Mode.FAULT), int(FaultFlags.INPUT_TIMEOUT)
+    x = np.zeros((n, 6))
+    x[:, 3] = 12.5  # vx_mps: the steady scenarios' speed
     return SimpleNamespace(t_s=t_s, wall_s=100.0 + t_s, steps=n, ctrl_mode=mode, ctrl_fault_bits=bits,
-                           ctrl_overruns=np.zeros(n, dtype=np.int32), step_time_s=np.full(n, 0.001))  # fmt: skip
+                           ctrl_overruns=np.zeros(n, dtype=np.int32), step_time_s=np.full(n, 0.001), x=x,
+                           delta_actual_rad=np.zeros(n))  # fmt: skip
 
 
 def test_a_run_is_repeated_only_while_a_stall_explains_its_failure(monkeypatch: pytest.MonkeyPatch,
@@ -780,6 +784,35 @@ def test_only_a_timeout_right_after_a_measured_stall_is_excused() -> None:
     trace = _fake_trace(timeout_at_s=2.01)
     trace.ctrl_fault_bits[trace.ctrl_mode == Mode.FAULT] |= int(FaultFlags.INPUT_INVALID)  # a fault no stall makes
     assert not sc.late_tick_ticks(trace, 0, stalled_ticks(trace, [Stall(0, 101.95, 102.0)])).any()
+
+
+@pytest.mark.parametrize(
+    ("late_fault", "angle_rad", "bits", "excused"),
+    [
+        (True, 0.3, int(FaultFlags.ENGAGE_BLOCKED), True),  # the driver beyond the bound (0.17 rad at 12.5 m/s)
+        (True, -0.3, int(FaultFlags.ENGAGE_BLOCKED), True),
+        (True, 0.1, int(FaultFlags.ENGAGE_BLOCKED), False),  # inside the bound: the trace does not bear it out
+        (True, 0.3, 0, False),  # STANDBY without the envelope's bit: something else kept it off
+        (False, 0.3, int(FaultFlags.ENGAGE_BLOCKED), False),  # no late tick before it: nothing to excuse
+    ],
+)  # fmt: skip
+def test_only_a_reengagement_the_envelope_holds_off_is_excused(late_fault: bool, angle_rad: float, bits: int,
+                                                               excused: bool) -> None:  # fmt: skip
+    """After a late tick's FAULT (2.0-2.2 s) the controller stays STANDBY until 2.5 s: excused only
+    where it names ENGAGE_BLOCKED and the measured angle is outside the envelope's bound."""
+    trace = _fake_trace()
+    t = trace.t_s
+    fault = (t >= 2.0 - 1e-9) & (t < 2.2 - 1e-9)
+    if late_fault:
+        trace.ctrl_mode[fault], trace.ctrl_fault_bits[fault] = int(Mode.FAULT), int(FaultFlags.DEADLINE_OVERRUN)
+    standby = (t >= 2.2 - 1e-9) & (t < 2.5 - 1e-9)
+    trace.ctrl_mode[standby], trace.ctrl_fault_bits[standby] = int(Mode.STANDBY), bits
+    trace.delta_actual_rad[fault | standby] = angle_rad
+    late = sc.late_tick_ticks(trace, 2)
+    out = sc.blocked_reengagement_ticks(trace, late)
+    assert bool(np.all((late | out)[standby])) is excused
+    assert not out[t >= 2.5 + 0.02 + 1e-9].any()  # two ticks of slack after the stretch, no more
+    assert not out[t < 2.0].any()
 
 
 _STARTUP = int(FaultFlags.INPUT_TIMEOUT | FaultFlags.INPUT_INVALID | FaultFlags.ACTUATOR_FAULT)
