@@ -264,6 +264,11 @@ class InterventionTrigger:
       qh_driver_engage - qh_driver_release: a driver whose own steering is safe is left alone,
       and gamma returns to 0.
 
+    - the held path (controller/threat.py): it does not start while the driver's held action
+      keeps a clear path past the obstacle (`path_clear`): an upper bound on the true Q_h(x, u_d)
+      that says safe, whatever the learned one reads; a running one ends when the loop reports
+      the path clear by its (larger) release margin.
+
     `reset` (after a fault, without an obstacle, on a non-finite V_h) forgets a running
     intervention: the next one needs both conditions again.
     """
@@ -275,16 +280,18 @@ class InterventionTrigger:
         self._q_leave = p.qh_driver_engage - p.qh_driver_release  # -inf: never released by the driver's action
         self.intervening = False
 
-    def update(self, vh: float, qh_driver: float = math.nan) -> bool:
-        """This tick's decision from this tick's V_h and Q_h(x, u_d) (NaN: unknown, counts as unsafe)."""
+    def update(self, vh: float, qh_driver: float = math.nan, path_clear: bool = False) -> bool:
+        """This tick's decision from this tick's V_h and Q_h(x, u_d) (NaN: unknown, counts as
+        unsafe) and whether the driver's held path is certified clear (False: not known to be;
+        while intervening: clear by the release margin, where one is configured)."""
         if not math.isfinite(vh):
             self.intervening = False
         elif self.intervening:
-            released = qh_driver <= self._q_leave  # False for NaN
+            released = qh_driver <= self._q_leave or path_clear  # False for NaN
             self.intervening = not (vh < self._leave or released)
         else:
             unsafe = not qh_driver <= self._q_enter  # NaN: unsafe
-            self.intervening = vh > self._enter and unsafe
+            self.intervening = vh > self._enter and unsafe and not path_clear
         return self.intervening
 
     def reset(self) -> None:

@@ -18,6 +18,7 @@ from controller.filter import FilterConfig
 from controller.geometry import NOMINAL_FRICTION_MU
 from controller.rt import RealtimeConfig
 from controller.safety.config import SafetyConfig
+from controller.threat import HeldPathConfig
 from controller.validation import first_error
 
 
@@ -129,6 +130,7 @@ class ControllerConfig(_Section):
     monitor: MonitorConfig = MonitorConfig()
     safety: SafetyConfig = SafetyConfig()
     filter: FilterConfig = FilterConfig()
+    held_path: HeldPathConfig = HeldPathConfig()
     realtime: RealtimeConfig = RealtimeConfig()
     logging: LoggingConfig = LoggingConfig()
     record: RecordConfig | None = None

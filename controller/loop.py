@@ -3,7 +3,8 @@ the latest checked inputs, `publish` sends the controller's own frames, `run` ke
 fixed rate on absolute deadlines of an injected clock.
 
 One tick: drain the receive queue (`bus.recv(timeout=0)` until empty, in this thread) ->
-input monitor -> obstacle-frame features -> V_h -> intervention trigger (hysteresis) ->
+input monitor -> obstacle-frame features -> V_h -> intervention trigger (hysteresis; the
+driver's held path certified clear blocks a start and ends a running one, threat.py) ->
 Q_h(x, u_d) -> CAA, CAI, gamma (eqs 8-10) -> machine action u_m (policy, or argmin of Q_h
 over the steering grid, or the least-restrictive filter) -> blend (eq 11) -> safety layer (modes and hand-back, CARS shield,
 shaping from the measured angle, final gate) -> send.
@@ -37,6 +38,7 @@ from controller.models import Inference, Models
 from controller.recorder import BusRecorder
 from controller.safety import INFORMATIONAL, CarsShield, FaultFlags, Mode, SafetyLayer, finite_or_zero
 from controller.simclock import SimulationClock
+from controller.threat import HeldPath, held_path
 
 POSE, MOTION, DRIVER, SBW = "INS_Pose", "INS_Motion", "DRIVER_Input", "SBW_Feedback"
 CENTRE, SHAPE, ARMING = "PERCEPTION_ObstacleCentre", "PERCEPTION_ObstacleShape", "OPERATOR_Arming"
@@ -188,6 +190,7 @@ class Controller:
         self._u_m_prev_rad: float | None = None
         self._obstacle: tuple[float, float, float, float, float] | None = None  # x, y, yaw, a, b
         self._obstacle_vel_mps = (0.0, 0.0)  # obstacle frame; stays 0 when no network takes it
+        self._held_path_vel_mps = (0.0, 0.0)  # the same where a network takes it, else the optional motion frame's
         self._obstacle_present = False
         self._obstacle_id: int | None = None
         self._obstacle_consistent_s: float | None = None
@@ -279,10 +282,19 @@ class Controller:
             )
             if motion is not shape:
                 self._obstacle_vel_mps = (motion["obstacle_vx_mps"], motion["obstacle_vy_mps"])
+            self._held_path_vel_mps = self._obstacle_vel_mps if motion is not shape else self._optional_motion(centre)
             return 0
         if self._obstacle_consistent_s is None or now_s - self._obstacle_consistent_s > self._obstacle_mismatch_limit_s:
             return _INPUT_INVALID
         return 0
+
+    def _optional_motion(self, centre: dict[str, Any]) -> tuple[float, float]:
+        """The obstacle's velocity for the held path where no network takes it: the motion frame's
+        while it is valid and describes the same obstacle, else standing (the networks' view)."""
+        m = self.monitor.values(OBSTACLE_MOTION) if self.monitor.valid(OBSTACLE_MOTION) else None
+        if m is None or m["obstacle_id"] != centre["obstacle_id"] or not m["obstacle_valid"]:
+            return (0.0, 0.0)
+        return (m["obstacle_vx_mps"], m["obstacle_vy_mps"])
 
     # -- one tick -------------------------------------------------------------------------
 
@@ -392,7 +404,14 @@ class Controller:
             return nan, nan, nan, nan, nan, nan, faults | _MODEL_ERROR
         if not (math.isfinite(vh) and math.isfinite(qh_d)):
             return vh, qh_d, nan, nan, nan, nan, faults | _NONFINITE_OUTPUT
-        intervening = self._trigger.update(vh, qh_d)
+        # the held path certifies the driver's own action; computed only where it can decide: a
+        # start (which needs V_h above the activation anyway) and, with a release margin, the end
+        hp = self.config.held_path
+        running = self._trigger.intervening
+        margin = hp.release_margin_m if running else hp.margin_m
+        decides = hp.enabled and margin is not None and (running or vh > self._authority.vh_activation)
+        clear = decides and self._held_path(x, delta_d, margin).clear  # type: ignore[arg-type]
+        intervening = self._trigger.update(vh, qh_d, path_clear=clear)
         q_best = float(q[1:].min()) if q is not None else None
         caa_a, cai_a, gamma_a = allocate(vh, qh_d, self._authority, intervening, q_best=q_best)
         caa, cai, gamma = float(caa_a), float(cai_a), float(gamma_a)
@@ -421,6 +440,13 @@ class Controller:
             # the safety layer's part of eq 10: the blend keeps the safe level wherever u_m does
             gamma = reachability_floor(gamma, u_m, delta_d, grid, q[1:], safe_level(self.config.filter, q[1:]))
         return vh, qh_d, caa, cai, gamma, u_m, faults
+
+    def _held_path(self, x: tuple[float, float, float, float, float, float], delta_d_rad: float,
+                   margin_m: float) -> HeldPath:  # fmt: skip
+        """The driver's held action against the obstacle, on the envelope's vehicle model."""
+        limits = self.safety.envelope.limits
+        return held_path(self.config.held_path, x, delta_d_rad, self._obstacle, self._held_path_vel_mps,  # type: ignore[arg-type]
+                         self._friction_mu(), limits.wheelbase_m, limits.understeer_gradient_radpmps2, margin_m)  # fmt: skip
 
     def _fail_safe(self, now_s: float, error: Exception) -> TickOutput:
         """After an unexpected exception: FAULT through the safety layer, else by hand. Never

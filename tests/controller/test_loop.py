@@ -321,6 +321,78 @@ def test_reachability_action_only_while_intervening(models) -> None:
         r.close()
 
 
+@pytest.mark.parametrize("enabled", [True, False])
+def test_a_driver_on_a_clear_path_past_the_obstacle_is_left_alone(models, enabled: bool) -> None:
+    """The fixture's V_h ignores the lateral offset, so it asks for an intervention beside the
+    path too; the held-path certificate (controller/threat.py) keeps the machine out while the
+    driver's held angle passes the obstacle 1.25 m clear, and lets it in once he steers at it."""
+    r = make_rig(models, models={"action_source": "reachability"}, held_path={"enabled": enabled})
+    try:
+        v = r.vehicle.values
+        v["PERCEPTION_ObstacleCentre"]["obstacle_y_m"] = 3.0  # b = 5: its edge 1.25 m beside the car's y = -3.25
+        out = r.run(RECOVERY + 3)[-1]
+        assert reference(v, r.ctl.config.authority)["vh"] > r.ctl.config.authority.vh_activation
+        assert out.mode is (Mode.STANDBY if enabled else Mode.ACTIVE)
+        assert out.gamma == 0.0 if enabled else out.gamma > 0.0
+        # 0.08 rad towards it: 5.0 m/s^2 at 15 m/s, inside the tyres' linear range; the path
+        # (the yaw rate still 0, the lag) reaches the inflated ellipse 11 m on
+        v["DRIVER_Input"]["delta_d_rad"] = 0.08
+        out = r.run(3)[-1]
+        assert out.mode is Mode.ACTIVE and out.gamma > 0.0
+    finally:
+        r.close()
+
+
+def test_networks_that_take_no_obstacle_velocity_leave_the_held_path_the_motion_frame(tmp_path: Path) -> None:
+    """Pose-only networks (the shipped ones) see every obstacle standing; the held path takes the
+    velocity of PERCEPTION_ObstacleMotion while it is valid for the same obstacle, else standing.
+    A lead at our own speed 2 m ahead of the inflated ellipse is then never reached."""
+    from tests.tools.scenarios import steady_models  # V_h -5 everywhere, over the pose features only
+
+    nets = load_models(steady_models(tmp_path), require_policy=True)
+    assert not nets.uses("obstacle_vx_mps")
+    r = make_rig(nets, models={"action_source": "reachability"})
+    try:
+        v = r.vehicle.values
+        v["PERCEPTION_ObstacleMotion"]["obstacle_vx_mps"] = v["INS_Motion"]["vx_mps"]
+        out = r.run(RECOVERY + 3)[-1]
+        assert out.mode is Mode.STANDBY and out.gamma == 0.0 and out.faults == FaultFlags.NONE
+        v["PERCEPTION_ObstacleMotion"]["obstacle_valid"] = 0  # no velocity for it: standing, on the path
+        out = r.run(6)[-1]  # the motion frame comes every 50 ms
+        assert out.mode is Mode.ACTIVE and out.gamma > 0.0
+        v["PERCEPTION_ObstacleMotion"]["obstacle_valid"] = 1
+        v["PERCEPTION_ObstacleMotion"]["obstacle_id"] = 8  # another obstacle's velocity: not this one's
+        out = r.run(30)[-1]
+        assert out.mode is Mode.ACTIVE and out.gamma > 0.0  # its own velocity would have released it
+        v["PERCEPTION_ObstacleMotion"]["obstacle_id"] = 7
+        out = r.run(30)[-1]
+        assert out.mode is Mode.STANDBY and out.gamma == 0.0  # clear by the release margin: handed back
+    finally:
+        r.close()
+
+
+@pytest.mark.parametrize("release_margin_m", [1.0, None])
+def test_with_a_release_margin_a_driver_who_steers_clear_is_handed_back(models, release_margin_m) -> None:
+    """An intervention runs while the driver steers at a narrow obstacle 1.25 m beside the path;
+    he straightens, and his held path passes it 1.25 m clear: with a release margin of 1 m that
+    ends the intervention (the hand-back), without one only V_h and Q_h(x, u_d) could."""
+    r = make_rig(models, models={"action_source": "reachability"}, held_path={"release_margin_m": release_margin_m})
+    try:
+        v = r.vehicle.values
+        v["PERCEPTION_ObstacleShape"]["obstacle_b_m"] = 2.0  # its edge 1.25 m beside the car's y = -3.25
+        v["DRIVER_Input"]["delta_d_rad"] = 0.08  # at it (the obstacle lies at y = 0, left of the car)
+        out = r.run(RECOVERY + 3)[-1]
+        assert out.mode is Mode.ACTIVE and out.gamma > 0.0
+        v["DRIVER_Input"]["delta_d_rad"] = 0.0
+        out = r.run(30)[-1]  # the hand-back is over well within 0.3 s
+        if release_margin_m is None:
+            assert out.mode is Mode.ACTIVE and out.gamma > 0.0
+        else:
+            assert out.mode is Mode.STANDBY and not out.active and out.gamma == 0.0
+    finally:
+        r.close()
+
+
 # -- intervention trigger (hysteresis) and hand-back, end to end ------------------------------
 
 

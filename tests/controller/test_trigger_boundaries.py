@@ -62,3 +62,17 @@ def test_once_released_it_needs_both_conditions_again():
     assert not t.update(HIGH_V, Q_LEAVE)
     assert not t.update(HIGH_V, Q_ENTER)  # back in the hysteresis band, but not unsafe enough to start
     assert t.update(HIGH_V, _up(Q_ENTER))
+
+
+def test_a_certified_clear_held_path_keeps_it_from_starting():
+    assert not InterventionTrigger(P).update(HIGH_V, UNSAFE_Q, path_clear=True)
+    t = InterventionTrigger(P)
+    assert not t.update(HIGH_V, UNSAFE_Q, path_clear=True)
+    assert t.update(HIGH_V, UNSAFE_Q, path_clear=False)  # the next tick's path is not clear: it starts
+
+
+def test_while_running_a_clear_held_path_ends_it():
+    # the loop passes path_clear while intervening only with a release margin (HeldPathConfig)
+    t = _running()
+    assert t.update(HIGH_V, UNSAFE_Q, path_clear=False)
+    assert not t.update(HIGH_V, UNSAFE_Q, path_clear=True)

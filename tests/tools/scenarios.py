@@ -56,8 +56,9 @@ FAULT_AT_S = 1.6
 # "The machine's intervention stays small" in (b): its steering change after the event is at most
 # half of the driver's own mean steering (M.N.S.A.D., the simulator summary's mnsad_after_event;
 # definition in docs/vsim.md, Summary). Measured with the shipped networks, 20 driver-noise seeds
-# (benchmarks/measure_intervention.py): (b) 0.33-0.34, 0.30-0.36 at friction 0.75 / 0.9, 4x the
-# noise or in the demo's scene over 6 s; (a) 1.4-1.5; (b) with gamma_min 0.9 (takes over) 1.0.
+# (benchmarks/measure_intervention.py, with the held-path release): (b) 0.24-0.25, 0.23-0.28 at
+# friction 0.75 / 0.9 or 4x the noise, 0.19 in the demo's scene over 6 s; (a) 0.82-1.52; (b) with
+# gamma_min 0.9 (takes over) 0.43-0.45. Before the held path: (b) 0.30-0.36, (a) 1.4-1.5.
 MNSAD_SMALL_MAX = 0.5
 # (b)'s mean machine weight while following. The machine engages engage_lead_s = 0.65 s before the
 # learned CARS boundary (docs/shared_control.md: 0.3 s lost a fifth of the CAI 0.3 cases), before
@@ -133,8 +134,9 @@ def controller_raw(models_dir: Path, bus: dict[str, Any]) -> dict[str, Any]:
     source = "policy" if fixture and manifest.policy is not None else DEFAULT_MACHINE_SOURCE
     raw = {"bus": bus, "models": {"dir": str(models_dir), "action_source": source},
            "safety": {"modes": {"recovery_ticks": RECOVERY_TICKS}}}
-    if fixture:
+    if fixture:  # ... and the paper's trigger: V_h alone (the steady scenes' lead lies beside the path)
         raw["authority"] = dict(om.PAPER_AUTHORITY)
+        raw["held_path"] = {"enabled": False}
     return raw
 
 

@@ -1,0 +1,130 @@
+"""Is the driver's own action on a collision course? A short prediction of the held action.
+
+The learned V_h and Q_h(x, u_d) say how close the state is to the CARS; both are approximations,
+and the shipped ones read too unsafe near an obstacle beside the path (docs/shared_control.md,
+"Held path"). This module gives a certificate the other way round: the path the car follows if
+the driver holds his steering angle, predicted with the linear single-track model, keeps the
+centre of gravity at least `margin_m` outside the obstacle's ellipse over the whole horizon.
+
+The held action is one admissible continuation of u_d, so the maximum of h along its path is an
+upper bound on the true Q_h(x, u_d) (the value takes the best continuation): a clear held path is
+a state the driver's action already keeps safe, whatever the networks read. The trigger uses it
+for the start of an intervention (authority.InterventionTrigger): a driver on a clear path is not
+taken over. With a larger clearance (`release_margin_m`: hysteresis) it also ends a running one:
+a driver whose own steering now passes the obstacle clear gets the wheel back (the hand-back),
+and a new intervention starts as soon as his held path is no longer clear.
+
+The prediction, and why it may be trusted:
+- curvature: from the measured yaw rate (r / v) towards the steady-state curvature of the held
+  angle, delta / (L + K_us v^2) (the envelope's own vehicle model, safety/limits.py), with a
+  first-order lag `yaw_lag_s`; the measured side-slip angle is held;
+- speed held (the driver's braking only shortens the path to a prefix of this one);
+- the obstacle moves at constant velocity: the one the loop gives the networks, or, for networks
+  that take none, PERCEPTION_ObstacleMotion's while it is valid for the same obstacle (else
+  standing, the networks' own view; controller/loop.py);
+- trusted only inside the linear range of the tyres: where the current or the held curvature
+  asks more than `max_lat_accel_share` of mu g, the path is not claimed clear;
+- `margin_m` around the ellipse (whose semi-axes already hold the car's footprint) covers the
+  prediction's lateral error over the horizon and the perception's noise.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+from pydantic import BaseModel, ConfigDict, Field
+
+G_MPS2 = 9.81
+
+
+class HeldPathConfig(BaseModel):
+    """The held-path certificate. Values chosen here (the paper has no such check); each says why."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    enabled: bool = Field(True, description="False: interventions start on V_h and Q_h(x, u_d) alone, as the paper")
+    horizon_s: float = Field(
+        3.0, gt=0.0, le=10.0, description="prediction horizon: beyond the detection distances of the scenarios "
+        "(15-25 m) at up to 15 m/s, 45 m; longer adds the prediction's error, not cases"
+    )
+    step_s: float = Field(0.05, gt=0.0, le=0.2, description="integration step: 0.6 m at 12.5 m/s, a tenth of the smallest semi-axis")
+    margin_m: float = Field(
+        0.5, ge=0.0, le=5.0, description="clearance the path keeps outside the ellipse: a curvature error of 1e-3 1/m "
+        "(0.003 rad of held angle) moves the path 0.3 m at 25 m (s^2 / 2), plus twice the obstacle's position noise"
+    )
+    yaw_lag_s: float = Field(
+        0.15, gt=0.0, le=1.0, description="first-order lag from the measured to the held angle's curvature: a car's "
+        "yaw-rate response to a steering step at 10-15 m/s settles in 0.3-0.5 s"
+    )
+    release_margin_m: float | None = Field(
+        1.0, ge=0.0, le=5.0, description="also end a running intervention once the held path keeps this clearance; "
+        "None: only V_h and Q_h(x, u_d) end it. margin_m plus the hand-back's own transient: the wheel returns "
+        "from the command to the driver's angle (up to 0.1 rad apart) at the 0.8 rad/s rate, which turns the "
+        "heading by about 0.025 rad at 12.5 m/s and moves the path 0.5 m at 20 m"
+    )
+    max_lat_accel_share: float = Field(
+        0.7, gt=0.0, le=1.0, description="the linear tyre range: above this share of mu g the single-track model "
+        "no longer predicts the path, and nothing is claimed clear"
+    )
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class HeldPath:
+    """The held action's path and the obstacle it is checked against (SI, the test-track frame)."""
+
+    clear: bool  # the path keeps margin_m outside the obstacle over the whole horizon
+    h_max: float  # the largest h of the inflated ellipse along the path (>= 0: it reaches the margin)
+    t_reach_s: float  # when it first reaches the inflated ellipse (inf: never within the horizon)
+
+
+def held_path(
+    cfg: HeldPathConfig,
+    x: tuple[float, float, float, float, float, float],
+    delta_d_rad: float,
+    obstacle: tuple[float, float, float, float, float],
+    obstacle_vel_mps: tuple[float, float],
+    mu: float,
+    wheelbase_m: float,
+    understeer_radpmps2: float,
+    margin_m: float | None = None,
+) -> HeldPath:
+    """The held-path check for state x = (X, Y, yaw, vx, vy, r), the driver's angle, the obstacle
+    (x, y, yaw, a, b) and its velocity in its own frame; `margin_m` (default cfg.margin_m) the
+    clearance asked. Plain floats: it runs every tick."""
+    px, py, yaw, vx, vy, r = x
+    ox, oy, oyaw, a, b = obstacle
+    values = (*x, delta_d_rad, *obstacle, *obstacle_vel_mps, mu)
+    if not all(math.isfinite(v) for v in values) or a <= 0.0 or b <= 0.0:
+        return HeldPath(False, math.inf, 0.0)  # nothing is certified on an input it cannot use
+    v = math.hypot(vx, vy)
+    kappa_ss = delta_d_rad / (wheelbase_m + understeer_radpmps2 * vx * vx)
+    kappa = r / vx if vx > 1.0 else kappa_ss
+    a_lat_max = cfg.max_lat_accel_share * mu * G_MPS2
+    if v * v * max(abs(kappa), abs(kappa_ss)) > a_lat_max:
+        return HeldPath(False, math.inf, 0.0)
+    beta = math.atan2(vy, vx) if vx > 1.0 else 0.0
+    m = cfg.margin_m if margin_m is None else margin_m
+    ai, bi = 1.0 / (a + m), 1.0 / (b + m)
+    co, so = math.cos(oyaw), math.sin(oyaw)
+    ovx, ovy = co * obstacle_vel_mps[0] - so * obstacle_vel_mps[1], so * obstacle_vel_mps[0] + co * obstacle_vel_mps[1]
+    dt = cfg.step_s
+    decay = math.exp(-dt / cfg.yaw_lag_s)
+    h_max = -math.inf
+    steps = int(math.ceil(cfg.horizon_s / dt))
+    for k in range(steps + 1):
+        dx, dy = px - ox, py - oy
+        xr, yr = (co * dx + so * dy) * ai, (-so * dx + co * dy) * bi
+        h = 1.0 - xr * xr - yr * yr
+        if h > h_max:
+            h_max = h
+        if h >= 0.0:
+            return HeldPath(False, h_max, k * dt)
+        heading = yaw + beta
+        px += v * math.cos(heading) * dt
+        py += v * math.sin(heading) * dt
+        yaw += v * kappa * dt
+        kappa = kappa_ss + (kappa - kappa_ss) * decay
+        ox += ovx * dt
+        oy += ovy * dt
+    return HeldPath(True, h_max, math.inf)
