@@ -235,7 +235,9 @@ def late_tick_ticks(trace: Any, slack_ticks: int, stalled: np.ndarray | None = N
     as its only real fault bit (the status carries the bits latched since FAULT was entered, so
     the recovery ticks count, and any other fault during them does not), the silence just
     before (status not valid: the late tick itself, seen from the simulator), and `slack_ticks`
-    either side (status and command a tick apart, the axle's hand-back).
+    either side (status and command a tick apart, the axle's hand-back). With slack (the
+    functional checks' view) also the re-engagement the envelope held off after each such
+    stretch (blocked_reengagement_ticks).
 
     `stalled` (the process tests: per tick, a host stall was measured just before it): also a
     FAULT whose real bits are DEADLINE_OVERRUN and INPUT_TIMEOUT alone, where INPUT_TIMEOUT first
@@ -262,6 +264,8 @@ def late_tick_ticks(trace: Any, slack_ticks: int, stalled: np.ndarray | None = N
     for s in range(1, slack_ticks + 1):
         out[s:] |= late[:-s]
         out[:-s] |= late[s:]
+    if slack_ticks:  # what the functional checks leave out: also the re-engagement the envelope held off
+        out |= blocked_reengagement_ticks(trace, out)
     return out
 
 
@@ -298,8 +302,8 @@ def assert_no_fault_but_late_ticks(trace: Any, after_s: float, allow_late_ticks:
                                    stalled: np.ndarray | None = None) -> np.ndarray:  # fmt: skip
     """No FAULT after `after_s`, except (with allow_late_ticks) one a late tick or a measured host
     stall alone explains (late_tick_ticks). Returns the ticks to leave out of the functional
-    checks (empty without allow_late_ticks): those, and the re-engagement the envelope held off
-    after them (blocked_reengagement_ticks)."""
+    checks (empty without allow_late_ticks): those, their slack and the re-engagement the envelope
+    held off after them (late_tick_ticks with slack)."""
     late = late_tick_ticks(trace, 0, stalled) if allow_late_ticks else np.zeros(trace.steps, dtype=bool)
     fault = (trace.ctrl_mode == Mode.FAULT) & (trace.t_s > after_s)
     bad = np.flatnonzero(fault & ~late)
@@ -307,7 +311,6 @@ def assert_no_fault_but_late_ticks(trace: Any, after_s: float, allow_late_ticks:
         raise TickFailure(f"FAULT with fault bits {FaultFlags(int(trace.ctrl_fault_bits[bad[0]]) & 0xFFFF)!r}",
                           float(trace.t_s[bad[0]]))  # fmt: skip
     excused = late_tick_ticks(trace, 2, stalled) if allow_late_ticks else late
-    excused |= blocked_reengagement_ticks(trace, excused)
     if excused.any():
         print(f"  {int(np.sum(late))} ticks in FAULT after a late tick or a host stall; "
               f"{int(np.sum(excused))} ticks left out of the functional checks")  # fmt: skip

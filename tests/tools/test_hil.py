@@ -497,7 +497,6 @@ def test_each_injected_fault_releases_the_command_within_its_timeout(tmp_path: P
         trace = run["trace"]
         _timing(f"(c) on {transport}", run)
         late = sc.late_tick_ticks(trace, 2, run["stalled"]) if not sc.STRICT_TIMING else np.zeros(trace.steps, dtype=bool)
-        late |= sc.blocked_reengagement_ticks(trace, late)
         if late.any():
             print(f"  {int(np.sum(late))} ticks around a late tick's or a stall's FAULT left out of 'intervening before the fault'")
         # Each fault stands alone (RECOVER_S apart): one whose checks a measured stall made fail is
@@ -808,11 +807,10 @@ def test_only_a_reengagement_the_envelope_holds_off_is_excused(late_fault: bool,
     standby = (t >= 2.2 - 1e-9) & (t < 2.5 - 1e-9)
     trace.ctrl_mode[standby], trace.ctrl_fault_bits[standby] = int(Mode.STANDBY), bits
     trace.delta_actual_rad[fault | standby] = angle_rad
-    late = sc.late_tick_ticks(trace, 2)
-    out = sc.blocked_reengagement_ticks(trace, late)
-    assert bool(np.all((late | out)[standby])) is excused
-    assert not out[t >= 2.5 + 0.02 + 1e-9].any()  # two ticks of slack after the stretch, no more
-    assert not out[t < 2.0].any()
+    late = sc.late_tick_ticks(trace, 2)  # with slack: what the functional checks leave out
+    assert bool(np.all(late[standby])) is excused
+    assert not late[t >= 2.5 + 0.02 + 1e-9].any()  # two ticks of slack after the stretch, no more
+    assert not late[t < 2.0 - 0.02 - 1e-9].any()
 
 
 _STARTUP = int(FaultFlags.INPUT_TIMEOUT | FaultFlags.INPUT_INVALID | FaultFlags.ACTUATOR_FAULT)
