@@ -229,9 +229,15 @@ def allocate(vh: ArrayLike, qh_driver: ArrayLike, p: AuthorityParams, intervenin
 
 
 def reachability_floor(gamma_value: float, u_m: float, u_d: float, grid_rad: NDArray[np.float64],
-                       q_grid: NDArray[np.floating], level: float) -> float:
+                       q_grid: NDArray[np.floating], level: float, *, u_m_is_escape: bool = False) -> float:
     """The smallest weight g >= gamma_value whose blend u_d + g (u_m - u_d) (eq 11) keeps Q_h at or
-    below `level`, when u_m itself does; else gamma_value. Q_h is known on the grid (ascending
+    below `level` where u_m itself does; else gamma_value, or with `u_m_is_escape` (u_m is the
+    reachability escape: the argmin's or the filter's) the smallest weight whose blend is no worse
+    than Q_h(x, u_m): where no angle keeps a margin (at and inside the learned CARS) the driver's
+    share only dilutes the best escape (the paper's gamma never exceeds (1 - s_CAI)(1 - s_CAA) < 1,
+    0.92 with the shipped settings, which took 8 % of the amplitude of escapes that needed all of
+    it: docs/shared_control.md). A learned policy's u_m is no such escape: it keeps eq 10's weight
+    there. Where eq 10's blend already meets the level, its weight stays. Q_h is known on the grid (ascending
     angles) and interpolated linearly between its points (held at its ends beyond them), so Q_h
     along the blend is piecewise linear in g and the smallest g is exact: the first crossing of
     `level` from the eq 10 blend toward u_m. The filter's u_m is the safe angle nearest u_d, so
@@ -241,7 +247,12 @@ def reachability_floor(gamma_value: float, u_m: float, u_d: float, grid_rad: NDA
     if not (math.isfinite(gamma_value) and math.isfinite(u_m) and math.isfinite(u_d)) or gamma_value >= 1.0:
         return gamma_value
     u0 = u_d + gamma_value * (u_m - u_d)
-    if float(np.interp(u_m, g, q)) > level or float(np.interp(u0, g, q)) <= level:
+    q_m = float(np.interp(u_m, g, q))
+    if q_m > level:
+        if not u_m_is_escape:
+            return gamma_value
+        level = q_m  # no margin anywhere: no worse than the escape itself
+    if float(np.interp(u0, g, q)) <= level:
         return gamma_value
     lo, hi = (u0, u_m) if u0 < u_m else (u_m, u0)
     inner = g[(g > lo) & (g < hi)]

@@ -60,13 +60,18 @@ class FilterConfig(BaseModel):
         0.3, ge=0.0, allow_inf_nan=False,
         description="hysteresis: change side only when the other side's best Q_h is lower by this much",
     )  # fmt: skip
+    argmin_side_hold: bool = Field(
+        True, description="the argmin action source (action_source = 'reachability') keeps its side of the Q_h ridge "
+        "as the filter does, and follows a driver who steers beyond the envelope's edge where that edge is the "
+        "side's best (LeastRestrictiveFilter.argmin); false: the plain grid argmin of Q_h",
+    )  # fmt: skip
     driver_side_min_rad: float = Field(
         0.01, ge=0.0, le=0.2, description="|u_d| above which the driver has chosen a side (below: the nearer safe angle)"
     )
 
 
 class FilterResult(NamedTuple):
-    u_m_rad: float  # the machine action: inside [-B, B]
+    u_m_rad: float  # the machine action: inside [-B, B], or the driver's own angle (argmin: further out on its side)
     side: int  # LEFT, RIGHT or 0 (the driver's own angle is safe)
     safe: bool  # the goal lies in the safe set
 
@@ -143,3 +148,33 @@ class LeastRestrictiveFilter:
                 goal = hi_b if side == LEFT else lo_b
             self.side = side
         return FilterResult(goal, side, safe)
+
+    def argmin(self, u_d_rad: float, grid_rad: NDArray[np.float64], q_grid: NDArray[np.floating]) -> FilterResult:
+        """The reachability action, the argmin of Q_h, with the filter's memory of the side.
+
+        The side of the ridge is the argmin's at the start of an intervention and is kept while its
+        best Q_h is within `side_switch_q` of the other side's, and always while no angle keeps the
+        safe level (at and inside the learned CARS, where the argmin of the shipped network jumps
+        between the bounds on differences below its error; each jump costs 0.5 s at the rate
+        limit). On the held side the action is that side's best angle, or the driver's own angle
+        where that best is the envelope's edge and he steers further out, beyond the bound: Q_h is
+        held at the grid's ends beyond it, so it cannot tell his larger angle worse, and the
+        envelope lets the command follow the driver on his side (docs/shared_control.md, the
+        envelope); the CARS shield still checks the blend. Inside the bound Q_h decides: a side's
+        best may lie inside it (a braking driver), and an angle further from the ridge is not
+        always a better one (with the ridge at the grid's end, every angle is on one side)."""
+        g = grid_rad
+        q = np.asarray(q_grid, dtype=np.float64)
+        i_ridge = int(np.argmax(q))
+        best = {s_: int(np.flatnonzero(sel)[np.argmin(q[sel])])
+                for s_, sel in ((LEFT, g >= g[i_ridge]), (RIGHT, g <= g[i_ridge])) if sel.any()}  # fmt: skip
+        free = min(best, key=lambda s_: q[best[s_]])
+        m = safe_level(self.config, q)
+        held = self.side in best and (q[best[free]] > m or q[best[self.side]] <= q[best[free]] + self.config.side_switch_q)
+        side = self.side if held else free
+        self.side = side
+        i = best[side]
+        u = float(g[i])
+        if (side == LEFT and i == g.size - 1 and u_d_rad > u) or (side == RIGHT and i == 0 and u_d_rad < u):
+            u = u_d_rad  # beyond the bound, where the bound is the side's best: Q_h cannot tell his angle worse
+        return FilterResult(u, side, bool(q[i] <= m))

@@ -418,8 +418,14 @@ class Controller:
         if not intervening:
             self._filter.reset()
         if self._source == "reachability" or (self._source == "filter" and bound is None):
-            u_m = (self._argmin.pick(q, delta_d).target_rad if intervening and q is not None
-                   else delta_d if intervening else nan)  # fmt: skip
+            if not intervening:
+                u_m = nan
+            elif q is None:
+                u_m = delta_d
+            elif self.config.filter.argmin_side_hold:
+                u_m = self._filter.argmin(delta_d, grid, q[1:]).u_m_rad
+            else:
+                u_m = self._argmin.pick(q, delta_d).target_rad
         elif self._source == "filter":
             u_m = self._filter.step(delta_d, grid, q[1:]).u_m_rad if intervening else nan
         else:
@@ -438,7 +444,8 @@ class Controller:
             self._u_m_prev_rad = u_m
         if intervening and q is not None and self._authority.reachability_floor:
             # the safety layer's part of eq 10: the blend keeps the safe level wherever u_m does
-            gamma = reachability_floor(gamma, u_m, delta_d, grid, q[1:], safe_level(self.config.filter, q[1:]))
+            gamma = reachability_floor(gamma, u_m, delta_d, grid, q[1:], safe_level(self.config.filter, q[1:]),
+                                       u_m_is_escape=self._source != "policy" or bool(faults & _POLICY_FALLBACK))
         return vh, qh_d, caa, cai, gamma, u_m, faults
 
     def _held_path(self, x: tuple[float, float, float, float, float, float], delta_d_rad: float,

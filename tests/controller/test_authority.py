@@ -265,18 +265,36 @@ def test_floor_is_the_smallest_weight_whose_blend_is_safe():
     assert _q_at(float(blend(g - 1e-6, 0.2, 0.0))) > -0.5
 
 
-def test_floor_leaves_a_safe_blend_and_an_unsafe_machine_action_alone():
+def test_floor_leaves_a_safe_blend_and_an_unsafe_policy_action_alone():
     assert reachability_floor(0.6, 0.2, 0.0, GRID, RIDGE_Q, -0.5) == 0.6  # blend at 0.12: safe already
     assert reachability_floor(0.3, 0.05, 0.0, GRID, RIDGE_Q, -0.5) == 0.3  # u_m itself is not safe
-    assert reachability_floor(0.3, math.nan, 0.0, GRID, RIDGE_Q, -0.5) == 0.3
+    assert reachability_floor(0.3, math.nan, 0.0, GRID, RIDGE_Q, -0.5, u_m_is_escape=True) == 0.3
 
 
-@given(st.floats(0.0, 1.0), st.floats(-0.3, 0.3), st.floats(-0.3, 0.3), st.floats(-1.5, 0.5))
-def test_floor_keeps_the_level_wherever_u_m_does(g0, u_m, u_d, level):
-    g = reachability_floor(g0, u_m, u_d, GRID, RIDGE_Q, level)
+def test_where_u_m_keeps_no_margin_the_blend_is_no_worse_than_u_m():
+    """u_m = 0.05 (Q_h 0, above the level -0.5): eq 10's blend from u_d = 0 at 0.3 lies at 0.015
+    (Q_h 0.35), worse than u_m, and Q_h falls to u_m's only at u_m: full weight. From u_d = 0.1
+    (Q_h -0.5, better than u_m) the blend at 0.3 lies at 0.085 (Q_h -0.35): no worse, kept."""
+    esc = {"u_m_is_escape": True}
+    assert reachability_floor(0.3, 0.05, 0.0, GRID, RIDGE_Q, -0.5, **esc) == pytest.approx(1.0, abs=1e-12)
+    assert reachability_floor(0.3, 0.05, 0.1, GRID, RIDGE_Q, -0.5, **esc) == 0.3
+    # a flank between: u_m at 0.1 (Q_h -0.5) with the level at -0.8, u_d at 0.04 (Q_h 0.1): the
+    # blend reaches Q_h -0.5 only at u_m
+    assert reachability_floor(0.5, 0.1, 0.04, GRID, RIDGE_Q, -0.8, **esc) == pytest.approx(1.0, abs=1e-12)
+    # mirrored, and crossed inside a segment: u_m -0.2 (Q_h -1.5) above the level -1.6, u_d -0.095
+    # (Q_h -0.45): eq 10's blend at 0.5 lies at -0.1475 (Q_h -0.975); Q_h -1.5 is met only at u_m
+    assert reachability_floor(0.5, -0.2, -0.095, GRID, RIDGE_Q, -1.6, **esc) == pytest.approx(1.0, abs=1e-12)
+
+
+@given(st.floats(0.0, 1.0), st.floats(-0.3, 0.3), st.floats(-0.3, 0.3), st.floats(-1.5, 0.5), st.booleans())
+def test_floor_keeps_the_level_wherever_u_m_does_and_an_escape_s_own_elsewhere(g0, u_m, u_d, level, escape):
+    g = reachability_floor(g0, u_m, u_d, GRID, RIDGE_Q, level, u_m_is_escape=escape)
     assert g0 <= g <= 1.0
-    if _q_at(u_m) <= level:
-        assert _q_at(float(blend(g, u_m, u_d))) <= level + 1e-9
+    if _q_at(u_m) <= level or escape:  # the level where u_m keeps it, else the escape's own Q_h
+        target = max(level, _q_at(u_m))
+        assert _q_at(float(blend(g, u_m, u_d))) <= target + 1e-9
+        if _q_at(float(blend(g0, u_m, u_d))) <= target:
+            assert g == g0
     else:
         assert g == g0
 

@@ -97,3 +97,71 @@ def test_action_moves_smoothly_with_the_state():
     steps = np.abs(np.diff(picks))
     assert np.all(steps < 0.002) and picks[-1] > picks[0]
 
+
+
+# -- the argmin action source with the filter's side memory ----------------------------------------
+
+
+def v_profile(centre: float = 0.0, slope_left: float = 5.0, slope_right: float = 5.0, top: float = 0.5) -> np.ndarray:
+    """Q_h worst at `centre`, falling linearly to each end of the grid: each side's best is its edge."""
+    return np.where(G >= centre, top - slope_left * (G - centre), top - slope_right * (centre - G))
+
+
+def test_argmin_starts_on_the_better_side_and_keeps_it_where_no_angle_keeps_a_margin():
+    f = LeastRestrictiveFilter(CFG)
+    r = f.argmin(0.0, G, v_profile(slope_left=6.0))  # left edge -0.7, right edge -0.5
+    assert (r.side, r.u_m_rad, r.safe) == (LEFT, B, True)
+    # inside the learned CARS (every angle above the margin -0.3): the right is better by 0.15, the
+    # plain argmin would jump there; the held side stays
+    r = f.argmin(0.0, G, v_profile(slope_left=1.0, slope_right=1.75))  # left 0.3, right 0.15
+    assert (r.side, r.u_m_rad, r.safe) == (LEFT, B, False)
+    f.reset()
+    assert f.argmin(0.0, G, v_profile(slope_left=1.0, slope_right=1.75)).side == RIGHT  # nothing held
+
+
+def test_argmin_changes_side_only_for_a_clear_gain_where_angles_keep_a_margin():
+    f = LeastRestrictiveFilter(CFG)
+    f.argmin(0.0, G, v_profile(slope_left=6.0))
+    r = f.argmin(0.0, G, v_profile(slope_left=5.0, slope_right=6.0))  # right better by 0.2 < 0.3
+    assert r.side == LEFT and r.u_m_rad == B
+    r = f.argmin(0.0, G, v_profile(slope_left=5.0, slope_right=8.0))  # right better by 0.6
+    assert r.side == RIGHT and r.u_m_rad == -B
+
+
+@pytest.mark.parametrize("sign", [1.0, -1.0])
+def test_argmin_follows_a_driver_beyond_the_edge_only_where_the_edge_is_the_best(sign):
+    edge_best = v_profile(slope_left=6.0) if sign > 0 else v_profile(slope_right=6.0)
+    f = LeastRestrictiveFilter(CFG)
+    assert f.argmin(sign * 0.1, G, edge_best).u_m_rad == sign * B  # short of the edge: the edge
+    assert f.argmin(sign * 0.35, G, edge_best).u_m_rad == sign * 0.35  # beyond the bound: his own angle
+    assert f.argmin(-sign * 0.35, G, edge_best).u_m_rad == sign * B  # beyond the other bound: the held side's
+    # each side's best at +-0.1, inside the bound (the sign's side deeper by 0.05): Q_h decides there
+    inner = 0.5 - 10.0 * np.minimum(np.abs(G), 0.1) + 5.0 * np.maximum(np.abs(G) - 0.1, 0.0) - 0.05 * (sign * G > 0)
+    f = LeastRestrictiveFilter(CFG)
+    assert f.argmin(sign * 0.15, G, inner).u_m_rad == pytest.approx(sign * 0.1)
+    assert f.argmin(sign * 0.35, G, inner).u_m_rad == pytest.approx(sign * 0.1)
+
+
+def test_argmin_with_the_ridge_at_the_grid_end_keeps_the_best_not_a_driver_further_from_it():
+    """Traced on held-out seed 14, case 342 (a rule that followed any driver further from the ridge): with
+    Q_h worst at the left end every angle is on the right of the ridge, the best next to it; a driver
+    straight ahead is not 'further out' in any physical sense, and the machine keeps the best."""
+    q = np.interp(G, [-B, G[-2], B], [-0.2, -1.0, 0.5])  # worst at +B, best next to it, rising to -B
+    r = LeastRestrictiveFilter(CFG).argmin(0.0, G, q)
+    assert r.side == RIGHT and r.u_m_rad == pytest.approx(G[-2])
+
+
+@given(st.lists(st.floats(-2.0, 1.0), min_size=41, max_size=41), st.floats(-0.4, 0.4))
+def test_argmin_is_a_best_angle_of_its_side_or_the_drivers_further_out(qs, u_d):
+    q = np.array(qs)
+    f = LeastRestrictiveFilter(CFG)
+    r = f.argmin(u_d, G, q)
+    ridge_u = G[int(np.argmax(q))]
+    side = (G >= ridge_u) if r.side == LEFT else (G <= ridge_u)
+    best = float(q[side].min())
+    if r.u_m_rad == u_d and not np.any(np.isclose(G[side][q[side] == best], u_d)):
+        assert abs(u_d) > B and q[0 if r.side == RIGHT else -1] == best  # beyond the bound, at the best edge's side
+        assert u_d * r.side > 0
+    else:
+        assert float(np.interp(r.u_m_rad, G, q)) == best
+    assert best <= float(q.min()) + CFG.side_switch_q or r.side == 0  # fresh: the better side

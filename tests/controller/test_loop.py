@@ -1123,3 +1123,27 @@ def test_a_flooded_bus_cannot_starve_the_loop(models) -> None:
         assert r.ctl.frames_drained - before < 16 * (1 + 8 + RECOVERY + 10) + 1
     finally:
         r.close()
+
+
+@pytest.mark.parametrize("hold", [True, False])
+def test_the_argmin_follows_a_driver_further_out_on_its_side(models, hold: bool) -> None:
+    """The fixture's Q_h = V_h + K (delta - delta_opt)^2 has one side (its ridge is the grid's far
+    end) and, in this state, its best beyond the envelope's bound: the grid's edge. A driver 0.05 rad
+    beyond delta_opt is followed by the argmin with its held side; `argmin_side_hold = false` is
+    the plain grid argmin (the edge)."""
+    rig = make_rig(models, models={"action_source": "reachability"}, filter={"argmin_side_hold": hold})
+    try:
+        d_opt = reference(rig.vehicle.values, rig.ctl.config.authority)["d_opt"]  # of the state alone
+        bound = min(0.5, 8.0 * (2.8 / max(abs(rig.vehicle.values["INS_Motion"]["vx_mps"]), 2.0) ** 2 + 0.0035))
+        assert abs(d_opt) > bound  # the side's best is the grid's edge: beyond it Q_h cannot tell angles apart
+        d = d_opt + math.copysign(0.05, d_opt)
+        rig.vehicle.values["DRIVER_Input"]["delta_d_rad"] = d  # from the first frame (a jump is implausible)
+        out = rig.run(RECOVERY + 5)[-1]
+        assert out.active and math.isfinite(out.u_m_rad)
+        if hold:
+            assert out.u_m_rad == pytest.approx(d, abs=1e-3)  # his own angle (as decoded from the bus)
+        else:
+            assert out.u_m_rad == pytest.approx(math.copysign(bound, d_opt), abs=1e-6)
+            assert abs(out.u_m_rad - d) > 0.03
+    finally:
+        rig.close()
