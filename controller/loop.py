@@ -31,14 +31,14 @@ from controller.can.codec import CanCodec
 from controller.can.errors import DbcContractError, RxFault
 from controller.can.monitor import InputMonitor
 from controller.config import ControllerConfig
-from controller.filter import LeastRestrictiveFilter, safe_level
+from controller.filter import LEFT, LeastRestrictiveFilter, safe_level
 from controller.geometry import STATE_FEATURES, state_features
 from controller.logs import EventLog
 from controller.models import Inference, Models
 from controller.recorder import BusRecorder
 from controller.safety import INFORMATIONAL, CarsShield, FaultFlags, Mode, SafetyLayer, finite_or_zero
 from controller.simclock import SimulationClock
-from controller.threat import HeldPath, held_path
+from controller.threat import HeldPath, clearer_than, held_path, path_escape, path_floor
 
 POSE, MOTION, DRIVER, SBW = "INS_Pose", "INS_Motion", "DRIVER_Input", "SBW_Feedback"
 CENTRE, SHAPE, ARMING = "PERCEPTION_ObstacleCentre", "PERCEPTION_ObstacleShape", "OPERATOR_Arming"
@@ -423,7 +423,14 @@ class Controller:
             elif q is None:
                 u_m = delta_d
             elif self.config.filter.argmin_side_hold:
-                u_m = self._filter.argmin(delta_d, grid, q[1:]).u_m_rad
+                pick = self._filter.argmin(delta_d, grid, q[1:])
+                u_m = pick.u_m_rad
+                if hp.enabled and hp.guides_argmin and (delta_d - u_m) * pick.side > 0.0 and clearer_than(
+                        self._held_path(x, delta_d, 0.0), self._held_path(x, u_m, 0.0)):  # type: ignore[arg-type]
+                    u_m = delta_d  # further out on the machine's own side, and clearer by the path model
+                if hp.enabled and hp.path_escape and not self._held_path(x, u_m, hp.margin_m).clear:  # type: ignore[arg-type]
+                    edge = float(grid[-1] if pick.side == LEFT else grid[0])  # type: ignore[index]
+                    u_m = path_escape(u_m, edge, lambda d: self._held_path(x, d, hp.margin_m).clear)  # type: ignore[arg-type]
             else:
                 u_m = self._argmin.pick(q, delta_d).target_rad
         elif self._source == "filter":
@@ -442,10 +449,14 @@ class Controller:
                 else:
                     u_m = self._argmin.pick(q, delta_d).target_rad
             self._u_m_prev_rad = u_m
+        # the argmin's or the filter's u_m is an escape; a learned policy's is not, and keeps the weights it was trained with
+        escape = self._source != "policy" or bool(faults & _POLICY_FALLBACK)
         if intervening and q is not None and self._authority.reachability_floor:
             # the safety layer's part of eq 10: the blend keeps the safe level wherever u_m does
             gamma = reachability_floor(gamma, u_m, delta_d, grid, q[1:], safe_level(self.config.filter, q[1:]),
-                                       u_m_is_escape=self._source != "policy" or bool(faults & _POLICY_FALLBACK))
+                                       u_m_is_escape=escape)  # fmt: skip
+        if intervening and escape and hp.enabled and hp.path_escape:
+            gamma = path_floor(gamma, u_m, delta_d, lambda d: self._held_path(x, d, hp.margin_m).clear)  # type: ignore[arg-type]
         return vh, qh_d, caa, cai, gamma, u_m, faults
 
     def _held_path(self, x: tuple[float, float, float, float, float, float], delta_d_rad: float,

@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Callable
 
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -63,6 +64,19 @@ class HeldPathConfig(BaseModel):
         "from the command to the driver's angle (up to 0.1 rad apart) at the 0.8 rad/s rate, which turns the "
         "heading by about 0.025 rad at 12.5 m/s and moves the path 0.5 m at 20 m"
     )
+    guides_argmin: bool = Field(
+        True, description="the argmin (action_source = 'reachability', argmin_side_hold) takes the driver's own "
+        "angle where he steers further out on its side and his held path passes the obstacle further off than the "
+        "argmin's, both inside the linear tyre range (clearer_than): there the path model is trusted, and the "
+        "networks, trained from 8 m/s up, are not at the creeping speeds of a braking driver"
+    )
+    path_escape: bool = Field(
+        True, description="while intervening, where the path model is trusted (the linear tyre range): the argmin's "
+        "angle, where its held path does not clear the obstacle by margin_m, is widened on its side to the nearest "
+        "angle whose path does (path_escape), and gamma is raised to the smallest weight whose blend's held path "
+        "clears, where u_m's does (path_floor; not for a learned policy, trained without it). The networks, trained from 8 m/s up, read a braking driver's creep "
+        "(about 3 m/s) as safe step by step and ask too small an angle there"
+    )
     max_lat_accel_share: float = Field(
         0.7, gt=0.0, le=1.0, description="the linear tyre range: above this share of mu g the single-track model "
         "no longer predicts the path, and nothing is claimed clear"
@@ -76,6 +90,54 @@ class HeldPath:
     clear: bool  # the path keeps margin_m outside the obstacle over the whole horizon
     h_max: float  # the largest h of the inflated ellipse along the path (>= 0: it reaches the margin)
     t_reach_s: float  # when it first reaches the inflated ellipse (inf: never within the horizon)
+
+
+def clearer_than(a: HeldPath, b: HeldPath) -> bool:
+    """Whether path a passes the obstacle further off than path b, both trusted (finite h_max):
+    a path that never reaches the inflated ellipse beats one that does; of two clear paths the
+    smaller h_max (further outside) wins, of two that reach it the later reach."""
+    if not (math.isfinite(a.h_max) and math.isfinite(b.h_max)):
+        return False
+    if a.clear != b.clear:
+        return a.clear
+    return a.h_max < b.h_max if a.clear else a.t_reach_s > b.t_reach_s
+
+
+def path_floor(gamma_value: float, u_m_rad: float, u_d_rad: float, clear: Callable[[float], bool],
+               iterations: int = 6) -> float:
+    """The smallest weight g >= gamma_value (to 1/2**iterations of the rest) whose blend
+    u_d + g (u_m - u_d) (eq 11) has a clear held path (`clear(angle)`), where u_m's own is clear;
+    else gamma_value. Clearance grows with the angle away from the obstacle in the linear range, so
+    the clear weights form an interval up to 1 and bisection finds its start; the result is always
+    a weight tested clear (or u_m's 1). Six steps: 1.6 % of the span, 8 held-path calls at most."""
+    if not (math.isfinite(gamma_value) and math.isfinite(u_m_rad) and math.isfinite(u_d_rad)) or gamma_value >= 1.0:
+        return gamma_value
+    if clear(u_d_rad + gamma_value * (u_m_rad - u_d_rad)) or not clear(u_m_rad):
+        return gamma_value
+    lo, hi = gamma_value, 1.0
+    for _ in range(iterations):
+        mid = 0.5 * (lo + hi)
+        if clear(u_d_rad + mid * (u_m_rad - u_d_rad)):
+            hi = mid
+        else:
+            lo = mid
+    return hi
+
+
+def path_escape(u_from_rad: float, u_edge_rad: float, clear: Callable[[float], bool], iterations: int = 5) -> float:
+    """The angle nearest u_from on the way to u_edge (the envelope's bound on the machine's side)
+    whose held path is clear, to 1/2**iterations of the way; u_from where the edge's is not clear
+    either. As in path_floor, clearance grows monotonically along that way in the linear range."""
+    if not clear(u_edge_rad):
+        return u_from_rad
+    lo, hi = 0.0, 1.0
+    for _ in range(iterations):
+        mid = 0.5 * (lo + hi)
+        if clear(u_from_rad + mid * (u_edge_rad - u_from_rad)):
+            hi = mid
+        else:
+            lo = mid
+    return u_from_rad + hi * (u_edge_rad - u_from_rad)
 
 
 def held_path(

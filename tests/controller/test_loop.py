@@ -371,6 +371,68 @@ def test_networks_that_take_no_obstacle_velocity_leave_the_held_path_the_motion_
         r.close()
 
 
+@pytest.mark.parametrize("path_escape", [True, False])
+def test_at_a_creep_the_path_floor_raises_gamma_until_the_blend_clears(models, path_escape: bool) -> None:
+    """At 5 m/s the path model is trusted at every angle of the envelope. The driver holds 0.02 rad
+    on a path into the 8 x 5 m obstacle, the argmin asks -0.175 rad (its held path clear); eq 10's
+    gamma is 0.1 (the fixture's CAI), whose blend is not clear: the path floor raises gamma to the
+    smallest weight whose blend's held path is (controller/threat.py, path_floor)."""
+    from controller.threat import held_path
+
+    r = make_rig(models, models={"action_source": "reachability"}, held_path={"path_escape": path_escape})
+    try:
+        v = r.vehicle.values
+        v["INS_Motion"]["vx_mps"] = 5.0
+        v["PERCEPTION_ObstacleCentre"]["obstacle_x_m"] = 136.0  # V_h = 0.5 * -15.5 + 0.5 - 2 = -9.25 > -10
+        out = r.run(RECOVERY + 3)[-1]
+        assert out.mode is Mode.ACTIVE and reference(v, r.ctl.config.authority)["gamma"] == pytest.approx(0.1)
+        cfg, lim = r.ctl.config.held_path, r.ctl.safety.envelope.limits
+        u_d = r.ctl.monitor.values("DRIVER_Input")["delta_d_rad"]
+
+        def clear(g: float) -> bool:
+            x = (v["INS_Pose"]["x_m"], v["INS_Pose"]["y_m"], 0.0, 5.0, 0.0, 0.0)
+            return held_path(cfg, x, u_d + g * (out.u_m_rad - u_d), (136.0, 0.0, 0.0, 8.0, 5.0), (0.0, 0.0), 0.8,
+                             lim.wheelbase_m, lim.understeer_gradient_radpmps2).clear  # fmt: skip
+
+        assert out.u_m_rad < 0.0 and clear(1.0) and not clear(0.1)
+        if path_escape:
+            assert clear(out.gamma) and not clear(out.gamma - 0.9 / 32)  # the least clear weight, to a bisection step
+        else:
+            assert out.gamma == pytest.approx(0.1)
+    finally:
+        r.close()
+
+
+@pytest.mark.parametrize("path_escape", [True, False])
+def test_at_a_creep_the_path_escape_widens_an_argmin_that_does_not_clear(models, path_escape: bool) -> None:
+    """As above, the obstacle 5 m nearer: the argmin's -0.175 rad no longer clears it by the path
+    model, the envelope's -0.5 rad does; the machine's angle is widened to the nearest angle on
+    its side whose held path clears (threat.path_escape), and gamma raised until the blend's does."""
+    from controller.threat import held_path
+
+    r = make_rig(models, models={"action_source": "reachability"}, held_path={"path_escape": path_escape})
+    try:
+        v = r.vehicle.values
+        v["INS_Motion"]["vx_mps"] = 5.0
+        v["PERCEPTION_ObstacleCentre"]["obstacle_x_m"] = 131.0
+        out = r.run(RECOVERY + 3)[-1]
+        cfg, lim = r.ctl.config.held_path, r.ctl.safety.envelope.limits
+
+        def clear(d: float) -> bool:
+            x = (v["INS_Pose"]["x_m"], v["INS_Pose"]["y_m"], 0.0, 5.0, 0.0, 0.0)
+            return held_path(cfg, x, d, (131.0, 0.0, 0.0, 8.0, 5.0), (0.0, 0.0), 0.8,
+                             lim.wheelbase_m, lim.understeer_gradient_radpmps2).clear  # fmt: skip
+
+        assert out.mode is Mode.ACTIVE and not clear(-0.175) and clear(-0.5)
+        if path_escape:
+            assert -0.5 <= out.u_m_rad < -0.175 and clear(out.u_m_rad) and not clear(out.u_m_rad + 0.325 / 32)
+            assert out.gamma > 0.1
+        else:
+            assert out.u_m_rad == pytest.approx(-0.175) and out.gamma == pytest.approx(0.1)
+    finally:
+        r.close()
+
+
 @pytest.mark.parametrize("release_margin_m", [1.0, None])
 def test_with_a_release_margin_a_driver_who_steers_clear_is_handed_back(models, release_margin_m) -> None:
     """An intervention runs while the driver steers at a narrow obstacle 1.25 m beside the path;

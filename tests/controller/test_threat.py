@@ -6,7 +6,7 @@ import math
 
 import pytest
 
-from controller.threat import HeldPathConfig, held_path
+from controller.threat import HeldPath, HeldPathConfig, clearer_than, held_path, path_escape, path_floor
 
 CFG = HeldPathConfig()
 L_M, K_US = 2.8, 0.0035  # the envelope's defaults (safety/limits.py)
@@ -86,3 +86,83 @@ def test_a_non_finite_input_certifies_nothing(bad: float) -> None:
 def test_the_horizon_bounds_what_is_checked() -> None:
     assert check(ox_m=45.0).clear  # the margin reached at 39.5 m: 3.16 s, beyond the 3 s horizon
     assert not check(ox_m=45.0, cfg=CFG.model_copy(update={"horizon_s": 3.5})).clear
+
+
+CREEP = (0.0, 0.0, 0.0, 3.0, 0.0, 0.0)  # a braking driver's creep towards the obstacle
+
+
+def test_at_a_creep_a_larger_angle_away_passes_further_off_and_a_smaller_one_less() -> None:
+    # 3 m/s, the obstacle 5 m ahead and 0.5 m to the right: 0.35 rad left clears by the model, 0.15 reaches it
+    wide, narrow = (check(x=CREEP, delta_rad=d, oy_m=-0.5, ox_m=5.0 + OBSTACLE_A_M) for d in (0.35, 0.15))
+    assert wide.clear and not narrow.clear
+    assert clearer_than(wide, narrow) and not clearer_than(narrow, wide)
+    wider = check(x=CREEP, delta_rad=0.45, oy_m=-0.5, ox_m=5.0 + OBSTACLE_A_M)
+    assert clearer_than(wider, wide) and not clearer_than(wide, wider)  # both clear: the smaller h_max
+    nearer = check(x=CREEP, delta_rad=0.0, oy_m=-0.5, ox_m=5.0 + OBSTACLE_A_M)
+    assert clearer_than(narrow, nearer)  # both reach it: the later reach
+    assert not clearer_than(narrow, narrow)
+
+
+def test_an_untrusted_path_is_never_the_clearer() -> None:
+    fast = check(x=STRAIGHT, delta_rad=0.3)  # 12.5 m/s, 0.3 rad: beyond the linear tyre range
+    assert not math.isfinite(fast.h_max)
+    slow = check()
+    assert not clearer_than(fast, slow) and not clearer_than(slow, fast)
+    assert not clearer_than(HeldPath(True, -1.0, math.inf), HeldPath(False, math.inf, 0.0))
+
+
+@pytest.mark.parametrize("threshold_rad", [0.05, 0.2, 0.31, 0.399])
+def test_the_path_floor_is_the_smallest_clear_weight(threshold_rad: float) -> None:
+    u_d, u_m, g0 = 0.0, 0.4, 0.1  # clear from threshold_rad up: weights from threshold / 0.4 on
+    calls: list[float] = []
+
+    def clear(d: float) -> bool:
+        calls.append(d)
+        return d >= threshold_rad
+
+    g = path_floor(g0, u_m, u_d, clear)
+    g_exact = max(g0, threshold_rad / u_m)
+    assert clear(u_d + g * (u_m - u_d))  # what it returns is a weight tested clear
+    assert g_exact <= g <= g_exact + (1.0 - g0) / 64 + 1e-12  # and no more than one bisection step above the least
+    assert len(calls) <= 2 + 6 + 1
+
+
+def test_the_path_floor_leaves_a_clear_blend_and_an_unclear_machine_alone() -> None:
+    assert path_floor(0.3, 0.4, 0.0, lambda d: d >= 0.1) == 0.3  # the blend, 0.12 rad, is clear already
+    assert path_floor(0.3, 0.4, 0.0, lambda d: d >= 0.45) == 0.3  # u_m itself does not clear: nothing to gain
+    assert path_floor(0.3, -0.4, 0.0, lambda d: d <= -0.3) == pytest.approx(0.75, abs=0.7 / 64)  # the other side
+    assert path_floor(1.0, 0.4, 0.0, lambda d: False) == 1.0
+    for bad in (math.nan, math.inf):
+        assert path_floor(bad, 0.4, 0.0, lambda d: True) is bad
+        assert path_floor(0.3, bad, 0.0, lambda d: True) == 0.3
+        assert path_floor(0.3, 0.4, bad, lambda d: True) == 0.3
+
+
+def test_at_a_creep_the_path_floor_turns_the_blend_clear() -> None:
+    # the driver holds 0.0 rad into the obstacle 5 m ahead, the machine asks 0.45 rad (clear, above)
+    def clear(d: float) -> bool:
+        return check(x=CREEP, delta_rad=d, oy_m=-0.5, ox_m=5.0 + OBSTACLE_A_M).clear
+
+    g = path_floor(0.1, 0.45, 0.0, clear)
+    assert 0.1 < g < 1.0 and clear(0.45 * g) and not clear(0.45 * (g - 0.9 / 32))
+
+
+@pytest.mark.parametrize("edge_rad", [0.5, -0.5])
+def test_the_path_escape_is_the_nearest_clear_angle_on_the_way_to_the_edge(edge_rad: float) -> None:
+    u_from = 0.1 * math.copysign(1.0, edge_rad)
+    start = abs(0.37 * edge_rad / 0.5)  # clear from here on, outwards
+
+    def clear(d: float) -> bool:
+        return abs(d) >= start and d * edge_rad > 0.0
+
+    got = path_escape(u_from, edge_rad, clear)
+    assert clear(got) and abs(got) - start <= abs(edge_rad - u_from) / 32 + 1e-12
+    assert path_escape(u_from, edge_rad, lambda d: False) == u_from  # the edge does not clear either: unchanged
+
+
+def test_at_a_creep_the_path_escape_widens_a_too_small_angle() -> None:
+    def clear(d: float) -> bool:  # the creep above: 0.35 rad clears, 0.15 does not
+        return check(x=CREEP, delta_rad=d, oy_m=-0.5, ox_m=5.0 + OBSTACLE_A_M).clear
+
+    got = path_escape(0.15, 0.5, clear)
+    assert 0.15 < got < 0.35 and clear(got) and not clear(got - 0.35 / 32)
