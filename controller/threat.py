@@ -103,41 +103,40 @@ def clearer_than(a: HeldPath, b: HeldPath) -> bool:
     return a.h_max < b.h_max if a.clear else a.t_reach_s > b.t_reach_s
 
 
-def path_floor(gamma_value: float, u_m_rad: float, u_d_rad: float, clear: Callable[[float], bool],
-               iterations: int = 6) -> float:
-    """The smallest weight g >= gamma_value (to 1/2**iterations of the rest) whose blend
-    u_d + g (u_m - u_d) (eq 11) has a clear held path (`clear(angle)`), where u_m's own is clear;
-    else gamma_value. Clearance grows with the angle away from the obstacle in the linear range, so
-    the clear weights form an interval up to 1 and bisection finds its start; the result is always
-    a weight tested clear (or u_m's 1). Six steps: 1.6 % of the span, 8 held-path calls at most."""
-    if not (math.isfinite(gamma_value) and math.isfinite(u_m_rad) and math.isfinite(u_d_rad)) or gamma_value >= 1.0:
-        return gamma_value
-    if clear(u_d_rad + gamma_value * (u_m_rad - u_d_rad)) or not clear(u_m_rad):
-        return gamma_value
-    lo, hi = gamma_value, 1.0
+def _first_clear(a_rad: float, b_rad: float, lo: float, clear: Callable[[float], bool], iterations: int) -> float:
+    """The least t in [lo, 1], to (1 - lo) / 2**iterations, with clear(a + t (b - a)), where
+    t = 1 is clear and t = lo is not: bisection, the result always a t tested clear (or 1)."""
+    hi = 1.0
     for _ in range(iterations):
         mid = 0.5 * (lo + hi)
-        if clear(u_d_rad + mid * (u_m_rad - u_d_rad)):
+        if clear(a_rad + mid * (b_rad - a_rad)):
             hi = mid
         else:
             lo = mid
     return hi
 
 
+def path_floor(gamma_value: float, u_m_rad: float, u_d_rad: float, clear: Callable[[float], bool],
+               iterations: int = 6) -> float:
+    """The smallest weight g >= gamma_value (to 1/2**iterations of the rest) whose blend
+    u_d + g (u_m - u_d) (eq 11) has a clear held path (`clear(angle)`), where u_m's own is clear;
+    else gamma_value. Clearance grows with the angle away from the obstacle in the linear range, so
+    the clear weights form an interval up to 1 and bisection finds its start. Six steps: 1.6 % of
+    the span, 8 held-path calls at most."""
+    if not (math.isfinite(gamma_value) and math.isfinite(u_m_rad) and math.isfinite(u_d_rad)) or gamma_value >= 1.0:
+        return gamma_value
+    if clear(u_d_rad + gamma_value * (u_m_rad - u_d_rad)) or not clear(u_m_rad):
+        return gamma_value
+    return _first_clear(u_d_rad, u_m_rad, gamma_value, clear, iterations)
+
+
 def path_escape(u_from_rad: float, u_edge_rad: float, clear: Callable[[float], bool], iterations: int = 5) -> float:
     """The angle nearest u_from on the way to u_edge (the envelope's bound on the machine's side)
-    whose held path is clear, to 1/2**iterations of the way; u_from where the edge's is not clear
+    whose held path is clear (u_from's is not), to 1/2**iterations of the way; u_from where the edge's is not clear
     either. As in path_floor, clearance grows monotonically along that way in the linear range."""
     if not clear(u_edge_rad):
         return u_from_rad
-    lo, hi = 0.0, 1.0
-    for _ in range(iterations):
-        mid = 0.5 * (lo + hi)
-        if clear(u_from_rad + mid * (u_edge_rad - u_from_rad)):
-            hi = mid
-        else:
-            lo = mid
-    return u_from_rad + hi * (u_edge_rad - u_from_rad)
+    return u_from_rad + _first_clear(u_from_rad, u_edge_rad, 0.0, clear, iterations) * (u_edge_rad - u_from_rad)
 
 
 def held_path(
