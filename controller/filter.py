@@ -90,6 +90,12 @@ def safe_level(config: FilterConfig, q_grid: NDArray[np.floating]) -> float:
     return min(config.q_margin, float(np.min(q_grid)) + config.q_slack)
 
 
+def _side_best(g: NDArray[np.float64], q: NDArray[np.float64], ridge_rad: float) -> dict[int, int]:
+    """Per side of the ridge (LEFT: angles >= it, RIGHT: <= it), the grid index of its lowest Q_h."""
+    return {s_: int(np.flatnonzero(sel)[np.argmin(q[sel])])
+            for s_, sel in ((LEFT, g >= ridge_rad), (RIGHT, g <= ridge_rad)) if sel.any()}  # fmt: skip
+
+
 def interpolate(g: NDArray[np.float64], q: NDArray[np.float64], u: float) -> float:
     return float(np.interp(u, g, q))
 
@@ -123,8 +129,7 @@ class LeastRestrictiveFilter:
             for s_, part in ((LEFT, pts[pts > ridge]), (RIGHT, pts[pts < ridge])):
                 if part.size:
                     options[s_] = float(part[np.argmin(np.abs(part - u_d))])
-            best = {s_: (float(g[sel][np.argmin(q[sel])]), float(q[sel].min()))
-                    for s_, sel in ((LEFT, g >= ridge), (RIGHT, g <= ridge)) if sel.any()}  # fmt: skip
+            best = {s_: (float(g[i]), float(q[i])) for s_, i in _side_best(g, q, ridge).items()}
             driver_side = LEFT if u_d > ridge else RIGHT
             committed = abs(u_d - ridge) >= self.config.driver_side_min_rad
             if options:
@@ -165,9 +170,7 @@ class LeastRestrictiveFilter:
         always a better one (with the ridge at the grid's end, every angle is on one side)."""
         g = grid_rad
         q = np.asarray(q_grid, dtype=np.float64)
-        i_ridge = int(np.argmax(q))
-        best = {s_: int(np.flatnonzero(sel)[np.argmin(q[sel])])
-                for s_, sel in ((LEFT, g >= g[i_ridge]), (RIGHT, g <= g[i_ridge])) if sel.any()}  # fmt: skip
+        best = _side_best(g, q, float(g[int(np.argmax(q))]))
         free = min(best, key=lambda s_: q[best[s_]])
         m = safe_level(self.config, q)
         held = self.side in best and (q[best[free]] > m or q[best[self.side]] <= q[best[free]] + self.config.side_switch_q)

@@ -417,6 +417,9 @@ class Controller:
         caa, cai, gamma = float(caa_a), float(cai_a), float(gamma_a)
         if not intervening:
             self._filter.reset()
+        # the path model's guidance (threat.py) asks the same angles more than once a tick: one memo per tick
+        guided = intervening and hp.enabled and hp.path_escape
+        path_clear = self._path_clear(x, hp.margin_m) if guided else None  # type: ignore[arg-type]
         if self._source == "reachability" or (self._source == "filter" and bound is None):
             if not intervening:
                 u_m = nan
@@ -428,9 +431,9 @@ class Controller:
                 if hp.enabled and hp.guides_argmin and (delta_d - u_m) * pick.side > 0.0 and clearer_than(
                         self._held_path(x, delta_d, 0.0), self._held_path(x, u_m, 0.0)):  # type: ignore[arg-type]
                     u_m = delta_d  # further out on the machine's own side, and clearer by the path model
-                if hp.enabled and hp.path_escape and not self._held_path(x, u_m, hp.margin_m).clear:  # type: ignore[arg-type]
+                if path_clear is not None and not path_clear(u_m):
                     edge = float(grid[-1] if pick.side == LEFT else grid[0])  # type: ignore[index]
-                    u_m = path_escape(u_m, edge, lambda d: self._held_path(x, d, hp.margin_m).clear)  # type: ignore[arg-type]
+                    u_m = path_escape(u_m, edge, path_clear)
             else:
                 u_m = self._argmin.pick(q, delta_d).target_rad
         elif self._source == "filter":
@@ -455,9 +458,20 @@ class Controller:
             # the safety layer's part of eq 10: the blend keeps the safe level wherever u_m does
             gamma = reachability_floor(gamma, u_m, delta_d, grid, q[1:], safe_level(self.config.filter, q[1:]),
                                        u_m_is_escape=escape)  # fmt: skip
-        if intervening and escape and hp.enabled and hp.path_escape:
-            gamma = path_floor(gamma, u_m, delta_d, lambda d: self._held_path(x, d, hp.margin_m).clear)  # type: ignore[arg-type]
+        if path_clear is not None and escape:
+            gamma = path_floor(gamma, u_m, delta_d, path_clear)
         return vh, qh_d, caa, cai, gamma, u_m, faults
+
+    def _path_clear(self, x: tuple[float, float, float, float, float, float], margin_m: float) -> Callable[[float], bool]:
+        """Whether the held path of an angle clears the obstacle by margin_m, remembered per angle (this tick's x)."""
+        seen: dict[float, bool] = {}
+
+        def clear(delta_rad: float) -> bool:
+            if delta_rad not in seen:
+                seen[delta_rad] = self._held_path(x, delta_rad, margin_m).clear
+            return seen[delta_rad]
+
+        return clear
 
     def _held_path(self, x: tuple[float, float, float, float, float, float], delta_d_rad: float,
                    margin_m: float) -> HeldPath:  # fmt: skip
