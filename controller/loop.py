@@ -4,7 +4,8 @@ fixed rate on absolute deadlines of an injected clock.
 
 One tick: drain the receive queue (`bus.recv(timeout=0)` until empty, in this thread) ->
 input monitor -> obstacle-frame features -> V_h -> intervention trigger (hysteresis; the
-driver's held path certified clear blocks a start and ends a running one, threat.py) ->
+driver's held path certified clear blocks a start and ends a running one, his turning away from an
+obstacle his course passes blocks a start, threat.py) ->
 Q_h(x, u_d) -> CAA, CAI, gamma (eqs 8-10) -> machine action u_m (policy, or argmin of Q_h
 over the steering grid, or the least-restrictive filter) -> blend (eq 11) -> safety layer (modes and hand-back, CARS shield,
 shaping from the measured angle, final gate) -> send.
@@ -38,7 +39,7 @@ from controller.models import Inference, Models
 from controller.recorder import BusRecorder
 from controller.safety import INFORMATIONAL, CarsShield, FaultFlags, Mode, SafetyLayer, finite_or_zero
 from controller.simclock import SimulationClock
-from controller.threat import HeldPath, clearer_than, held_path, path_escape, path_floor
+from controller.threat import HeldPath, PathScene, clearer_than, held_path, path_escape, path_floor, turning_away
 
 POSE, MOTION, DRIVER, SBW = "INS_Pose", "INS_Motion", "DRIVER_Input", "SBW_Feedback"
 CENTRE, SHAPE, ARMING = "PERCEPTION_ObstacleCentre", "PERCEPTION_ObstacleShape", "OPERATOR_Arming"
@@ -410,7 +411,10 @@ class Controller:
         running = self._trigger.intervening
         margin = hp.release_margin_m if running else hp.margin_m
         decides = hp.enabled and margin is not None and (running or vh > self._authority.vh_activation)
-        clear = decides and self._held_path(x, delta_d, margin).clear  # type: ignore[arg-type]
+        # turning away blocks a start only: as a release it handed a capable driver back mid-swerve and the
+        # machine re-engaged on his return (scenario b's M.N.S.A.D. 0.26 -> 0.28; docs/shared_control.md)
+        clear = decides and (self._held_path(x, delta_d, margin).clear  # type: ignore[arg-type]
+                             or (hp.turning_away and not running and self._turning_away(x, delta_d, margin)))  # type: ignore[arg-type]
         intervening = self._trigger.update(vh, qh_d, path_clear=clear)
         q_best = float(q[1:].min()) if q is not None else None
         caa_a, cai_a, gamma_a = allocate(vh, qh_d, self._authority, intervening, q_best=q_best)
@@ -473,12 +477,19 @@ class Controller:
 
         return clear
 
-    def _held_path(self, x: tuple[float, float, float, float, float, float], delta_d_rad: float,
-                   margin_m: float) -> HeldPath:  # fmt: skip
-        """The driver's held action against the obstacle, on the envelope's vehicle model."""
+    def _scene(self, x: tuple[float, float, float, float, float, float]) -> PathScene:
+        """This tick's state and obstacle for the path checks, on the envelope's vehicle model."""
         limits = self.safety.envelope.limits
-        return held_path(self.config.held_path, x, delta_d_rad, self._obstacle, self._held_path_vel_mps,  # type: ignore[arg-type]
-                         self._friction_mu(), limits.wheelbase_m, limits.understeer_gradient_radpmps2, margin_m)  # fmt: skip
+        return PathScene(x, self._obstacle, self._held_path_vel_mps, self._friction_mu(),  # type: ignore[arg-type]
+                         limits.wheelbase_m, limits.understeer_gradient_radpmps2)  # fmt: skip
+
+    def _held_path(self, x: tuple[float, float, float, float, float, float], delta_rad: float, margin_m: float) -> HeldPath:
+        """The held action of an angle against the obstacle (threat.held_path)."""
+        return held_path(self.config.held_path, self._scene(x), delta_rad, margin_m)
+
+    def _turning_away(self, x: tuple[float, float, float, float, float, float], delta_d_rad: float, margin_m: float) -> bool:
+        """The driver's held action turns the car away from an obstacle its course line already passes (threat.py)."""
+        return turning_away(self.config.held_path, self._scene(x), delta_d_rad, margin_m)
 
     def _fail_safe(self, now_s: float, error: Exception) -> TickOutput:
         """After an unexpected exception: FAULT through the safety layer, else by hand. Never

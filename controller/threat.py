@@ -81,6 +81,13 @@ class HeldPathConfig(BaseModel):
         0.7, gt=0.0, le=1.0, description="the linear tyre range: above this share of mu g the single-track model "
         "no longer predicts the path, and nothing is claimed clear"
     )
+    turning_away: bool = Field(
+        True, description="no intervention starts, at any lateral acceleration, while the driver's course line passes "
+        "the obstacle by margin_m and his held angle turns the car away from it (turning_away): a car turning away "
+        "cannot come back within the horizon, whatever the tyres deliver. A capable driver who swerves hard is not "
+        "taken over once his course clears the obstacle, nor one who steers away past an obstacle beside the lane. "
+        "It does not end a running intervention (measured: docs/shared_control.md)"
+    )
 
 
 @dataclasses.dataclass(frozen=True, slots=True)
@@ -90,6 +97,31 @@ class HeldPath:
     clear: bool  # the path keeps margin_m outside the obstacle over the whole horizon
     h_max: float  # the largest h of the inflated ellipse along the path (>= 0: it reaches the margin)
     t_reach_s: float  # when it first reaches the inflated ellipse (inf: never within the horizon)
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class PathScene:
+    """What both path checks are asked about (SI, the test-track frame): the state x = (X, Y, yaw,
+    vx, vy, r), the obstacle (x, y, yaw, a, b) and its velocity in its own frame, the friction
+    estimate, and the envelope's vehicle model (wheelbase, understeer gradient)."""
+
+    x: tuple[float, float, float, float, float, float]
+    obstacle: tuple[float, float, float, float, float]
+    obstacle_vel_mps: tuple[float, float]
+    mu: float
+    wheelbase_m: float
+    understeer_radpmps2: float
+
+    def finite(self, delta_rad: float) -> bool:
+        """All inputs finite and the ellipse a real one: nothing is certified otherwise."""
+        values = (*self.x, delta_rad, *self.obstacle, *self.obstacle_vel_mps, self.mu)
+        return all(math.isfinite(v) for v in values) and self.obstacle[3] > 0.0 and self.obstacle[4] > 0.0
+
+    def obstacle_velocity_track(self) -> tuple[float, float]:
+        """The obstacle's velocity turned from its own frame into the track frame."""
+        co, so = math.cos(self.obstacle[2]), math.sin(self.obstacle[2])
+        vx, vy = self.obstacle_vel_mps
+        return co * vx - so * vy, so * vx + co * vy
 
 
 def clearer_than(a: HeldPath, b: HeldPath) -> bool:
@@ -139,36 +171,65 @@ def path_escape(u_from_rad: float, u_edge_rad: float, clear: Callable[[float], b
     return u_from_rad + _first_clear(u_from_rad, u_edge_rad, 0.0, clear, iterations) * (u_edge_rad - u_from_rad)
 
 
-def held_path(
-    cfg: HeldPathConfig,
-    x: tuple[float, float, float, float, float, float],
-    delta_d_rad: float,
-    obstacle: tuple[float, float, float, float, float],
-    obstacle_vel_mps: tuple[float, float],
-    mu: float,
-    wheelbase_m: float,
-    understeer_radpmps2: float,
-    margin_m: float | None = None,
-) -> HeldPath:
-    """The held-path check for state x = (X, Y, yaw, vx, vy, r), the driver's angle, the obstacle
-    (x, y, yaw, a, b) and its velocity in its own frame; `margin_m` (default cfg.margin_m) the
+def turning_away(cfg: HeldPathConfig, scene: PathScene, delta_d_rad: float, margin_m: float | None = None) -> bool:
+    """The turning-away certificate, for the trigger where held_path claims nothing (beyond the
+    linear tyre range): the obstacle, inflated by `margin_m`, lies wholly on one side of the car's
+    course line (the velocity's direction through the centre of gravity) over the horizon, and the
+    held action turns the car the other way or keeps it straight.
+
+    Why it holds without a tyre model: the path's curvature is the lateral acceleration over v^2,
+    at most mu g / v^2 (friction), and for a held angle at most max(|r / v|, |delta| / L) (the
+    measured and the kinematic curvature: the understeer gradient is never negative). Its course
+    rate is then at most sqrt(mu g kappa) at any speed profile, braking included (the smaller of
+    mu g / v and v kappa). While the course has turned less than half a turn away, the car never
+    moves towards the obstacle's side of the initial course line; where the measured yaw rate or
+    the held angle point towards it (kappa_t), the path drifts at most kappa_t s^2 / 2 that way
+    over s = v T. So the certificate needs the half turn not to be reached within the horizon,
+    and the obstacle's clearance from the line (its own motion over the horizon included) to
+    exceed that drift. The one assumption, as in held_path: the car turns the way its wheels and
+    its yaw rate point (no spin)."""
+    px, py, yaw, vx, vy, r = scene.x
+    ox, oy, oyaw, a, b = scene.obstacle
+    mu = scene.mu
+    if not scene.finite(delta_d_rad) or vx <= 1.0 or mu <= 0.0:
+        return False
+    v = math.hypot(vx, vy)
+    m = cfg.margin_m if margin_m is None else margin_m
+    course = yaw + math.atan2(vy, vx)
+    cc, sc = math.cos(course), math.sin(course)
+    lateral_m = -sc * (ox - px) + cc * (oy - py)  # the obstacle's centre left of the course line
+    phi = oyaw - course
+    half_width_m = math.hypot((a + m) * math.sin(phi), (b + m) * math.cos(phi))  # across the line
+    side = 1.0 if lateral_m > 0.0 else -1.0
+    ovx, ovy = scene.obstacle_velocity_track()
+    closing_mps = max(0.0, -side * (-sc * ovx + cc * ovy))  # the obstacle's speed towards the line
+    clearance_m = abs(lateral_m) - half_width_m - closing_mps * cfg.horizon_s
+    kappa0, kappa_kin = r / vx, delta_d_rad / scene.wheelbase_m
+    if math.sqrt(mu * G_MPS2 * max(abs(kappa0), abs(kappa_kin))) * cfg.horizon_s >= math.pi:
+        return False  # it may turn past half a turn within the horizon and come back
+    toward = max(0.0, side * kappa0, side * kappa_kin)
+    s_m = v * cfg.horizon_s
+    return clearance_m > 0.5 * toward * s_m * s_m
+
+
+def held_path(cfg: HeldPathConfig, scene: PathScene, delta_d_rad: float, margin_m: float | None = None) -> HeldPath:
+    """The held-path check of the driver's angle in `scene`; `margin_m` (default cfg.margin_m) the
     clearance asked. Plain floats: it runs every tick."""
-    px, py, yaw, vx, vy, r = x
-    ox, oy, oyaw, a, b = obstacle
-    values = (*x, delta_d_rad, *obstacle, *obstacle_vel_mps, mu)
-    if not all(math.isfinite(v) for v in values) or a <= 0.0 or b <= 0.0:
+    px, py, yaw, vx, vy, r = scene.x
+    ox, oy, oyaw, a, b = scene.obstacle
+    if not scene.finite(delta_d_rad):
         return HeldPath(False, math.inf, 0.0)  # nothing is certified on an input it cannot use
     v = math.hypot(vx, vy)
-    kappa_ss = delta_d_rad / (wheelbase_m + understeer_radpmps2 * vx * vx)
+    kappa_ss = delta_d_rad / (scene.wheelbase_m + scene.understeer_radpmps2 * vx * vx)
     kappa = r / vx if vx > 1.0 else kappa_ss
-    a_lat_max = cfg.max_lat_accel_share * mu * G_MPS2
+    a_lat_max = cfg.max_lat_accel_share * scene.mu * G_MPS2
     if v * v * max(abs(kappa), abs(kappa_ss)) > a_lat_max:
         return HeldPath(False, math.inf, 0.0)
     beta = math.atan2(vy, vx) if vx > 1.0 else 0.0
     m = cfg.margin_m if margin_m is None else margin_m
     ai, bi = 1.0 / (a + m), 1.0 / (b + m)
     co, so = math.cos(oyaw), math.sin(oyaw)
-    ovx, ovy = co * obstacle_vel_mps[0] - so * obstacle_vel_mps[1], so * obstacle_vel_mps[0] + co * obstacle_vel_mps[1]
+    ovx, ovy = scene.obstacle_velocity_track()
     dt = cfg.step_s
     decay = math.exp(-dt / cfg.yaw_lag_s)
     h_max = -math.inf

@@ -343,6 +343,37 @@ def test_a_driver_on_a_clear_path_past_the_obstacle_is_left_alone(models, enable
         r.close()
 
 
+@pytest.mark.parametrize("turning_away", [True, False])
+def test_a_driver_swerving_away_from_an_obstacle_his_course_passes_is_left_alone(models, turning_away: bool) -> None:
+    """Beyond the tyres' linear range the held path certifies nothing; the turning-away
+    certificate (threat.turning_away) still keeps the machine out while the driver's course line
+    passes the obstacle and his angle turns the car away from it, and lets it in once he turns back."""
+    r = make_rig(models, models={"action_source": "reachability"}, held_path={"turning_away": turning_away})
+    try:
+        v = r.vehicle.values
+        # b = 5: its edge 0.75 m beside the car's y = -3.25, inside the release margin (1 m), outside the start's (0.5 m)
+        v["PERCEPTION_ObstacleCentre"]["obstacle_y_m"] = 2.5
+        # 0.1 rad away from it at 15 m/s: 6.3 m/s^2 steady state, above 0.7 x 0.85 g
+        v["DRIVER_Input"]["delta_d_rad"] = -0.1
+        out = r.run(RECOVERY + 3)[-1]
+        assert reference(v, r.ctl.config.authority)["vh"] > r.ctl.config.authority.vh_activation
+        assert out.mode is (Mode.STANDBY if turning_away else Mode.ACTIVE)
+        assert out.gamma == 0.0 if turning_away else out.gamma > 0.0
+        for delta_d_rad in (-0.05, 0.0, 0.04, 0.08):  # back towards it (a plausible rate): neither certificate holds
+            v["DRIVER_Input"]["delta_d_rad"] = delta_d_rad
+            out = r.run(3)[-1]
+        assert out.mode is Mode.ACTIVE and out.gamma > 0.0
+        # straight again (the held path passes 0.75 m off: not the release margin), then away beyond the linear
+        # range (not -0.05 rad: there the held path itself is clear by the release margin): turning away only
+        # blocks a start, it does not end a running intervention
+        for delta_d_rad in (0.04, 0.0, -0.1):
+            v["DRIVER_Input"]["delta_d_rad"] = delta_d_rad
+            out = r.run(3)[-1]
+            assert out.mode is Mode.ACTIVE and out.gamma > 0.0
+    finally:
+        r.close()
+
+
 def test_networks_that_take_no_obstacle_velocity_leave_the_held_path_the_motion_frame(tmp_path: Path) -> None:
     """Pose-only networks (the shipped ones) see every obstacle standing; the held path takes the
     velocity of PERCEPTION_ObstacleMotion while it is valid for the same obstacle, else standing.
@@ -371,14 +402,22 @@ def test_networks_that_take_no_obstacle_velocity_leave_the_held_path_the_motion_
         r.close()
 
 
+def _creep_path_clear(r: Rig, obstacle_x_m: float, delta_rad: float) -> bool:
+    """The held path of an angle at the creep tests' 5 m/s, against their 8 x 5 m obstacle on the lane."""
+    from controller.threat import PathScene, held_path
+
+    v, lim = r.vehicle.values, r.ctl.safety.envelope.limits
+    x = (v["INS_Pose"]["x_m"], v["INS_Pose"]["y_m"], 0.0, 5.0, 0.0, 0.0)
+    scene = PathScene(x, (obstacle_x_m, 0.0, 0.0, 8.0, 5.0), (0.0, 0.0), 0.8, lim.wheelbase_m, lim.understeer_gradient_radpmps2)
+    return held_path(r.ctl.config.held_path, scene, delta_rad).clear
+
+
 @pytest.mark.parametrize("path_escape", [True, False])
 def test_at_a_creep_the_path_floor_raises_gamma_until_the_blend_clears(models, path_escape: bool) -> None:
     """At 5 m/s the path model is trusted at every angle of the envelope. The driver holds 0.02 rad
     on a path into the 8 x 5 m obstacle, the argmin asks -0.175 rad (its held path clear); eq 10's
     gamma is 0.1 (the fixture's CAI), whose blend is not clear: the path floor raises gamma to the
     smallest weight whose blend's held path is (controller/threat.py, path_floor)."""
-    from controller.threat import held_path
-
     r = make_rig(models, models={"action_source": "reachability"}, held_path={"path_escape": path_escape})
     try:
         v = r.vehicle.values
@@ -386,13 +425,10 @@ def test_at_a_creep_the_path_floor_raises_gamma_until_the_blend_clears(models, p
         v["PERCEPTION_ObstacleCentre"]["obstacle_x_m"] = 136.0  # V_h = 0.5 * -15.5 + 0.5 - 2 = -9.25 > -10
         out = r.run(RECOVERY + 3)[-1]
         assert out.mode is Mode.ACTIVE and reference(v, r.ctl.config.authority)["gamma"] == pytest.approx(0.1)
-        cfg, lim = r.ctl.config.held_path, r.ctl.safety.envelope.limits
         u_d = r.ctl.monitor.values("DRIVER_Input")["delta_d_rad"]
 
         def clear(g: float) -> bool:
-            x = (v["INS_Pose"]["x_m"], v["INS_Pose"]["y_m"], 0.0, 5.0, 0.0, 0.0)
-            return held_path(cfg, x, u_d + g * (out.u_m_rad - u_d), (136.0, 0.0, 0.0, 8.0, 5.0), (0.0, 0.0), 0.8,
-                             lim.wheelbase_m, lim.understeer_gradient_radpmps2).clear  # fmt: skip
+            return _creep_path_clear(r, 136.0, u_d + g * (out.u_m_rad - u_d))
 
         assert out.u_m_rad < 0.0 and clear(1.0) and not clear(0.1)
         if path_escape:
@@ -408,20 +444,15 @@ def test_at_a_creep_the_path_escape_widens_an_argmin_that_does_not_clear(models,
     """As above, the obstacle 5 m nearer: the argmin's -0.175 rad no longer clears it by the path
     model, the envelope's -0.5 rad does; the machine's angle is widened to the nearest angle on
     its side whose held path clears (threat.path_escape), and gamma raised until the blend's does."""
-    from controller.threat import held_path
-
     r = make_rig(models, models={"action_source": "reachability"}, held_path={"path_escape": path_escape})
     try:
         v = r.vehicle.values
         v["INS_Motion"]["vx_mps"] = 5.0
         v["PERCEPTION_ObstacleCentre"]["obstacle_x_m"] = 131.0
         out = r.run(RECOVERY + 3)[-1]
-        cfg, lim = r.ctl.config.held_path, r.ctl.safety.envelope.limits
 
         def clear(d: float) -> bool:
-            x = (v["INS_Pose"]["x_m"], v["INS_Pose"]["y_m"], 0.0, 5.0, 0.0, 0.0)
-            return held_path(cfg, x, d, (131.0, 0.0, 0.0, 8.0, 5.0), (0.0, 0.0), 0.8,
-                             lim.wheelbase_m, lim.understeer_gradient_radpmps2).clear  # fmt: skip
+            return _creep_path_clear(r, 131.0, d)
 
         assert out.mode is Mode.ACTIVE and not clear(-0.175) and clear(-0.5)
         if path_escape:

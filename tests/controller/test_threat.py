@@ -6,7 +6,7 @@ import math
 
 import pytest
 
-from controller.threat import HeldPath, HeldPathConfig, clearer_than, held_path, path_escape, path_floor
+from controller.threat import HeldPath, HeldPathConfig, PathScene, clearer_than, held_path, path_escape, path_floor, turning_away
 
 CFG = HeldPathConfig()
 L_M, K_US = 2.8, 0.0035  # the envelope's defaults (safety/limits.py)
@@ -15,7 +15,11 @@ OBSTACLE_A_M, OBSTACLE_B_M = 5.0, 2.5
 
 
 def check(x=STRAIGHT, delta_rad=0.0, oy_m=0.0, ox_m=20.0, vel=(0.0, 0.0), mu=0.85, cfg=CFG, oyaw=0.0):  # noqa: ANN001, ANN201
-    return held_path(cfg, x, delta_rad, (ox_m, oy_m, oyaw, OBSTACLE_A_M, OBSTACLE_B_M), vel, mu, L_M, K_US)
+    return held_path(cfg, scene(x, ox_m, oy_m, oyaw, vel, mu), delta_rad)
+
+
+def scene(x, ox_m, oy_m, oyaw, vel, mu, a_m=OBSTACLE_A_M, b_m=OBSTACLE_B_M) -> PathScene:  # noqa: ANN001
+    return PathScene(x, (ox_m, oy_m, oyaw, a_m, b_m), vel, mu, L_M, K_US)
 
 
 def test_an_obstacle_on_the_path_is_reached_when_the_straight_path_gets_there() -> None:
@@ -80,7 +84,7 @@ def test_a_non_finite_input_certifies_nothing(bad: float) -> None:
     assert not check(delta_rad=bad, oy_m=far).clear
     assert not check(oy_m=far, vel=(bad, 0.0)).clear
     assert not check(oy_m=far, mu=bad).clear
-    assert not held_path(CFG, STRAIGHT, 0.0, (20.0, far, 0.0, 0.0, OBSTACLE_B_M), (0.0, 0.0), 0.85, L_M, K_US).clear
+    assert not held_path(CFG, scene(STRAIGHT, 20.0, far, 0.0, (0.0, 0.0), 0.85, a_m=0.0), 0.0).clear
 
 
 def test_the_horizon_bounds_what_is_checked() -> None:
@@ -166,3 +170,58 @@ def test_at_a_creep_the_path_escape_widens_a_too_small_angle() -> None:
 
     got = path_escape(0.15, 0.5, clear)
     assert 0.15 < got < 0.35 and clear(got) and not clear(got - 0.35 / 32)
+
+
+def away(x=STRAIGHT, delta_rad=0.0, oy_m=0.0, ox_m=20.0, vel=(0.0, 0.0), mu=0.85, cfg=CFG, oyaw=0.0):  # noqa: ANN001, ANN201
+    return turning_away(cfg, scene(x, ox_m, oy_m, oyaw, vel, mu), delta_rad)
+
+
+def test_turning_away_hard_from_an_obstacle_the_course_passes_is_certified_beyond_the_linear_range() -> None:
+    beside = OBSTACLE_B_M + CFG.margin_m + 0.5  # left of the course line, 0.5 m beyond the margin
+    swerve = (0.0, 0.0, 0.0, 12.5, 0.0, -0.5)  # yawing right at 0.5 rad/s: 6.3 m/s^2, beyond 0.7 x 0.85 g
+    assert not check(x=swerve, delta_rad=-0.2, oy_m=beside).clear  # the held path claims nothing there
+    assert away(x=swerve, delta_rad=-0.2, oy_m=beside)
+    assert not away(x=swerve, delta_rad=-0.2, oy_m=beside - 0.6)  # the inflated ellipse reaches the course line
+    assert not away(x=swerve, delta_rad=0.2, oy_m=beside)  # steering back towards it
+    assert not away(x=(0.0, 0.0, 0.0, 12.5, 0.0, 0.5), delta_rad=-0.2, oy_m=beside)  # still yawing towards it
+
+
+def test_the_course_line_is_the_velocitys_not_the_headings() -> None:
+    beside = OBSTACLE_B_M + CFG.margin_m + 0.5
+    assert away(oy_m=beside)
+    # heading straight, sliding left at 1 m/s: the course points 0.08 rad left, across the obstacle at 20 m
+    assert not away(x=(0.0, 0.0, 0.0, 12.5, 1.0, 0.0), oy_m=beside)
+    # the heading turned 0.1 rad right: the obstacle 20 m ahead is 2 m further off that line
+    assert away(x=(0.0, 0.0, -0.1, 12.5, 0.0, 0.0), oy_m=beside - 1.5)
+
+
+def test_a_slight_angle_towards_the_obstacle_counts_its_whole_drift_over_the_horizon() -> None:
+    # 0.003 rad towards it: kappa 1.1e-3 1/m, s = 37.5 m: 0.75 m of drift, more than the 0.5 m spare
+    beside = OBSTACLE_B_M + CFG.margin_m + 0.5
+    assert away(oy_m=beside, delta_rad=0.001)
+    assert not away(oy_m=beside, delta_rad=0.003)
+
+
+def test_a_held_angle_that_may_turn_the_car_half_round_within_the_horizon_is_not_certified() -> None:
+    beside = OBSTACLE_B_M + CFG.margin_m + 0.5
+    # 0.4 rad: at the speed where friction and the kinematic curvature meet (7.6 m/s at mu 0.85) the
+    # course turns at 1.09 rad/s, 3.3 rad in 3 s: it could come round again, whatever the speed now
+    assert not away(x=(0.0, 0.0, 0.0, 8.0, 0.0, -0.5), delta_rad=-0.4, oy_m=beside)
+    assert away(x=(0.0, 0.0, 0.0, 8.0, 0.0, -0.5), delta_rad=-0.3, oy_m=beside)  # 0.94 rad/s: 2.8 rad
+
+
+def test_an_obstacle_moving_towards_the_course_line_must_keep_clear_of_it_over_the_horizon() -> None:
+    beside = OBSTACLE_B_M + CFG.margin_m + 2.0
+    assert away(oy_m=beside, vel=(0.0, -0.6))  # 1.8 m closer after 3 s: still 0.2 m clear
+    assert not away(oy_m=beside, vel=(0.0, -0.7))
+    assert away(oy_m=beside, vel=(0.0, 3.0))  # moving away
+
+
+@pytest.mark.parametrize("bad", [math.nan, math.inf])
+def test_turning_away_certifies_nothing_on_non_finite_input(bad: float) -> None:
+    far = OBSTACLE_B_M + 20.0
+    assert away(oy_m=far)
+    assert not away(x=(0.0, 0.0, 0.0, bad, 0.0, 0.0), oy_m=far)
+    assert not away(delta_rad=bad, oy_m=far)
+    assert not away(oy_m=far, vel=(bad, 0.0))
+    assert not away(oy_m=far, mu=bad)

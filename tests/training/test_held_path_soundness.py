@@ -9,7 +9,7 @@ import numpy as np
 
 from controller.geometry import h_ellipse, to_obstacle_frame
 from controller.safety.limits import SteerLimitsConfig
-from controller.threat import HeldPathConfig, held_path
+from controller.threat import HeldPathConfig, PathScene, held_path
 from training.sim import vehicle
 
 N = 600
@@ -32,8 +32,8 @@ def test_a_clear_held_path_is_one_the_car_drives_without_a_collision() -> None:
     obstacle_xy = np.stack([rng.uniform(10.0, 40.0, N), rng.uniform(-9.0, 9.0, N)], axis=1)
     obstacle_yaw = rng.uniform(-0.3, 0.3, N)
     clear = np.array([
-        held_path(cfg, tuple(x0[i]), float(delta[i]), (*obstacle_xy[i], obstacle_yaw[i], a[i], b[i]), (0.0, 0.0),
-                  float(mu[i]), limits.wheelbase_m, limits.understeer_gradient_radpmps2).clear
+        held_path(cfg, PathScene(tuple(x0[i]), (*obstacle_xy[i], obstacle_yaw[i], a[i], b[i]), (0.0, 0.0), float(mu[i]),
+                                 limits.wheelbase_m, limits.understeer_gradient_radpmps2), float(delta[i])).clear
         for i in range(N)
     ])  # fmt: skip
     # both answers are common in this sample, so the check below sees many clear paths near the edge
