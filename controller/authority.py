@@ -61,7 +61,8 @@ class AuthorityParams(BaseModel):
         "does not). 0.65 s: the machine's own reaction time is 0.3 s (its ramp to the envelope's bound at 12.5 m/s, "
         "0.21 s, plus 0.1 s lag), but a low-insight driver brakes T_m = 0.3-0.75 s after detection and his braking "
         "reads safe on Q_h, so the escape must be under way before then; 0.3 s measured 77.8 % against 100 % at "
-        "CAI 0.3 on a tuning sample (docs/shared_control.md)"
+        "CAI 0.3 on a tuning sample; 0.55 s saved as many cars in the harness but made the capable driver of the "
+        "HIL scenario (b) collide in 1 of 5 runs (docs/shared_control.md)"
     )
     reachability_floor: bool = Field(
         True, description="the safety layer's part of eq 10: gamma is raised to the smallest weight whose blend keeps "

@@ -436,8 +436,8 @@ class Controller:
                         self._held_path(x, delta_d, 0.0), self._held_path(x, u_m, 0.0)):  # type: ignore[arg-type]
                     u_m = delta_d  # further out on the machine's own side, and clearer by the path model
                 if path_clear is not None and not path_clear(u_m):
-                    edge = float(grid[-1] if pick.side == LEFT else grid[0])  # type: ignore[index]
-                    u_m = path_escape(u_m, edge, path_clear)
+                    bounds = (float(grid[-1]), float(grid[0])) if pick.side == LEFT else (float(grid[0]), float(grid[-1]))  # type: ignore[index]
+                    u_m = path_escape(u_m, bounds, path_clear)  # widened on its side, or across where only the other clears
             else:
                 u_m = self._argmin.pick(q, delta_d).target_rad
         elif self._source == "filter":

@@ -73,7 +73,7 @@ class HeldPathConfig(BaseModel):
     path_escape: bool = Field(
         True, description="while intervening, where the path model is trusted (the linear tyre range): the argmin's "
         "angle, where its held path does not clear the obstacle by margin_m, is widened on its side to the nearest "
-        "angle whose path does (path_escape), and gamma is raised to the smallest weight whose blend's held path "
+        "angle whose path does, or across to the other side's where only that bound clears (path_escape), and gamma is raised to the smallest weight whose blend's held path "
         "clears, where u_m's does (path_floor; not for a learned policy, trained without it). The networks, trained from 8 m/s up, read a braking driver's creep "
         "(about 3 m/s) as safe step by step and ask too small an angle there"
     )
@@ -162,13 +162,17 @@ def path_floor(gamma_value: float, u_m_rad: float, u_d_rad: float, clear: Callab
     return _first_clear(u_d_rad, u_m_rad, gamma_value, clear, iterations)
 
 
-def path_escape(u_from_rad: float, u_edge_rad: float, clear: Callable[[float], bool], iterations: int = 5) -> float:
-    """The angle nearest u_from on the way to u_edge (the envelope's bound on the machine's side)
-    whose held path is clear (u_from's is not), to 1/2**iterations of the way; u_from where the edge's is not clear
-    either. As in path_floor, clearance grows monotonically along that way in the linear range."""
-    if not clear(u_edge_rad):
-        return u_from_rad
-    return u_from_rad + _first_clear(u_from_rad, u_edge_rad, 0.0, clear, iterations) * (u_edge_rad - u_from_rad)
+def path_escape(u_from_rad: float, bounds_rad: tuple[float, float], clear: Callable[[float], bool],
+                iterations: int = 5) -> float:  # fmt: skip
+    """The angle nearest u_from on the way to the envelope's bound on the machine's side, bounds_rad[0],
+    whose held path is clear (u_from's is not), to 1/2**iterations of the way; where that bound's
+    path does not clear but the other bound's (bounds_rad[1]) does, the nearest on the way across to
+    that one (the networks' side is no escape at all there); u_from where neither clears. As in
+    path_floor, clearance grows monotonically along either way in the linear range."""
+    for edge_rad in bounds_rad:
+        if clear(edge_rad):
+            return u_from_rad + _first_clear(u_from_rad, edge_rad, 0.0, clear, iterations) * (edge_rad - u_from_rad)
+    return u_from_rad
 
 
 def turning_away(cfg: HeldPathConfig, scene: PathScene, delta_d_rad: float, margin_m: float | None = None) -> bool:

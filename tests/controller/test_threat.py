@@ -159,16 +159,29 @@ def test_the_path_escape_is_the_nearest_clear_angle_on_the_way_to_the_edge(edge_
     def clear(d: float) -> bool:
         return abs(d) >= start and d * edge_rad > 0.0
 
-    got = path_escape(u_from, edge_rad, clear)
+    got = path_escape(u_from, (edge_rad, -edge_rad), clear)
     assert clear(got) and abs(got) - start <= abs(edge_rad - u_from) / 32 + 1e-12
-    assert path_escape(u_from, edge_rad, lambda d: False) == u_from  # the edge does not clear either: unchanged
+    assert path_escape(u_from, (edge_rad, -edge_rad), lambda d: False) == u_from  # neither bound clears: unchanged
+
+
+@pytest.mark.parametrize("edge_rad", [0.5, -0.5])
+def test_where_only_the_other_bound_clears_the_path_escape_crosses_to_it(edge_rad: float) -> None:
+    u_from = 0.1 * math.copysign(1.0, edge_rad)  # on the machine's side, whose bound does not clear
+    start = 0.3  # clear from 0.3 rad on towards the other side
+
+    def clear(d: float) -> bool:
+        return -d * edge_rad / 0.5 >= start
+
+    got = path_escape(u_from, (edge_rad, -edge_rad), clear)
+    assert clear(got) and got * edge_rad < 0.0 and abs(got) - start <= abs(edge_rad + u_from) / 32 + 1e-12
+    assert path_escape(u_from, (edge_rad, -edge_rad), lambda d: d == edge_rad) == edge_rad  # its own side first
 
 
 def test_at_a_creep_the_path_escape_widens_a_too_small_angle() -> None:
     def clear(d: float) -> bool:  # the creep above: 0.35 rad clears, 0.15 does not
         return check(x=CREEP, delta_rad=d, oy_m=-0.5, ox_m=5.0 + OBSTACLE_A_M).clear
 
-    got = path_escape(0.15, 0.5, clear)
+    got = path_escape(0.15, (0.5, -0.5), clear)
     assert 0.15 < got < 0.35 and clear(got) and not clear(got - 0.35 / 32)
 
 
