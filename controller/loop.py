@@ -39,7 +39,7 @@ from controller.models import Inference, Models
 from controller.recorder import BusRecorder
 from controller.safety import INFORMATIONAL, CarsShield, FaultFlags, Mode, SafetyLayer, finite_or_zero
 from controller.simclock import SimulationClock
-from controller.threat import HeldPath, PathScene, clearer_than, held_path, path_escape, path_floor, turning_away
+from controller.threat import PathScene, clearer_than, held_path, path_escape, path_floor, turning_away
 
 POSE, MOTION, DRIVER, SBW = "INS_Pose", "INS_Motion", "DRIVER_Input", "SBW_Feedback"
 CENTRE, SHAPE, ARMING = "PERCEPTION_ObstacleCentre", "PERCEPTION_ObstacleShape", "OPERATOR_Arming"
@@ -411,10 +411,13 @@ class Controller:
         running = self._trigger.intervening
         margin = hp.release_margin_m if running else hp.margin_m
         decides = hp.enabled and margin is not None and (running or vh > self._authority.vh_activation)
+        # every path check of this tick asks about the same state, obstacle and friction: one scene, built only
+        # where a check can run (an intervention needs V_h above the activation to start)
+        scene = self._scene(x) if hp.enabled and (running or vh > self._authority.vh_activation) else None  # type: ignore[arg-type]
         # turning away blocks a start only: as a release it handed a capable driver back mid-swerve and the
         # machine re-engaged on his return (scenario b's M.N.S.A.D. 0.26 -> 0.28; docs/shared_control.md)
-        clear = decides and (self._held_path(x, delta_d, margin).clear  # type: ignore[arg-type]
-                             or (hp.turning_away and not running and self._turning_away(x, delta_d, margin)))  # type: ignore[arg-type]
+        clear = decides and (held_path(hp, scene, delta_d, margin).clear  # type: ignore[arg-type]
+                             or (hp.turning_away and not running and turning_away(hp, scene, delta_d, margin)))  # type: ignore[arg-type]
         intervening = self._trigger.update(vh, qh_d, path_clear=clear)
         q_best = float(q[1:].min()) if q is not None else None
         caa_a, cai_a, gamma_a = allocate(vh, qh_d, self._authority, intervening, q_best=q_best)
@@ -423,7 +426,7 @@ class Controller:
             self._filter.reset()
         # the path model's guidance (threat.py) asks the same angles more than once a tick: one memo per tick
         guided = intervening and hp.enabled and hp.path_escape
-        path_clear = self._path_clear(x, hp.margin_m) if guided else None  # type: ignore[arg-type]
+        path_clear = self._path_clear(scene, hp.margin_m) if guided else None  # type: ignore[arg-type]
         if self._source == "reachability" or (self._source == "filter" and bound is None):
             if not intervening:
                 u_m = nan
@@ -433,7 +436,7 @@ class Controller:
                 pick = self._filter.argmin(delta_d, grid, q[1:])
                 u_m = pick.u_m_rad
                 if hp.enabled and hp.guides_argmin and (delta_d - u_m) * pick.side > 0.0 and clearer_than(
-                        self._held_path(x, delta_d, 0.0), self._held_path(x, u_m, 0.0)):  # type: ignore[arg-type]
+                        held_path(hp, scene, delta_d, 0.0), held_path(hp, scene, u_m, 0.0)):  # type: ignore[arg-type]
                     u_m = delta_d  # further out on the machine's own side, and clearer by the path model
                 if path_clear is not None and not path_clear(u_m):
                     bounds = (float(grid[-1]), float(grid[0])) if pick.side == LEFT else (float(grid[0]), float(grid[-1]))  # type: ignore[index]
@@ -466,13 +469,13 @@ class Controller:
             gamma = path_floor(gamma, u_m, delta_d, path_clear)
         return vh, qh_d, caa, cai, gamma, u_m, faults
 
-    def _path_clear(self, x: tuple[float, float, float, float, float, float], margin_m: float) -> Callable[[float], bool]:
-        """Whether the held path of an angle clears the obstacle by margin_m, remembered per angle (this tick's x)."""
+    def _path_clear(self, scene: PathScene, margin_m: float) -> Callable[[float], bool]:
+        """Whether the held path of an angle clears the obstacle by margin_m, remembered per angle (this tick's scene)."""
         seen: dict[float, bool] = {}
 
         def clear(delta_rad: float) -> bool:
             if delta_rad not in seen:
-                seen[delta_rad] = self._held_path(x, delta_rad, margin_m).clear
+                seen[delta_rad] = held_path(self.config.held_path, scene, delta_rad, margin_m).clear
             return seen[delta_rad]
 
         return clear
@@ -482,14 +485,6 @@ class Controller:
         limits = self.safety.envelope.limits
         return PathScene(x, self._obstacle, self._held_path_vel_mps, self._friction_mu(),  # type: ignore[arg-type]
                          limits.wheelbase_m, limits.understeer_gradient_radpmps2)  # fmt: skip
-
-    def _held_path(self, x: tuple[float, float, float, float, float, float], delta_rad: float, margin_m: float) -> HeldPath:
-        """The held action of an angle against the obstacle (threat.held_path)."""
-        return held_path(self.config.held_path, self._scene(x), delta_rad, margin_m)
-
-    def _turning_away(self, x: tuple[float, float, float, float, float, float], delta_d_rad: float, margin_m: float) -> bool:
-        """The driver's held action turns the car away from an obstacle its course line already passes (threat.py)."""
-        return turning_away(self.config.held_path, self._scene(x), delta_d_rad, margin_m)
 
     def _fail_safe(self, now_s: float, error: Exception) -> TickOutput:
         """After an unexpected exception: FAULT through the safety layer, else by hand. Never
