@@ -73,7 +73,15 @@ class AuthorityParams(BaseModel):
     )
     cai_q_ref: float = Field(
         -0.3, le=0.0, description="eq 9's reference: the Q_h level taken as the edge of safety (the paper's 0, the "
-        "CARS boundary, lowered by the least-restrictive filter's margin filter.q_margin)"
+        "CARS boundary, lowered by a margin); with calibrated networks set from cai_lead_s unless configured"
+    )
+    cai_lead_s: float = Field(
+        0.3, gt=0.0, le=3.0, description="the same reference as a time: a driver's action that keeps less than this "
+        "before the learned CARS boundary keeps no insight margin (CAI 0), on the calibration's time scale "
+        "(Models.authority sets cai_q_ref from it where the configuration does not). 0.3 s: the machine's own "
+        "reaction time (its ramp to the envelope's bound at 12.5 m/s, 0.21 s, plus 0.1 s lag); an action that "
+        "leaves less leaves the machine no time to save the car if it turns out wrong. With a CARS as tight as "
+        "the oracle's, the boundary itself (Q_h = 0) was 0.65 s too late a reference (docs/shared_control.md)"
     )
     vh_epsilon: float = Field(
         1e-3, gt=0.0, description="CAI is 0 where cai_q_ref - Q_best is below this: even the best action keeps no margin"

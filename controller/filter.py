@@ -68,6 +68,16 @@ class FilterConfig(BaseModel):
     driver_side_min_rad: float = Field(
         0.01, ge=0.0, le=0.2, description="|u_d| above which the driver has chosen a side (below: the nearer safe angle)"
     )
+    provisional_ticks: int = Field(
+        30, ge=0, le=1000, description="a side the argmin took before the driver chose one stays open to his first "
+        "choice for this many ticks: 0.3 s at 100 Hz, the machine's own reaction time (its ramp to the envelope's "
+        "bound, 0.21 s at 12.5 m/s, plus 0.1 s lag), in which its steering has not yet turned the car",
+    )
+    driver_choice_min_rad: float = Field(
+        0.03, ge=0.0, le=0.2, description="the argmin takes the driver's side while it has only nudged once his angle "
+        "lies this far beyond the ridge and 0: three times the driver model's largest steering noise (0.01 rad), "
+        "so noise is no choice (LeastRestrictiveFilter.argmin)",
+    )
 
 
 class FilterResult(NamedTuple):
@@ -106,9 +116,11 @@ class LeastRestrictiveFilter:
     def __init__(self, config: FilterConfig) -> None:
         self.config = config
         self.side = 0
+        self.provisional = 0  # ticks left in which the argmin's side, taken before the driver chose one, is open
 
     def reset(self) -> None:
         self.side = 0
+        self.provisional = 0
 
     def step(self, u_d_rad: float, grid_rad: NDArray[np.float64], q_grid: NDArray[np.floating]) -> FilterResult:
         """This tick's action. grid_rad: ascending angles spanning [-B, B]; q_grid: Q_h there."""
@@ -154,7 +166,8 @@ class LeastRestrictiveFilter:
             self.side = side
         return FilterResult(goal, side, safe)
 
-    def argmin(self, u_d_rad: float, grid_rad: NDArray[np.float64], q_grid: NDArray[np.floating]) -> FilterResult:
+    def argmin(self, u_d_rad: float, grid_rad: NDArray[np.float64], q_grid: NDArray[np.floating],
+               nudged_only: bool = False) -> FilterResult:
         """The reachability action, the argmin of Q_h, with the filter's memory of the side.
 
         The side of the ridge is the argmin's at the start of an intervention and is kept while its
@@ -170,11 +183,25 @@ class LeastRestrictiveFilter:
         always a better one (with the ridge at the grid's end, every angle is on one side)."""
         g = grid_rad
         q = np.asarray(q_grid, dtype=np.float64)
-        best = _side_best(g, q, float(g[int(np.argmax(q))]))
+        ridge = float(g[int(np.argmax(q))])
+        best = _side_best(g, q, ridge)
         free = min(best, key=lambda s_: q[best[s_]])
         m = safe_level(self.config, q)
-        held = self.side in best and (q[best[free]] > m or q[best[self.side]] <= q[best[free]] + self.config.side_switch_q)
-        side = self.side if held else free
+        band = self.config.side_switch_q
+        # his side: his angle beyond the ridge and steering that way (a ridge that wanders where Q_h is flat is no choice)
+        lo = min(ridge, 0.0) - self.config.driver_choice_min_rad
+        hi = max(ridge, 0.0) + self.config.driver_choice_min_rad
+        driver = LEFT if u_d_rad > hi else RIGHT if u_d_rad < lo else 0
+        fresh = self.side not in best
+        if (nudged_only or self.provisional > 0) and driver in best and q[best[free]] <= m and \
+                q[best[driver]] <= q[best[free]] + band:
+            side = driver  # the machine has not committed the car to its own side: his, as good within the band
+        elif not fresh and (q[best[free]] > m or q[best[self.side]] <= q[best[free]] + band):
+            side = self.side
+        else:
+            side = free
+        # a side taken before he chose one is open to his first choice for provisional_ticks (then it is held)
+        self.provisional = 0 if driver else self.config.provisional_ticks if fresh else max(self.provisional - 1, 0)
         self.side = side
         i = best[side]
         u = float(g[i])

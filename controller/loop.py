@@ -189,6 +189,7 @@ class Controller:
         self._echo: dict[int, bytes] | None = {} if config.loop.own_echo else None  # id -> last frame sent
         self._pending = 0  # fault bits found outside update (deadline, send): reported next tick
         self._u_m_prev_rad: float | None = None
+        self._gamma_prev = 0.0  # the machine weight of the last tick (0 while not intervening)
         self._obstacle: tuple[float, float, float, float, float] | None = None  # x, y, yaw, a, b
         self._obstacle_vel_mps = (0.0, 0.0)  # obstacle frame; stays 0 when no network takes it
         self._held_path_vel_mps = (0.0, 0.0)  # the same where a network takes it, else the optional motion frame's
@@ -335,6 +336,7 @@ class Controller:
             vh, qh_d, caa, cai, gamma, u_m, faults = self._reachability(now_s, pose, motion, driver, measured, faults)
             if faults & _REAL:
                 self._u_m_prev_rad = None  # a failed tick is a gap for the policy's own history too
+                self._gamma_prev = 0.0
             else:
                 intervene = self._trigger.intervening
                 if intervene:
@@ -342,6 +344,7 @@ class Controller:
                 q_h = self.inference.qh_grid
         else:
             self._u_m_prev_rad = None  # the machine action's history restarts after a gap
+            self._gamma_prev = 0.0
 
         driver_angle = driver["delta_d_rad"] if driver is not None else None
         s = self.safety.update(
@@ -433,7 +436,10 @@ class Controller:
             elif q is None:
                 u_m = delta_d
             elif self.config.filter.argmin_side_hold:
-                pick = self._filter.argmin(delta_d, grid, q[1:])
+                # while the machine has only nudged (its weight at a floor below half: the driver held the majority of
+                # the command, so the car's course is his), the driver's side may replace its own
+                floor = self._authority.gamma_min
+                pick = self._filter.argmin(delta_d, grid, q[1:], self._gamma_prev <= floor < 0.5)
                 u_m = pick.u_m_rad
                 if hp.enabled and hp.guides_argmin and (delta_d - u_m) * pick.side > 0.0 and clearer_than(
                         held_path(hp, scene, delta_d, 0.0), held_path(hp, scene, u_m, 0.0)):  # type: ignore[arg-type]
@@ -467,6 +473,7 @@ class Controller:
                                        u_m_is_escape=escape)  # fmt: skip
         if path_clear is not None and escape:
             gamma = path_floor(gamma, u_m, delta_d, path_clear)
+        self._gamma_prev = gamma if intervening else 0.0
         return vh, qh_d, caa, cai, gamma, u_m, faults
 
     def _path_clear(self, scene: PathScene, margin_m: float) -> Callable[[float], bool]:

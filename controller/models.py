@@ -176,8 +176,10 @@ class Models:
         t = self.calibration["thresholds"]
         update = {k: float(t[k]) for k in CALIBRATED_AUTHORITY if k not in params.model_fields_set}
         profile = self.calibration.get("vh_profile")
-        if profile and "qh_driver_engage" not in params.model_fields_set:  # a set threshold wins
-            update["qh_driver_engage"] = vh_seconds_before_cars(profile, params.engage_lead_s)
+        if profile:  # times on this V_h's scale; a threshold set in the configuration wins
+            for level, lead in (("qh_driver_engage", params.engage_lead_s), ("cai_q_ref", params.cai_lead_s)):
+                if level not in params.model_fields_set:
+                    update[level] = vh_seconds_before_cars(profile, lead)
         return params.model_validate({**params.model_dump(), **update}) if update else params
 
     def hashes(self) -> dict[str, str]:

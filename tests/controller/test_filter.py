@@ -142,6 +142,45 @@ def test_argmin_follows_a_driver_beyond_the_edge_only_where_the_edge_is_the_best
     assert f.argmin(sign * 0.35, G, inner).u_m_rad == pytest.approx(sign * 0.1)
 
 
+def test_argmin_takes_the_drivers_side_where_its_own_was_provisional_or_only_nudged():
+    """Traced on held-out seed 26, case 174 (CAI 0.7, reachability v3): the machine started on the right
+    while the driver still cruised, held it at its minimum weight while he steered left with Q_h within
+    0.03 of the best, and once CAI fell to 0 reversed the car into the obstacle that he alone avoided.
+    While its weight is at the floor (nudged_only) his side is the machine's wherever its best is within
+    side_switch_q of the best and some angle keeps the safe level; once it has steered with more weight,
+    the side it committed the car to is held as before."""
+    f = LeastRestrictiveFilter(CFG)
+    assert f.argmin(0.0, G, v_profile(slope_right=6.0)).side == RIGHT  # he has no side yet: provisional
+    r = f.argmin(0.05, G, v_profile(slope_right=6.0))  # his first choice, 0.2 worse than the best: his
+    assert (r.side, r.u_m_rad) == (LEFT, B)
+    assert f.argmin(-0.05, G, v_profile(slope_right=6.0)).side == LEFT  # then the side is held
+    f = LeastRestrictiveFilter(CFG)
+    f.argmin(0.0, G, v_profile(slope_right=6.0))
+    for _ in range(CFG.provisional_ticks):  # the machine's reaction time passes without his choice
+        assert f.argmin(0.0, G, v_profile(slope_right=6.0)).side == RIGHT
+    assert f.argmin(0.05, G, v_profile(slope_right=6.0)).side == RIGHT  # too late: its side has turned the car
+    f = LeastRestrictiveFilter(CFG)
+    assert f.argmin(-0.05, G, v_profile(slope_right=6.0)).side == RIGHT  # taken with his choice: committed
+    # he changes to the left, his side 0.2 worse: his side only while the machine has only nudged
+    assert f.argmin(0.05, G, v_profile(slope_right=6.0)).side == RIGHT
+    r = f.argmin(0.05, G, v_profile(slope_right=6.0), nudged_only=True)
+    assert (r.side, r.u_m_rad) == (LEFT, B)
+    f = LeastRestrictiveFilter(CFG)  # his side 0.6 worse: the better side
+    assert f.argmin(0.05, G, v_profile(slope_right=8.0), nudged_only=True).side == RIGHT
+    # seed 24, case 404: where Q_h is flat its ridge wanders (here to -0.05 rad); a driver at -0.02 rad steers
+    # right, with the machine, though he is left of the ridge: no choice of his, the side stays
+    f = LeastRestrictiveFilter(CFG)
+    assert f.argmin(0.0, G, v_profile(slope_right=6.0)).side == RIGHT
+    assert f.argmin(-0.02, G, v_profile(centre=-0.05, slope_left=4.0, slope_right=6.0), nudged_only=True).side == RIGHT
+    # his noise is no choice: 0.02 rad beyond the ridge and 0 is within three times the driver model's 0.01 rad
+    assert f.argmin(0.02, G, v_profile(centre=-0.05, slope_left=4.0, slope_right=6.0), nudged_only=True).side == RIGHT
+    assert f.argmin(0.04, G, v_profile(centre=-0.05, slope_left=4.0, slope_right=6.0), nudged_only=True).side == LEFT
+    f = LeastRestrictiveFilter(CFG)  # no angle keeps the margin (inside the learned CARS): the held side
+    f.argmin(-0.05, G, v_profile(slope_left=1.0, slope_right=1.5))
+    r = f.argmin(0.05, G, v_profile(slope_left=1.5, slope_right=1.0), nudged_only=True)
+    assert (r.side, r.safe) == (RIGHT, False)
+
+
 def test_argmin_with_the_ridge_at_the_grid_end_keeps_the_best_not_a_driver_further_from_it():
     """Traced on held-out seed 14, case 342 (a rule that followed any driver further from the ridge): with
     Q_h worst at the left end every angle is on the right of the ridge, the best next to it; a driver

@@ -297,3 +297,8 @@ def test_the_driver_engagement_is_a_time_on_the_calibrated_scale(models_dir: Pat
     m = load_models(models_dir, require_policy=False)
     assert m.authority(AuthorityParams(engage_lead_s=0.3)).qh_driver_engage == pytest.approx(-1.2)
     assert m.authority(AuthorityParams(qh_driver_engage=-2.0)).qh_driver_engage == -2.0  # a set threshold wins
+    # eq 9's reference likewise: the insight margin is a time before the boundary
+    assert m.authority(AuthorityParams(cai_lead_s=0.2)).cai_q_ref == pytest.approx(-0.8)
+    assert m.authority(AuthorityParams(cai_lead_s=0.2, cai_q_ref=-0.3)).cai_q_ref == -0.3
+    with pytest.raises(ValueError, match="outside the calibration's profile"):
+        m.authority(AuthorityParams(cai_lead_s=2.0))

@@ -124,6 +124,8 @@ def test_shipped_models_load_and_tell_obvious_states_apart():
 
     models = load_models(Path(__file__).parents[2] / "models", require_policy=False)
     batch = models.vh.batch(2)
-    batch.x[:] = [[-10.0, 0.0, 0.0, 15.0, 0.0, 0.0, 8.0, 5.0], [-68.0, 0.0, 0.0, 15.0, 0.0, 0.0, 8.0, 5.0]]
+    near_state = {"x_rel_m": -10.0, "vx_mps": 15.0, "obstacle_a_m": 8.0, "obstacle_b_m": 5.0, "friction_mu": 0.85}
+    far_state = {**near_state, "x_rel_m": -68.0}
+    batch.x[:] = [[s.get(f, 0.0) for f in models.vh.features] for s in (near_state, far_state)]
     near, far = batch.run()
     assert near > 0.0 > far

@@ -29,6 +29,9 @@ def _feed(rig: Rig, cars: _Cars, valid: int) -> None:
                                           obstacle_valid=valid)  # fmt: skip
     v["PERCEPTION_ObstacleShape"].update(obstacle_yaw_rad=0.0, obstacle_a_m=obstacle.a_m[0],
                                          obstacle_b_m=obstacle.b_m[0], obstacle_valid=valid)  # fmt: skip
+    vx_obstacle = float(np.broadcast_to(obstacle.vx_mps, (1,))[0])
+    v["PERCEPTION_ObstacleMotion"].update(obstacle_vx_mps=vx_obstacle, obstacle_vy_mps=0.0, obstacle_valid=valid)
+    v["ESC_Friction"].update(friction_mu=float(cars.scen.mu[0]), friction_valid=1)  # the episode's, as the env's V_h
 
 
 def test_env_matches_the_controller_on_the_bus(tmp_path: Path) -> None:

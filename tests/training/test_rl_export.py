@@ -11,7 +11,7 @@ import onnxruntime as ort
 import pytest
 import torch
 
-from controller.geometry import POLICY_FEATURES
+from controller.geometry import NOMINAL_FRICTION_MU, POLICY_FEATURES, STATE_FEATURES
 from controller.models import Inference, load_models, session_options
 from training.rl.env import EnvConfig
 from training.rl.evaluate import argmin_source, driver_source, evaluate, wilson_interval
@@ -47,7 +47,10 @@ def test_export_parity_manifest_and_controller_load(tmp_path: Path) -> None:
     assert np.max(np.abs(got - want)) <= 1e-5 and np.max(np.abs(want)) <= 0.5
     # the controller's per-tick call gives the same number
     inf = Inference(models, 42)
-    inf.set_state(x[0, :8].astype(np.float64), float(x[0, 13]))
+    state = np.zeros(len(STATE_FEATURES))  # the pose features, a static obstacle, the nominal friction
+    state[:8] = x[0, :8]
+    state[STATE_FEATURES.index("friction_mu")] = NOMINAL_FRICTION_MU
+    inf.set_state(state, float(x[0, 13]))
     u = inf.policy(*(float(v) for v in x[0, 8:]))
     assert u == pytest.approx(float(want[0, 0]), abs=1e-5)
 

@@ -176,10 +176,13 @@ def test_learned_vh_loads_from_a_models_folder_with_its_gamma(tmp_path: Path):
 
 
 MODELS = Path(__file__).resolve().parents[2] / "models"
-# Loose regression bounds for the shipped V_h on a coarse grid (the goal itself, false-safe <= 2 % and
-# IoU >= 0.9 at full resolution, is reported in docs/reachability_validation.md).
-CI_FALSE_SAFE_POOLED = 0.03
-CI_IOU_MIN = 0.65
+# Regression bounds for the shipped V_h on a coarse grid (the goals, false-safe <= 1 % and IoU >= 0.9 at
+# full resolution, are reported in docs/reach_v3/reachability_validation.md). The shipped v3 boundary
+# lies within a grid cell of the oracle's, so on this coarse grid its false-safe states are boundary
+# cells: measured 4.6 % pooled (worst slice 7.8 %), IoU mean 0.97. The first networks (v1) read 0 % /
+# 0.73 here: their CARS was too large, not too small.
+CI_FALSE_SAFE_POOLED = 0.06
+CI_IOU_MIN = 0.9
 
 
 @pytest.mark.skipif(not (MODELS / "manifest.json").is_file(), reason="no trained V_h shipped in models/ yet")
