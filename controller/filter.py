@@ -74,7 +74,8 @@ class FilterConfig(BaseModel):
         "bound, 0.21 s at 12.5 m/s, plus 0.1 s lag), in which its steering has not yet turned the car",
     )
     driver_choice_min_rad: float = Field(
-        0.03, ge=0.0, le=0.2, description="the argmin takes the driver's side while it has only nudged once his angle "
+        0.03, ge=0.0, le=0.2, description="the argmin takes the driver's side where its own is provisional or it has "
+        "only nudged once his angle "
         "lies this far beyond the ridge and 0: three times the driver model's largest steering noise (0.01 rad), "
         "so noise is no choice (LeastRestrictiveFilter.argmin)",
     )
@@ -180,7 +181,13 @@ class LeastRestrictiveFilter:
         envelope lets the command follow the driver on his side (docs/shared_control.md, the
         envelope); the CARS shield still checks the blend. Inside the bound Q_h decides: a side's
         best may lie inside it (a braking driver), and an angle further from the ridge is not
-        always a better one (with the ridge at the grid's end, every angle is on one side)."""
+        always a better one (with the ridge at the grid's end, every angle is on one side).
+
+        The driver's side (his angle driver_choice_min_rad beyond the ridge and 0) replaces the held
+        one where that side's best is within side_switch_q of the best and some angle keeps the safe
+        level, while the held side is no commitment: provisional (taken before he chose one, for
+        provisional_ticks; his first choice ends it) or `nudged_only` (the loop: the machine's weight
+        was at a floor below one half, so the car's course is his)."""
         g = grid_rad
         q = np.asarray(q_grid, dtype=np.float64)
         ridge = float(g[int(np.argmax(q))])

@@ -413,10 +413,11 @@ class Controller:
         hp = self.config.held_path
         running = self._trigger.intervening
         margin = hp.release_margin_m if running else hp.margin_m
-        decides = hp.enabled and margin is not None and (running or vh > self._authority.vh_activation)
         # every path check of this tick asks about the same state, obstacle and friction: one scene, built only
         # where a check can run (an intervention needs V_h above the activation to start)
-        scene = self._scene(x) if hp.enabled and (running or vh > self._authority.vh_activation) else None  # type: ignore[arg-type]
+        checkable = hp.enabled and (running or vh > self._authority.vh_activation)
+        decides = checkable and margin is not None
+        scene = self._scene(x) if checkable else None  # type: ignore[arg-type]
         # turning away blocks a start only: as a release it handed a capable driver back mid-swerve and the
         # machine re-engaged on his return (scenario b's M.N.S.A.D. 0.26 -> 0.28; docs/shared_control.md)
         clear = decides and (held_path(hp, scene, delta_d, margin).clear  # type: ignore[arg-type]

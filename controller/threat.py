@@ -73,8 +73,8 @@ class HeldPathConfig(BaseModel):
     path_escape: bool = Field(
         True, description="while intervening, where the path model is trusted (the linear tyre range): the argmin's "
         "angle, where its held path does not clear the obstacle by margin_m, is widened on its side to the nearest "
-        "angle whose path does, or across to the other side's where only that bound clears (path_escape), and gamma is raised to the smallest weight whose blend's held path "
-        "clears, where u_m's does (path_floor; not for a learned policy, trained without it). The networks, trained from 8 m/s up, read a braking driver's creep "
+        "angle whose path does, or across to the other side's where only that bound clears (path_escape), and gamma "
+        "is raised to the smallest weight whose blend's held path clears, where u_m's does (path_floor; not for a learned policy, trained without it). The networks, trained from 8 m/s up, read a braking driver's creep "
         "(about 3 m/s) as safe step by step and ask too small an angle there"
     )
     max_lat_accel_share: float = Field(
