@@ -83,12 +83,27 @@ class AuthorityParams(BaseModel):
         "leaves less leaves the machine no time to save the car if it turns out wrong. With a CARS as tight as "
         "the oracle's, the boundary itself (Q_h = 0) was 0.65 s too late a reference (docs/shared_control.md)"
     )
+    standstill_mps: float = Field(
+        0.3, ge=0.0, le=2.0, description="an intervention ends once the car's forward speed is below this, and none "
+        "starts until it is above moving_off_mps: the front-wheel angle does not move a standing car, so steering "
+        "neither causes nor avoids a collision there, and a lock held against the driver only loads the rack "
+        "(reversing, which the networks do not model, counts as standing). "
+        "0.3 m/s: braking at the friction limit stops the car 0.04 s and 6 mm later. Without it the machine held "
+        "full lock against the driver for 3 s after the car had stopped beside the obstacle in 22 of 392 avoidable "
+        "cases (unseen seed 24; docs/shared_control.md, Standstill)"
+    )
+    moving_off_mps: float = Field(
+        0.5, ge=0.0, le=3.0, description="no intervention starts below this speed (hysteresis over standstill_mps, "
+        "3-5 times the wheel-speed noise): moving off again, the trigger's other conditions decide afresh"
+    )
     vh_epsilon: float = Field(
         1e-3, gt=0.0, description="CAI is 0 where cai_q_ref - Q_best is below this: even the best action keeps no margin"
     )
 
     @model_validator(mode="after")
     def _activation_inside_caa_range(self) -> "AuthorityParams":
+        if self.moving_off_mps < self.standstill_mps:
+            raise ValueError(f"moving_off_mps ({self.moving_off_mps}) must be >= standstill_mps ({self.standstill_mps})")
         if self.vh_activation < -self.c_caa:
             raise ValueError(
                 f"vh_activation ({self.vh_activation}) must be >= -c_caa ({-self.c_caa}): "
@@ -284,6 +299,8 @@ class InterventionTrigger:
       qh_driver_engage - qh_driver_release: a driver whose own steering is safe is left alone,
       and gamma returns to 0.
 
+    - standstill: it ends once the forward speed is below standstill_mps and starts only
+      above moving_off_mps (steering does not move a standing car);
     - the held path (controller/threat.py): it does not start while the driver's held action
       keeps a clear path past the obstacle (`path_clear`): an upper bound on the true Q_h(x, u_d)
       that says safe, whatever the learned one reads; a running one ends when the loop reports
@@ -298,20 +315,24 @@ class InterventionTrigger:
         self._leave = p.vh_activation - p.vh_release_margin
         self._q_enter = p.qh_driver_engage
         self._q_leave = p.qh_driver_engage - p.qh_driver_release  # -inf: never released by the driver's action
+        self._stopped = p.standstill_mps
+        self._moving = p.moving_off_mps
         self.intervening = False
 
-    def update(self, vh: float, qh_driver: float = math.nan, path_clear: bool = False) -> bool:
+    def update(self, vh: float, qh_driver: float = math.nan, path_clear: bool = False,
+               vx_mps: float = math.inf) -> bool:
         """This tick's decision from this tick's V_h and Q_h(x, u_d) (NaN: unknown, counts as
-        unsafe) and whether the driver's held path is certified clear (False: not known to be;
-        while intervening: clear by the release margin, where one is configured)."""
+        unsafe), whether the driver's held path is certified clear (False: not known to be;
+        while intervening: clear by the release margin, where one is configured) and the
+        longitudinal speed (inf: not given, moving; NaN: ends nothing and starts nothing)."""
         if not math.isfinite(vh):
             self.intervening = False
         elif self.intervening:
-            released = qh_driver <= self._q_leave or path_clear  # False for NaN
+            released = qh_driver <= self._q_leave or path_clear or vx_mps < self._stopped  # False for NaN
             self.intervening = not (vh < self._leave or released)
         else:
             unsafe = not qh_driver <= self._q_enter  # NaN: unsafe
-            self.intervening = vh > self._enter and unsafe and not path_clear
+            self.intervening = vh > self._enter and unsafe and not path_clear and vx_mps > self._moving
         return self.intervening
 
     def reset(self) -> None:

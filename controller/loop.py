@@ -422,7 +422,7 @@ class Controller:
         # machine re-engaged on his return (scenario b's M.N.S.A.D. 0.26 -> 0.28; docs/shared_control.md)
         clear = decides and (held_path(hp, scene, delta_d, margin).clear  # type: ignore[arg-type]
                              or (hp.turning_away and not running and turning_away(hp, scene, delta_d, margin)))  # type: ignore[arg-type]
-        intervening = self._trigger.update(vh, qh_d, path_clear=clear)
+        intervening = self._trigger.update(vh, qh_d, path_clear=clear, vx_mps=vx)
         q_best = float(q[1:].min()) if q is not None else None
         caa_a, cai_a, gamma_a = allocate(vh, qh_d, self._authority, intervening, q_best=q_best)
         caa, cai, gamma = float(caa_a), float(cai_a), float(gamma_a)

@@ -149,6 +149,8 @@ def test_params_validation_names_the_field():
     for bad in (-0.1, 6.0):
         with pytest.raises(ValidationError, match="vh_release_margin"):
             AuthorityParams(vh_release_margin=bad)
+    with pytest.raises(ValidationError, match="moving_off_mps .* must be >= standstill_mps"):
+        AuthorityParams(standstill_mps=0.5, moving_off_mps=0.3)
 
 
 # The loop calls the authority functions on scalars, training on arrays: both must give the same bits.

@@ -1,6 +1,7 @@
 """InterventionTrigger at its exact thresholds (the documented hysteresis, controller/authority.py):
 it starts when V_h > vh_activation while Q_h(x, u_d) > qh_driver_engage, and ends when V_h <
-vh_activation - vh_release_margin or Q_h(x, u_d) <= qh_driver_engage - qh_driver_release.
+vh_activation - vh_release_margin or Q_h(x, u_d) <= qh_driver_engage - qh_driver_release;
+no steering at a standstill: it ends below standstill_mps and starts only above moving_off_mps.
 Each threshold is tried on it and one representable step to either side. The values are exact
 in binary floating point, so "on the threshold" is exactly that."""
 
@@ -76,3 +77,21 @@ def test_while_running_a_clear_held_path_ends_it():
     t = _running()
     assert t.update(HIGH_V, UNSAFE_Q, path_clear=False)
     assert not t.update(HIGH_V, UNSAFE_Q, path_clear=True)
+
+
+def test_it_ends_at_a_standstill_and_starts_only_once_moving_off():
+    stopped, moving = P.standstill_mps, P.moving_off_mps
+    t = _running()
+    assert t.update(HIGH_V, UNSAFE_Q, vx_mps=stopped)  # on it: not below, held
+    assert not t.update(HIGH_V, UNSAFE_Q, vx_mps=_down(stopped))  # standing: released though V_h and Q_h say unsafe
+    assert not t.update(HIGH_V, UNSAFE_Q, vx_mps=moving)  # on it: not above, no start
+    assert t.update(HIGH_V, UNSAFE_Q, vx_mps=_up(moving))  # moving off: the other conditions decide afresh
+
+
+def test_reversing_counts_as_standing_and_an_unknown_speed_starts_nothing():
+    t = _running()
+    assert not t.update(HIGH_V, UNSAFE_Q, vx_mps=-1.0)
+    assert not InterventionTrigger(P).update(HIGH_V, UNSAFE_Q, vx_mps=-1.0)
+    assert not InterventionTrigger(P).update(HIGH_V, UNSAFE_Q, vx_mps=math.nan)
+    t = _running()
+    assert t.update(HIGH_V, UNSAFE_Q, vx_mps=math.nan)  # a NaN speed ends nothing either: the monitor faults it

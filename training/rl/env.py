@@ -374,7 +374,8 @@ class _Cars:
             self.q_rows[i] = rows.get(i)
             if i in rows:
                 q_best[k] = float(rows[i][1][1:].min())
-            self.intervening[i] = self.triggers[i].update(float(self.vh[i]), float(self.qh_d[i]))
+            self.intervening[i] = self.triggers[i].update(float(self.vh[i]), float(self.qh_d[i]),
+                                                          vx_mps=float(self.x[i, 3]))
         caa, cai, gamma = allocate(self.vh[idx], self.qh_d[idx], self.authority, self.intervening[idx], q_best=q_best)
         self.caa[idx], self.cai[idx], self.gamma[idx] = caa, cai, gamma
 
