@@ -646,6 +646,9 @@ def test_on_the_simulation_clock_a_frozen_rig_pauses_both_sides(tmp_path: Path, 
     ones; the tests above keep CLOCK_MONOTONIC, whose timing they are about."""
     run = run_hil(tmp_path, transport, {**sc.STEADY, "duration_s": 8.0}, steady_models, freeze=SIM_FREEZE,
                   simulation_clock=True)  # fmt: skip
+    print(f"frozen rig on the simulation clock: {stall_report(run)}")  # for a failure's diagnosis
+    _timing("frozen rig on the simulation clock", run)
+    print("the controller's last overrun:", run["controllers"][0].get("deadline_overrun"))
     trace, t_frozen = run["trace"], run["result"]["frozen_at"]
     gaps = np.diff(trace.wall_s)
     assert gaps.max() >= 0.25 and trace.wall_s[np.argmax(gaps)] <= t_frozen <= trace.wall_s[-1]  # it froze the run
