@@ -46,9 +46,17 @@ class FilterConfig(BaseModel):
 
     q_margin: float = Field(
         -0.3, le=0.0, allow_inf_nan=False,
-        description="the filter's goal is safe with a margin, Q_h(x, u) <= q_margin: deeper than the engagement "
-        "threshold (authority.qh_driver_engage) because Q_h assumes the angle now and the command moves at the "
-        "rate limit (docs/shared_control.md)",
+        description="the filter's goal is safe with a margin, Q_h(x, u) <= q_margin: Q_h assumes the angle now and "
+        "the command moves at the rate limit (docs/shared_control.md); with calibrated networks set from "
+        "margin_lead_s unless configured",
+    )  # fmt: skip
+    margin_lead_s: float = Field(
+        0.3, gt=0.0, le=3.0, allow_inf_nan=False,
+        description="the same margin as a time: an angle is safe once it keeps this much before the learned CARS "
+        "boundary, on the calibration's time scale (Models.filter sets q_margin from it where the configuration "
+        "does not). 0.3 s: the machine's own reaction time, as eq 9's reference (authority.cai_lead_s). On the "
+        "reachability-v3 networks the fixed -0.3 was 0.1 s: the filter's safe angles grazed (the published grid: "
+        "52.8 % of the avoidable cases, 2 made worse; at 0.3 s 77.8 %, none; docs/shared_control.md)",
     )  # fmt: skip
     q_slack: float = Field(
         0.3, ge=0.0, allow_inf_nan=False,
@@ -72,6 +80,14 @@ class FilterConfig(BaseModel):
         30, ge=0, le=1000, description="a side the argmin took before the driver chose one stays open to his first "
         "choice for this many ticks: 0.3 s at 100 Hz, the machine's own reaction time (its ramp to the envelope's "
         "bound, 0.21 s at 12.5 m/s, plus 0.1 s lag), in which its steering has not yet turned the car",
+    )
+    side_tie_q: float = Field(
+        0.05, ge=0.0, le=1.0, allow_inf_nan=False,
+        description="the argmin takes a side (at the start of an intervention) by Q_h only where the two sides' "
+        "best Q_h differ by this much or more: below it they are within the networks' error (held-out mean error "
+        "near the boundary 0.03) and the side is the one whose held path alone clears the obstacle by the path "
+        "model (the loop's tie_side). Where Q_h is flat over the angle (at a creep: spread 0.01-0.03) its sign flips with "
+        "the fit; traced on unseen seed 24, case 425 (docs/shared_control.md); 0: Q_h alone",
     )
     driver_choice_min_rad: float = Field(
         0.03, ge=0.0, le=0.2, description="the argmin takes the driver's side where its own is provisional or it has "
@@ -168,7 +184,7 @@ class LeastRestrictiveFilter:
         return FilterResult(goal, side, safe)
 
     def argmin(self, u_d_rad: float, grid_rad: NDArray[np.float64], q_grid: NDArray[np.floating],
-               nudged_only: bool = False) -> FilterResult:
+               nudged_only: bool = False, tie_side: int = 0) -> FilterResult:
         """The reachability action, the argmin of Q_h, with the filter's memory of the side.
 
         The side of the ridge is the argmin's at the start of an intervention and is kept while its
@@ -187,7 +203,10 @@ class LeastRestrictiveFilter:
         one where that side's best is within side_switch_q of the best and some angle keeps the safe
         level, while the held side is no commitment: provisional (taken before he chose one, for
         provisional_ticks; his first choice ends it) or `nudged_only` (the loop: the machine's weight
-        was at a floor below one half, so the car's course is his)."""
+        was at a floor below one half, so the car's course is his).
+
+        A side taken afresh by Q_h where the sides' bests lie within side_tie_q of each other is
+        `tie_side` instead (LEFT or RIGHT: the loop's path model; 0: none known)."""
         g = grid_rad
         q = np.asarray(q_grid, dtype=np.float64)
         ridge = float(g[int(np.argmax(q))])
@@ -205,6 +224,9 @@ class LeastRestrictiveFilter:
             side = driver  # the machine has not committed the car to its own side: his, as good within the band
         elif not fresh and (q[best[free]] > m or q[best[self.side]] <= q[best[free]] + band):
             side = self.side
+        elif fresh and tie_side in best and len(best) == 2 and \
+                abs(q[best[LEFT]] - q[best[RIGHT]]) < self.config.side_tie_q:
+            side = tie_side  # Q_h cannot tell the sides apart: the path model's
         else:
             side = free
         # a side taken before he chose one is open to his first choice for provisional_ticks (then it is held)

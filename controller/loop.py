@@ -32,14 +32,15 @@ from controller.can.codec import CanCodec
 from controller.can.errors import DbcContractError, RxFault
 from controller.can.monitor import InputMonitor
 from controller.config import ControllerConfig
-from controller.filter import LEFT, LeastRestrictiveFilter, safe_level
+from controller.filter import LEFT, RIGHT, LeastRestrictiveFilter, safe_level
 from controller.geometry import STATE_FEATURES, state_features
 from controller.logs import EventLog
 from controller.models import Inference, Models
 from controller.recorder import BusRecorder
 from controller.safety import INFORMATIONAL, CarsShield, FaultFlags, Mode, SafetyLayer, finite_or_zero
 from controller.simclock import SimulationClock
-from controller.threat import PathScene, clearer_than, held_path, path_escape, path_floor, turning_away
+from controller.threat import (PathScene, clearer_than, held_path, linear_angle_rad, path_escape, path_floor,
+                              turning_away)
 
 POSE, MOTION, DRIVER, SBW = "INS_Pose", "INS_Motion", "DRIVER_Input", "SBW_Feedback"
 CENTRE, SHAPE, ARMING = "PERCEPTION_ObstacleCentre", "PERCEPTION_ObstacleShape", "OPERATOR_Arming"
@@ -167,7 +168,8 @@ class Controller:
         self._authority: AuthorityParams = models.authority(config.authority)
         self._trigger = InterventionTrigger(self._authority)  # the one place the intervention decision lives
         self._source = config.models.action_source
-        self._filter = LeastRestrictiveFilter(config.filter)
+        self._filter_config = models.filter(config.filter)  # its margin on these networks' scale
+        self._filter = LeastRestrictiveFilter(self._filter_config)
         if self._source == "policy" and models.policy is None:
             raise ValueError("models.action_source is 'policy' but no policy network is loaded")
         # The reachability action and the policy fallback: the shield's grid argmin, own buffers.
@@ -189,7 +191,7 @@ class Controller:
         self._echo: dict[int, bytes] | None = {} if config.loop.own_echo else None  # id -> last frame sent
         self._pending = 0  # fault bits found outside update (deadline, send): reported next tick
         self._u_m_prev_rad: float | None = None
-        self._gamma_prev = 0.0  # the machine weight of the last tick (0 while not intervening)
+        self._committed = False  # this intervention's weight has risen above the floor (its side is a commitment)
         self._obstacle: tuple[float, float, float, float, float] | None = None  # x, y, yaw, a, b
         self._obstacle_vel_mps = (0.0, 0.0)  # obstacle frame; stays 0 when no network takes it
         self._held_path_vel_mps = (0.0, 0.0)  # the same where a network takes it, else the optional motion frame's
@@ -336,7 +338,7 @@ class Controller:
             vh, qh_d, caa, cai, gamma, u_m, faults = self._reachability(now_s, pose, motion, driver, measured, faults)
             if faults & _REAL:
                 self._u_m_prev_rad = None  # a failed tick is a gap for the policy's own history too
-                self._gamma_prev = 0.0
+                self._committed = False
             else:
                 intervene = self._trigger.intervening
                 if intervene:
@@ -344,7 +346,7 @@ class Controller:
                 q_h = self.inference.qh_grid
         else:
             self._u_m_prev_rad = None  # the machine action's history restarts after a gap
-            self._gamma_prev = 0.0
+            self._committed = False
 
         driver_angle = driver["delta_d_rad"] if driver is not None else None
         s = self.safety.update(
@@ -437,10 +439,19 @@ class Controller:
             elif q is None:
                 u_m = delta_d
             elif self.config.filter.argmin_side_hold:
-                # while the machine has only nudged (its weight at a floor below half: the driver held the majority of
-                # the command, so the car's course is his), the driver's side may replace its own
+                # while the machine has only nudged (its weight at a floor below half all through this intervention:
+                # the driver held the majority of the command, so the car's course is his), the driver's side may
+                # replace its own; once the weight has risen above the floor, the side it steered is a commitment
                 floor = self._authority.gamma_min
-                pick = self._filter.argmin(delta_d, grid, q[1:], self._gamma_prev <= floor < 0.5)
+                # a fresh side where Q_h ties: the one side whose held path clears the obstacle by the margin
+                # while the other's does not, each probed at the largest angle the path model trusts (inside
+                # the envelope's bound); where both or neither clear, it says nothing (a centred obstacle)
+                tie = 0
+                if hp.enabled and self._filter.side == 0:
+                    e = min(float(grid[-1]), linear_angle_rad(hp, scene))  # type: ignore[arg-type, index]
+                    left, right = (held_path(hp, scene, a).clear for a in (e, -e))  # type: ignore[arg-type]
+                    tie = LEFT if left and not right else RIGHT if right and not left else 0
+                pick = self._filter.argmin(delta_d, grid, q[1:], not self._committed and floor < 0.5, tie)
                 u_m = pick.u_m_rad
                 if hp.enabled and hp.guides_argmin and (delta_d - u_m) * pick.side > 0.0 and clearer_than(
                         held_path(hp, scene, delta_d, 0.0), held_path(hp, scene, u_m, 0.0)):  # type: ignore[arg-type]
@@ -470,11 +481,11 @@ class Controller:
         escape = self._source != "policy" or bool(faults & _POLICY_FALLBACK)
         if intervening and q is not None and self._authority.reachability_floor:
             # the safety layer's part of eq 10: the blend keeps the safe level wherever u_m does
-            gamma = reachability_floor(gamma, u_m, delta_d, grid, q[1:], safe_level(self.config.filter, q[1:]),
+            gamma = reachability_floor(gamma, u_m, delta_d, grid, q[1:], safe_level(self._filter_config, q[1:]),
                                        u_m_is_escape=escape)  # fmt: skip
         if path_clear is not None and escape:
             gamma = path_floor(gamma, u_m, delta_d, path_clear)
-        self._gamma_prev = gamma if intervening else 0.0
+        self._committed = intervening and (self._committed or gamma > self._authority.gamma_min)
         return vh, qh_d, caa, cai, gamma, u_m, faults
 
     def _path_clear(self, scene: PathScene, margin_m: float) -> Callable[[float], bool]:

@@ -182,6 +182,14 @@ class Models:
                     update[level] = vh_seconds_before_cars(profile, lead)
         return params.model_validate({**params.model_dump(), **update}) if update else params
 
+    def filter(self, config: Any) -> Any:
+        """`config` (FilterConfig) with its margin on these networks' scale: q_margin from margin_lead_s
+        through the calibration's time scale, where the configuration does not set it itself."""
+        profile = self.calibration.get("vh_profile") if self.calibration is not None else None
+        if not profile or "q_margin" in config.model_fields_set:
+            return config
+        return config.model_validate({**config.model_dump(), "q_margin": vh_seconds_before_cars(profile, config.margin_lead_s)})
+
     def hashes(self) -> dict[str, str]:
         return {n.role: n.sha256 for n in (self.vh, self.qh, self.policy) if n is not None}
 

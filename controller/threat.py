@@ -216,6 +216,14 @@ def turning_away(cfg: HeldPathConfig, scene: PathScene, delta_d_rad: float, marg
     return clearance_m > 0.5 * toward * s_m * s_m
 
 
+def linear_angle_rad(cfg: HeldPathConfig, scene: PathScene) -> float:
+    """The largest held angle whose steady curvature stays inside the linear tyre range held_path
+    trusts (90 % of it, so rounding never leaves it): where the path model can compare both sides."""
+    vx = scene.x[3]
+    a_lat_max = 0.9 * cfg.max_lat_accel_share * scene.mu * G_MPS2
+    return a_lat_max * (scene.wheelbase_m + scene.understeer_radpmps2 * vx * vx) / max(vx * vx, 1e-9)
+
+
 def held_path(cfg: HeldPathConfig, scene: PathScene, delta_d_rad: float, margin_m: float | None = None) -> HeldPath:
     """The held-path check of the driver's angle in `scene`; `margin_m` (default cfg.margin_m) the
     clearance asked. Plain floats: it runs every tick."""

@@ -181,6 +181,26 @@ def test_argmin_takes_the_drivers_side_where_its_own_was_provisional_or_only_nud
     assert (r.side, r.safe) == (RIGHT, False)
 
 
+def test_argmin_takes_a_fresh_side_from_the_path_model_where_q_h_ties():
+    """Traced on unseen seed 24, case 425 (CAI 0.3, reachability v3 with its margin): passing the obstacle
+    on the right at 7.7 m/s under the driver's full braking, the intervention restarted where Q_h over
+    the angle spread by 0.026, lowest at the left end; the machine steered left, into the obstacle, while
+    the driver steered right. Within side_tie_q the sides are the path model's (tie_side); beyond it, or
+    once a side is held, Q_h decides as before."""
+    tie = CFG.side_tie_q
+    flat = v_profile(centre=-B, slope_left=0.5 * tie / (2 * B), slope_right=0.0)  # lowest at +B, by less than the tie
+    assert LeastRestrictiveFilter(CFG).argmin(0.0, G, flat).side == LEFT  # no path verdict: Q_h's
+    assert LeastRestrictiveFilter(CFG).argmin(0.0, G, flat, tie_side=RIGHT).side == RIGHT
+    steep = v_profile(centre=-B, slope_left=2.0 * tie / (2 * B), slope_right=0.0)  # the left end better by 2 ties
+    assert LeastRestrictiveFilter(CFG).argmin(0.0, G, steep, tie_side=RIGHT).side == LEFT
+    f = LeastRestrictiveFilter(CFG)
+    assert f.argmin(0.0, G, flat, tie_side=RIGHT).side == RIGHT
+    assert f.argmin(0.0, G, flat, tie_side=LEFT).side == RIGHT  # held: the tie picks only a fresh side
+    centred = v_profile(slope_left=4.0, slope_right=4.0 + 0.5 * tie / B)  # a centred obstacle, the right better
+    assert LeastRestrictiveFilter(CFG).argmin(0.0, G, centred).side == RIGHT
+    assert LeastRestrictiveFilter(CFG).argmin(0.0, G, centred, tie_side=LEFT).side == LEFT
+
+
 def test_argmin_with_the_ridge_at_the_grid_end_keeps_the_best_not_a_driver_further_from_it():
     """Traced on held-out seed 14, case 342 (a rule that followed any driver further from the ridge): with
     Q_h worst at the left end every angle is on the right of the ridge, the best next to it; a driver

@@ -302,3 +302,8 @@ def test_the_driver_engagement_is_a_time_on_the_calibrated_scale(models_dir: Pat
     assert m.authority(AuthorityParams(cai_lead_s=0.2, cai_q_ref=-0.3)).cai_q_ref == -0.3
     with pytest.raises(ValueError, match="outside the calibration's profile"):
         m.authority(AuthorityParams(cai_lead_s=2.0))
+    # the filter's safe level likewise (it is also the blend's reachability floor)
+    from controller.filter import FilterConfig
+
+    assert m.filter(FilterConfig(margin_lead_s=0.25)).q_margin == pytest.approx(-1.0)
+    assert m.filter(FilterConfig(margin_lead_s=0.25, q_margin=-0.3)).q_margin == -0.3

@@ -55,16 +55,18 @@ FAULT_AT_S = 1.6
 
 # "The machine's intervention stays small" in (b): its steering change after the event is at most
 # half of the driver's own mean steering (M.N.S.A.D., the simulator summary's mnsad_after_event;
-# definition in docs/vsim.md, Summary). Measured with the shipped networks (reachability v3), 20
-# driver-noise seeds (benchmarks/measure_intervention.py): (b) 0.219-0.233, 0.206-0.235 at friction
-# 0.75 / 0.9, 0.205-0.921 (median 0.233) at 4x the noise, 0.17-0.18 in the demo's scene over 6 s;
-# (a) 2.48-2.63; (b) with gamma_min 0.9 (takes over) 0.50-0.51. With v1: (b) 0.24-0.25, (a) 0.82-1.52.
+# definition in docs/vsim.md, Summary). Measured with the shipped networks over
+# driver-noise seeds (benchmarks/measure_intervention.py --seeds 12, reachability v3 with its safety margin):
+# (b) 0.246-0.255, 0.210-0.263 at friction 0.75 / 0.9, 0.230-0.895 (median 0.256) at 4x the noise,
+# 0.19 in the demo's scene over 6 s; (a) 0.96-1.00; (b) with gamma_min 0.9 (takes over) 0.52-0.53.
+# Before the margin (20 seeds): (b) 0.219-0.233, (a) 2.48-2.63. With v1: (b) 0.24-0.25, (a) 0.82-1.52.
 MNSAD_SMALL_MAX = 0.5
 # (b)'s mean machine weight while following. With the shipped networks (reachability v3, a CARS as
 # tight as the oracle's) the obstacle appears 0.35 s before the learned boundary: inside the machine's
 # own reaction time (authority.cai_lead_s, 0.3 s), so eq 9 gives even the capable driver CAI 0 until
 # his swerve keeps that margin, and the machine, which steers the way he does, holds gamma near 0.9
-# for about 1 s: 0.55 in process (v1, whose CARS started 3.8 m early, read 0.31). The properties
+# for about 1 s: 0.61 in process (0.48-0.62 over 12 noise seeds; 0.55 before the networks' safety margin and
+# the filter's margin as a time; v1, whose CARS started 3.8 m early, read 0.31). The properties
 # are the small steering change (MNSAD_SMALL_MAX), less authority than the low-insight driver of the
 # same scene gets (test_vsim; (a) 0.71) and this absolute bound, which a machine that takes over
 # (gamma 0.9-1 throughout) fails.

@@ -56,7 +56,9 @@ def test_env_matches_the_controller_on_the_bus(tmp_path: Path) -> None:
             out = rig.tick()
             action = policy(obs[None], cars)
             assert abs(out.vh - cars.vh[0]) < 0.05, k
-            assert abs(out.cai - cars.cai[0]) < 0.02 and abs(out.caa - cars.caa[0]) < 0.01, k
+            # CAI within 0.03: where it falls to 0 it moves by up to 0.27 a tick (the networks with their safety
+            # margin, tick 28: 0.46 -> 0.19), and the DBC's quantisation of the state moves V_h by up to 3e-3
+            assert abs(out.cai - cars.cai[0]) < 0.03 and abs(out.caa - cars.caa[0]) < 0.01, k
             assert abs(out.u_m_rad - 0.5 * float(action[0, 0])) < 2e-3, k
             obs, _, term, trunc, _ = env.step(action[0])
             env_active = cars.layers[0].mode.name == "ACTIVE"

@@ -67,3 +67,33 @@ def test_command_exports_networks_the_controller_loads(tmp_path):
     assert manifest.vh.training.config["supervise"]["labels"]["n_body"] == 4
     models = load_models(out, require_policy=False)
     assert np.isfinite(models.vh.evaluate(np.zeros((3, len(VH_FEATURES))) + 1.0, VH_FEATURES)).all()
+
+
+def test_safety_margin_leaves_at_most_alpha_of_the_held_out_unsafe_rows_safe():
+    rng = np.random.default_rng(0)
+    label = rng.uniform(-1.0, 1.0, 20_000)
+    pred = label + rng.normal(0.0, 0.1, label.size)  # an unbiased fit with errors
+    for alpha in (0.01, 0.005):
+        m = supervise.safety_margin(pred, label, alpha)
+        unsafe = label > 0
+        assert m > 0.0
+        assert np.mean(pred[unsafe] + m <= 0) <= alpha  # the bound on the rows it was computed on
+        assert np.mean(pred[unsafe] + 0.9 * m <= 0) > alpha  # and no larger than needed
+    assert supervise.safety_margin(pred, label, 0.0) == 0.0  # alpha 0: no margin
+    assert supervise.safety_margin(label + 5.0, label, 0.01) == 0.0  # never negative
+    assert supervise.safety_margin(pred, -np.abs(label), 0.01) == 0.0  # no unsafe rows
+
+
+def test_raise_output_moves_every_q_head_and_the_value_alike():
+    import torch
+
+    from training.reach.learn import LearnConfig, QEnsemble, ValueNet
+
+    cfg = LearnConfig(seed=0, hidden=8, layers=2, n_q=2)
+    vh, qh = ValueNet(len(VH_FEATURES), cfg), QEnsemble(cfg)
+    x, xu = torch.randn(5, len(VH_FEATURES)), torch.randn(5, len(QH_FEATURES))
+    with torch.no_grad():
+        v0, q0 = vh(x), qh(xu)
+        for net in (vh, qh):
+            supervise.raise_output(net, 0.25)
+        assert torch.allclose(vh(x), v0 + 0.25) and torch.allclose(qh(xu), q0 + 0.25)

@@ -18,6 +18,10 @@ expectile's pessimism is handed upstream along the approach with gamma near 1, s
 - Obstacles move along their axis at a constant speed in the labels (a cruising lead): V_h sees the
   present speed only, so a lead's future braking is not in the label (the same limit as v2's).
 - Mirror images (y, yaw, vy, r, delta -> -) of every row are added: the library is symmetric.
+- **Safety margin.** After both fits, V_h and Q_h are raised by one margin: the (1 - margin_alpha)
+  quantile of V_h's under-estimate on the held-out unsafe rows (split conformal), so at most
+  margin_alpha of them read safe. It lives in the networks' own output offset (the ONNX files
+  carry it; the manifest records it as the `margin` metric).
 """
 
 from __future__ import annotations
@@ -32,7 +36,7 @@ from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import structlog
@@ -96,6 +100,13 @@ class FitConfig(BaseModel):
     boundary_scale: float = Field(0.5, gt=0.0)
     unsafe_weight: float = Field(2.0, ge=1.0, description="weight of an under-estimate of a positive label (false safe)")
     val_fraction: float = Field(0.03, gt=0.0, lt=0.5)
+    margin_alpha: float = Field(
+        0.005, ge=0.0, lt=0.5, description="safety margin: V_h and Q_h are raised by the (1 - alpha) quantile of "
+        "V_h's held-out under-estimate on unsafe rows (label > 0), so at most alpha of them read safe (a split-"
+        "conformal bound; 0: none). 0.005, half the validation goal of 1 %: the held-out rows share the training "
+        "sizes, the validation's worst slices are a held-out size, and a shift that doubles the error rate "
+        "still meets the goal (docs/reachability.md, the margin)",
+    )
 
 
 class SuperviseConfig(BaseModel):
@@ -237,9 +248,15 @@ def _weights(y: Any, pred: Any, fit: FitConfig) -> Any:
     return torch.where((y > 0) & (pred < y), w * fit.unsafe_weight, w)
 
 
+class Regression(NamedTuple):
+    metrics: dict[str, float]  # held-out metrics, keys prefixed with the label
+    val_pred: NDArray[np.float64]  # the network on the held-out rows
+    val_label: NDArray[np.float64]
+
+
 def regress(net: Any, x: NDArray[np.float64], y: NDArray[np.float64], steps: int, fit: FitConfig, seed: int,
-            label: str, progress: bool = True) -> dict[str, float]:
-    """Weighted MSE regression of net(x) on y (cosine lr); returns held-out metrics."""
+            label: str, progress: bool = True) -> Regression:
+    """Weighted MSE regression of net(x) on y (cosine lr); returns held-out metrics and values."""
     import torch
     from tqdm import tqdm
 
@@ -273,14 +290,37 @@ def regress(net: Any, x: NDArray[np.float64], y: NDArray[np.float64], steps: int
         pv = torch.cat([net(xt[torch.as_tensor(val[i : i + 65536])])[:, 0] for i in range(0, n_val, 65536)]).numpy()
     yv = y[val]
     near = np.abs(yv) < 1.0
-    return {
+    metrics = {
         f"{label}_val_mse": float(np.mean((pv - yv) ** 2)),
         f"{label}_val_mae_near_boundary": float(np.mean(np.abs(pv - yv)[near])) if near.any() else math.nan,
         f"{label}_val_sign_agreement": float(np.mean((pv > 0) == (yv > 0))),
-        f"{label}_val_false_safe": float(np.mean(pv[yv > 0] <= 0)) if (yv > 0).any() else math.nan,
-        f"{label}_val_false_unsafe": float(np.mean(pv[yv <= 0] > 0)) if (yv <= 0).any() else math.nan,
         f"{label}_val_rows": float(n_val),
+        **_sign_errors(pv, yv, 0.0, f"{label}_val"),
     }
+    return Regression(metrics, pv.astype(np.float64), yv)
+
+
+def _sign_errors(pred: NDArray[np.floating], label: NDArray[np.floating], margin: float, key: str) -> dict[str, float]:
+    """False-safe (label > 0, pred + margin <= 0) and false-unsafe rates, NaN where a class is empty."""
+    p, unsafe = pred + margin, label > 0
+    return {f"{key}_false_safe": float(np.mean(p[unsafe] <= 0)) if unsafe.any() else math.nan,
+            f"{key}_false_unsafe": float(np.mean(p[~unsafe] > 0)) if (~unsafe).any() else math.nan}
+
+
+def safety_margin(v_pred: NDArray[np.floating], v_label: NDArray[np.floating], alpha: float) -> float:
+    """The smallest margin m >= 0 with at most alpha of the held-out unsafe rows at pred + m <= 0:
+    the (1 - alpha) quantile of -pred over them (0 without unsafe rows or with alpha 0)."""
+    unsafe = v_label > 0
+    if alpha <= 0.0 or not unsafe.any():
+        return 0.0
+    q = float(np.quantile(-np.asarray(v_pred, dtype=np.float64)[unsafe], 1.0 - alpha, method="higher"))
+    return max(0.0, math.nextafter(q, math.inf))  # a row exactly at the quantile reads unsafe (pred + m > 0)
+
+
+def raise_output(net: Any, margin: float) -> None:
+    """Add `margin` to the network's output (every Q head alike: their max moves by it too)."""
+    for m in net.heads if hasattr(net, "heads") else [net]:
+        m.out_offset.add_(margin)
 
 
 @dataclass
@@ -329,7 +369,8 @@ def run(cfg: SuperviseConfig, workers: int, progress: bool = True, label_cache: 
     lcfg = LearnConfig(seed=cfg.seed, hidden=cfg.fit.hidden, layers=cfg.fit.layers, n_q=1, h_clip_min=cfg.labels.h_clip_min)
     vh = ValueNet(len(VH_FEATURES), lcfg)
     t1 = time.perf_counter()
-    metrics = regress(vh, x_v, v, cfg.fit.steps_v, cfg.fit, cfg.seed, "vh", progress)
+    fit_v = regress(vh, x_v, v, cfg.fit.steps_v, cfg.fit, cfg.seed, "vh", progress)
+    metrics = dict(fit_v.metrics)
     t_fit_v = time.perf_counter() - t1
 
     t2 = time.perf_counter()
@@ -347,8 +388,17 @@ def run(cfg: SuperviseConfig, workers: int, progress: bool = True, label_cache: 
     t_qlab = time.perf_counter() - t2
     qh = QEnsemble(lcfg)
     t3 = time.perf_counter()
-    metrics.update(regress(qh, x_q, q, cfg.fit.steps_q, cfg.fit, cfg.seed + 1, "qh", progress))
+    fit_q = regress(qh, x_q, q, cfg.fit.steps_q, cfg.fit, cfg.seed + 1, "qh", progress)
+    metrics.update(fit_q.metrics)
     t_fit_q = time.perf_counter() - t3
+    # the safety margin, after the Q labels (they use the fitted V_h as it is): one margin for both
+    # networks keeps V_h = min_u Q_h where the fit has it
+    margin = safety_margin(fit_v.val_pred, fit_v.val_label, cfg.fit.margin_alpha)
+    for net in (vh, qh):
+        raise_output(net, margin)
+    metrics["margin"] = margin
+    metrics.update(_sign_errors(fit_v.val_pred, fit_v.val_label, margin, "vh_val_with_margin"))
+    metrics.update(_sign_errors(fit_q.val_pred, fit_q.val_label, margin, "qh_val_with_margin"))
     timings = {"labels_v": t_label, "fit_v": t_fit_v, "labels_q": t_qlab, "fit_q": t_fit_q,
                "total": time.perf_counter() - t0}
     log.info("fitted", **{k: round(val, 4) for k, val in metrics.items()}, **{f"{k}_s": round(t, 1) for k, t in timings.items()})

@@ -272,6 +272,7 @@ class _Cars:
         # the controller's authority: the configuration, with these networks' calibrated thresholds
         # wherever it sets none (controller.models.Models.authority), as the loop does
         self.authority: AuthorityParams = self.nets.models.authority(config.authority)
+        self.filter_config: FilterConfig = self.nets.models.filter(config.filter)  # as the loop: calibrated margin
         self.triggers = [InterventionTrigger(self.authority) for _ in range(n)]
         self.layers: list[SafetyLayer] = [self._new_layer() for _ in range(n)]
         self.ep_return = np.zeros(n)
@@ -402,7 +403,7 @@ class _Cars:
                 if row is not None:
                     grid, q = row[0][1:], row[1][1:]
                     gamma[i] = reachability_floor(float(gamma[i]), float(u_m[i]), float(delta_d[i]), grid, q,
-                                                  safe_level(self.config.filter, q))  # fmt: skip
+                                                  safe_level(self.filter_config, q))  # fmt: skip
         target = np.where(self.intervening, blend(gamma, u_m, delta_d), delta_d)
         applied, active = self._safety(target, delta_d)
         after = self.perceived  # this tick's angles count once the driver has detected the obstacle
