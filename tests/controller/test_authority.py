@@ -151,6 +151,7 @@ def test_params_validation_names_the_field():
             AuthorityParams(vh_release_margin=bad)
     with pytest.raises(ValidationError, match="moving_off_mps .* must be >= standstill_mps"):
         AuthorityParams(standstill_mps=0.5, moving_off_mps=0.3)
+    assert AuthorityParams(standstill_mps=0.4, moving_off_mps=0.4).moving_off_mps == 0.4  # equal: no hysteresis, allowed
 
 
 # The loop calls the authority functions on scalars, training on arrays: both must give the same bits.
