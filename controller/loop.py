@@ -442,16 +442,9 @@ class Controller:
                 # while the machine has only nudged (its weight at a floor below half all through this intervention:
                 # the driver held the majority of the command, so the car's course is his), the driver's side may
                 # replace its own; once the weight has risen above the floor, the side it steered is a commitment
-                floor = self._authority.gamma_min
-                # a fresh side where Q_h ties: the one side whose held path clears the obstacle by the margin
-                # while the other's does not, each probed at the largest angle the path model trusts (inside
-                # the envelope's bound); where both or neither clear, it says nothing (a centred obstacle)
-                tie = 0
-                if hp.enabled and self._filter.side == 0:
-                    e = min(float(grid[-1]), linear_angle_rad(hp, scene))  # type: ignore[arg-type, index]
-                    left, right = (held_path(hp, scene, a).clear for a in (e, -e))  # type: ignore[arg-type]
-                    tie = LEFT if left and not right else RIGHT if right and not left else 0
-                pick = self._filter.argmin(delta_d, grid, q[1:], not self._committed and floor < 0.5, tie)
+                nudged = not self._committed and self._authority.gamma_min < 0.5
+                tie = self._tie_side(scene, float(grid[-1])) if hp.enabled and self._filter.side == 0 else 0  # type: ignore[arg-type, index]
+                pick = self._filter.argmin(delta_d, grid, q[1:], nudged, tie)
                 u_m = pick.u_m_rad
                 if hp.enabled and hp.guides_argmin and (delta_d - u_m) * pick.side > 0.0 and clearer_than(
                         held_path(hp, scene, delta_d, 0.0), held_path(hp, scene, u_m, 0.0)):  # type: ignore[arg-type]
@@ -487,6 +480,15 @@ class Controller:
             gamma = path_floor(gamma, u_m, delta_d, path_clear)
         self._committed = intervening and (self._committed or gamma > self._authority.gamma_min)
         return vh, qh_d, caa, cai, gamma, u_m, faults
+
+    def _tie_side(self, scene: PathScene, bound_rad: float) -> int:
+        """For a side taken afresh where Q_h ties: the one side whose held path clears the obstacle by the
+        margin while the other's does not, each probed at the largest angle the path model trusts (inside
+        the envelope's bound); 0 where both or neither clear (a centred obstacle)."""
+        hp = self.config.held_path
+        e = min(bound_rad, linear_angle_rad(hp, scene))
+        left, right = held_path(hp, scene, e).clear, held_path(hp, scene, -e).clear
+        return LEFT if left and not right else RIGHT if right and not left else 0
 
     def _path_clear(self, scene: PathScene, margin_m: float) -> Callable[[float], bool]:
         """Whether the held path of an angle clears the obstacle by margin_m, remembered per angle (this tick's scene)."""

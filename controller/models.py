@@ -175,20 +175,23 @@ class Models:
             return params
         t = self.calibration["thresholds"]
         update = {k: float(t[k]) for k in CALIBRATED_AUTHORITY if k not in params.model_fields_set}
-        profile = self.calibration.get("vh_profile")
-        if profile:  # times on this V_h's scale; a threshold set in the configuration wins
-            for level, lead in (("qh_driver_engage", params.engage_lead_s), ("cai_q_ref", params.cai_lead_s)):
-                if level not in params.model_fields_set:
-                    update[level] = vh_seconds_before_cars(profile, lead)
+        update.update(self._timed_levels(params, (("qh_driver_engage", params.engage_lead_s),
+                                                  ("cai_q_ref", params.cai_lead_s))))
         return params.model_validate({**params.model_dump(), **update}) if update else params
 
     def filter(self, config: Any) -> Any:
         """`config` (FilterConfig) with its margin on these networks' scale: q_margin from margin_lead_s
         through the calibration's time scale, where the configuration does not set it itself."""
+        update = self._timed_levels(config, (("q_margin", config.margin_lead_s),))
+        return config.model_validate({**config.model_dump(), **update}) if update else config
+
+    def _timed_levels(self, params: Any, levels: tuple[tuple[str, float], ...]) -> dict[str, float]:
+        """The (field, seconds) pairs that `params` does not set itself, each as the V_h of the state that
+        many seconds before the learned CARS boundary (the calibration's profile; none without one)."""
         profile = self.calibration.get("vh_profile") if self.calibration is not None else None
-        if not profile or "q_margin" in config.model_fields_set:
-            return config
-        return config.model_validate({**config.model_dump(), "q_margin": vh_seconds_before_cars(profile, config.margin_lead_s)})
+        if not profile:
+            return {}
+        return {field: vh_seconds_before_cars(profile, lead) for field, lead in levels if field not in params.model_fields_set}
 
     def hashes(self) -> dict[str, str]:
         return {n.role: n.sha256 for n in (self.vh, self.qh, self.policy) if n is not None}
