@@ -53,7 +53,7 @@ class MonitorConfig(BaseModel):
         30.0, gt=0.0, description="INS_Motion plausibility: |vx * yaw_rate| above this means one of them is wrong"
     )
     min_obstacle_semi_axis_m: float = Field(
-        0.1, gt=0.0, description="PERCEPTION_ObstacleShape plausibility: smallest semi-axis b of a valid obstacle"
+        0.1, gt=0.0, description="PERCEPTION_ObstacleShape plausibility: smallest semi-axis (a or b) of a valid obstacle"
     )
     max_obstacle_speed_mps: float = Field(
         50.0, gt=0.0, description="PERCEPTION_ObstacleMotion plausibility: obstacle speed over the ground (180 km/h)"
@@ -98,10 +98,13 @@ def plausibility_checks(config: MonitorConfig) -> dict[str, Plausibility]:
     def obstacle_shape(v: Mapping[str, float]) -> tuple[str, str] | None:
         if not v["obstacle_valid"]:
             return None  # "no obstacle": the shape signals carry no meaning
-        if v["obstacle_b_m"] < config.min_obstacle_semi_axis_m:
-            return "obstacle_b_m", f"{v['obstacle_b_m']:g} m below {config.min_obstacle_semi_axis_m:g} m"
-        if v["obstacle_a_m"] < v["obstacle_b_m"]:
-            return "obstacle_a_m", f"a = {v['obstacle_a_m']:g} m < b = {v['obstacle_b_m']:g} m: a is the major semi-axis"
+        # Either semi-axis may be the larger: a lies along the obstacle's heading, b across it, and an
+        # obstacle wider than it is long, seen along the lane, is the networks' own representation
+        # (their data draw a and b independently). An a >= b rule faulted the controller before every
+        # near-round obstacle (a 4.3 x 4.5 m one) and would flicker with a noisy estimate of a circle.
+        for name in ("obstacle_a_m", "obstacle_b_m"):
+            if v[name] < config.min_obstacle_semi_axis_m:
+                return name, f"{v[name]:g} m below {config.min_obstacle_semi_axis_m:g} m"
         return None
 
     def obstacle_motion(v: Mapping[str, float]) -> tuple[str, str] | None:

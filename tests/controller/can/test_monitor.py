@@ -205,9 +205,13 @@ def test_only_accepted_frames_keep_a_message_alive():
 
 def test_obstacle_plausibility():
     rig = Rig(min_obstacle_semi_axis_m=0.2)
-    assert rig.send("PERCEPTION_ObstacleShape", obstacle_a_m=4.0, obstacle_b_m=5.0) is RxFault.PLAUSIBILITY
-    assert "a = 4 m < b = 5 m" in rig.monitor.status("PERCEPTION_ObstacleShape").last_reject_detail
     assert rig.send("PERCEPTION_ObstacleShape", obstacle_a_m=4.0, obstacle_b_m=0.1) is RxFault.PLAUSIBILITY
+    assert "PERCEPTION_ObstacleShape.obstacle_b_m: 0.1 m below 0.2 m" in rig.monitor.status("PERCEPTION_ObstacleShape").last_reject_detail
+    assert rig.send("PERCEPTION_ObstacleShape", obstacle_a_m=0.15, obstacle_b_m=4.0) is RxFault.PLAUSIBILITY
+    assert "PERCEPTION_ObstacleShape.obstacle_a_m: 0.15 m below" in rig.monitor.status("PERCEPTION_ObstacleShape").last_reject_detail
+    # wider than long along its heading: a valid description (the networks' data have it)
+    assert rig.send("PERCEPTION_ObstacleShape", obstacle_a_m=4.0, obstacle_b_m=5.0) is RxFault.NONE
+    assert rig.send("PERCEPTION_ObstacleShape", obstacle_a_m=0.2, obstacle_b_m=0.2) is RxFault.NONE  # the smallest
     # "no obstacle": shape signals carry no meaning
     assert rig.send("PERCEPTION_ObstacleShape", obstacle_a_m=0.0, obstacle_b_m=0.0, obstacle_valid=0) is RxFault.NONE
     assert rig.send("PERCEPTION_ObstacleShape", obstacle_a_m=5.0, obstacle_b_m=5.0) is RxFault.NONE  # a circle
@@ -563,8 +567,9 @@ def test_obstacle_semi_axis_at_its_limit():
     ok = dict(NOMINAL["PERCEPTION_ObstacleShape"], obstacle_a_m=2.0)
     assert check(dict(ok, obstacle_b_m=0.5)) is None
     assert check(dict(ok, obstacle_b_m=math.nextafter(0.5, 0.0)))[0] == "obstacle_b_m"
-    assert check(dict(ok, obstacle_b_m=2.0)) is None  # a == b
-    assert check(dict(ok, obstacle_b_m=math.nextafter(2.0, 3.0)))[0] == "obstacle_a_m"
+    assert check(dict(ok, obstacle_b_m=math.nextafter(2.0, 3.0))) is None  # b > a: valid
+    assert check(dict(ok, obstacle_a_m=0.5, obstacle_b_m=3.0)) is None
+    assert check(dict(ok, obstacle_a_m=math.nextafter(0.5, 0.0), obstacle_b_m=3.0))[0] == "obstacle_a_m"
 
 
 def test_yaw_rate_bound_wraps_at_pi_in_the_monitor():
