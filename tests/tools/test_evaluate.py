@@ -96,3 +96,47 @@ def test_a_samples_sizes_are_broken_down_by_their_semi_axes_a_grids_by_size():
     assert sample.count("| obstacle_a_m [") == 6  # tertiles x (driver alone, filter)
     grid = markdown(rows([(8.0, 5.0), (6.5, 4.5)] * 3), ["filter"], meta)
     assert "by size_m" in grid and "by obstacle_a_m" not in grid and "| size_m 8x5 |" in grid
+
+
+@pytest.mark.parametrize(("name", "text", "field"), [
+    ("reversed.toml", "v0_mps = [16.0, 8.0]\n", "v0_mps: the range (16.0, 8.0)"),
+    ("too_fast.toml", "v0_mps = [8.0, 30.0]\n", "v0_mps: Input should be less than or equal to 25"),
+    ("unknown.toml", "speed = [8.0, 12.0]\n", "speed: Extra inputs are not permitted"),
+    ("shares.json", '{"share_no_danger": 0.6, "share_lead_braking": 0.5}', "share_lead_braking + share_no_danger"),
+    ("broken.toml", "v0_mps = [8.0", "cannot read the case set"),
+])  # fmt: skip
+def test_a_case_set_file_that_does_not_check_out_is_refused_naming_the_field(tmp_path, name, text, field):
+    from tools.evaluate.cases import SpecError, load_spec
+
+    path = tmp_path / name
+    path.write_text(text, encoding="utf-8")
+    with pytest.raises(SpecError) as e:
+        load_spec(path, SampleSpec, n=200, seed=1)
+    assert str(path) in str(e.value) and field in str(e.value)
+
+
+def test_a_case_set_file_changes_only_the_fields_it_names(tmp_path):
+    from tools.evaluate.cases import load_spec
+
+    (tmp_path / "wide.toml").write_text("v0_mps = [16.0, 17.0]\nshare_no_danger = 0.0\n", encoding="utf-8")
+    spec = load_spec(tmp_path / "wide.toml", SampleSpec)
+    assert spec == SampleSpec(v0_mps=(16.0, 17.0), share_no_danger=0.0)
+    cases = sample_cases(spec, 40, seed=2)
+    assert all(16.0 <= c.v0_mps <= 17.0 for c in cases) and not any(c.kind in ("obstacle_far", "lead_cruising") for c in cases)
+    (tmp_path / "grid.json").write_text('{"v0_mps": [9.0], "cai": [0.5], "no_danger_per_kind": 0}', encoding="utf-8")
+    grid = grid_cases(load_spec(tmp_path / "grid.json", GridSpec))
+    assert {(c.v0_mps, c.cai) for c in grid} == {(9.0, 0.5)} and len(grid) == 3 * 2 * 2
+    assert load_spec(None, SampleSpec) == SampleSpec()
+
+
+def test_evaluate_refuses_a_bad_case_set_before_any_run(tmp_path, capsys):
+    import argparse
+
+    from tools.evaluate import cli
+
+    (tmp_path / "bad.toml").write_text("mu = [0.9, 0.7]\n", encoding="utf-8")
+    parser = argparse.ArgumentParser()
+    cli.add_arguments(parser)
+    args = parser.parse_args(["--out", str(tmp_path / "out"), "--spec", str(tmp_path / "bad.toml"), "--quiet"])
+    assert cli.main(args) == cli.EX_CONFIG
+    assert "mu: the range (0.9, 0.7)" in capsys.readouterr().err and not (tmp_path / "out").exists()

@@ -27,7 +27,7 @@ from tools.vsim.config import FloodConfig, SimConfig, load_sim_config, parse_sim
 from tools.vsim.faults import FaultInjector, Flood
 from tools.vsim.rig import InProcessRig
 from tools.vsim.sim import VehicleSimulator
-from tools.vsim.summary import machine_change
+from tools.vsim.summary import event_window, machine_change
 from tools.vsim.trace import Trace
 from training.sim.episode import run_episodes
 from tests.tools import scenarios as sc
@@ -827,6 +827,19 @@ def test_the_steering_change_is_zero_for_the_driver_alone_and_undefined_without_
     got = machine_change(no_driver, np.ones(3, dtype=bool))
     assert got["mnsad_after_event"] is None and got["mean_abs_machine_change_after_event_rad"] == pytest.approx(0.2)
     assert set(machine_change(alone, np.zeros(3, dtype=bool)).values()) == {None}  # no event
+
+
+def test_the_after_event_window_ends_at_the_collision() -> None:
+    t = np.arange(6) * 0.01
+    assert event_window(t, {"t_event_s": 0.02, "t_collision_s": None}).tolist() == [False, False, True, True, True, True]
+    hit = event_window(t, {"t_event_s": 0.02, "t_collision_s": 0.03})
+    assert hit.tolist() == [False, False, True, True, False, False]  # the collision's own tick is in
+    assert not event_window(t, {"t_event_s": None, "t_collision_s": None}).any()
+    # what the machine steered through the obstacle after the hit does not count
+    tr = _hand_trace(delta_d=[0.0, 0.0, 0.1, 0.1, 0.1, 0.1], delta_cmd=[np.nan, np.nan, 0.2, 0.2, 0.6, 0.6],
+                     following=[False, False, True, True, True, True])  # fmt: skip
+    assert machine_change(tr, hit)["mnsad_after_event"] == pytest.approx(1.0)
+    assert machine_change(tr, event_window(t, {"t_event_s": 0.02, "t_collision_s": None}))["mnsad_after_event"] == pytest.approx(3.0)
 
 
 class _DeadBus(can.BusABC):

@@ -13,10 +13,13 @@ Kinds (all on the simulator's straight lane, the car starting at y = 0):
 from __future__ import annotations
 
 import itertools
+import json
+import tomllib
+from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 CaseKind = Literal["sudden_obstacle", "lead_braking", "lead_cruising", "obstacle_passed", "obstacle_far"]
 DANGER_KINDS: tuple[str, ...] = ("sudden_obstacle", "lead_braking")
@@ -117,6 +120,44 @@ class SampleSpec(BaseModel):
     lead_decel_mps2: tuple[float, float] = (3.0, 8.0)
     share_lead_braking: float = Field(0.1, ge=0.0, le=1.0)
     share_no_danger: float = Field(0.1, ge=0.0, le=1.0)
+
+    @model_validator(mode="after")
+    def _ranges_ordered(self) -> "SampleSpec":
+        for name in ("a_m", "b_m", "offset_frac_b", "gap_m", "v0_mps", "mu", "t_m_s", "k_lambda", "lead_decel_mps2"):
+            lo, hi = getattr(self, name)
+            if not lo <= hi:
+                raise ValueError(f"{name}: the range ({lo}, {hi}) must be (low, high)")
+        if self.share_lead_braking + self.share_no_danger > 1.0:
+            raise ValueError("share_lead_braking + share_no_danger must be <= 1")
+        return self
+
+
+class SpecError(ValueError):
+    """A case-set file that cannot be read or does not validate; the message names the file and field."""
+
+
+def load_spec(path: Path | None, kind: type[GridSpec] | type[SampleSpec], n: int = 1, seed: int = 0) -> GridSpec | SampleSpec:
+    """The case set of `reachsteer evaluate --spec FILE` (TOML or JSON; the fields to change, the rest
+    default), checked whole before any run: every case it gives must be a valid `Case` (the first n
+    of a sample with this seed are built to find out)."""
+    if path is None:
+        return kind()
+    try:
+        text = path.read_text(encoding="utf-8")
+        data = json.loads(text) if path.suffix.lower() == ".json" else tomllib.loads(text)
+    except (OSError, UnicodeDecodeError, ValueError) as e:
+        raise SpecError(f"{path}: cannot read the case set: {e}") from e
+    try:
+        spec = kind.model_validate(data)
+        grid_cases(spec) if isinstance(spec, GridSpec) else sample_cases(spec, n, seed)
+    except ValidationError as e:
+        parts = []
+        for err in e.errors():
+            loc = ".".join(str(x) for x in err["loc"])
+            parts.append(f"{loc}: {err['msg']}" if loc else err["msg"])
+        where = "; ".join(parts)
+        raise SpecError(f"{path}: {kind.__name__}: {where}") from e
+    return spec
 
 
 def grid_cases(spec: GridSpec) -> list[Case]:

@@ -22,6 +22,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, required=True, metavar="DIR", help="report folder")
     parser.add_argument("--cases", choices=("grid", "sample"), default="sample",
                         help="the published grid (GridSpec defaults) or a random sample (SampleSpec)")
+    parser.add_argument("--spec", type=Path, metavar="FILE",
+                        help="TOML or JSON with the fields of the case set to change (SampleSpec for --cases sample, "
+                        "GridSpec for --cases grid; docs/shared_control.md): cases beyond the defaults' ranges")
     parser.add_argument("-n", "--n-cases", type=int, default=500, help="sample size (--cases sample)")
     parser.add_argument("--seed", type=int, default=1, help="sample seed (--cases sample)")
     parser.add_argument("--action-source", nargs="+", default=[DEFAULT_MACHINE_SOURCE], choices=("filter", "reachability", "policy"),
@@ -38,7 +41,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def main(args: argparse.Namespace) -> int:
     from tools.controller_setup import SetupError, load_controller
-    from tools.evaluate.cases import GridSpec, SampleSpec, grid_cases, sample_cases
+    from tools.evaluate.cases import GridSpec, SampleSpec, SpecError, grid_cases, load_spec, sample_cases
     from tools.evaluate.harness import HarnessConfig, run_cases
     from tools.evaluate.report import plot_worst, write_tables
 
@@ -47,17 +50,23 @@ def main(args: argparse.Namespace) -> int:
     except SetupError as e:
         print(f"reachsteer evaluate: {e}", file=sys.stderr)
         return EX_CONFIG
+    try:
+        spec = load_spec(args.spec, GridSpec if args.cases == "grid" else SampleSpec, args.n_cases, args.seed)
+    except SpecError as e:
+        print(f"reachsteer evaluate: {e}", file=sys.stderr)
+        return EX_CONFIG
     cfg = HarnessConfig(duration_s=args.duration, action_sources=tuple(args.action_source), workers=args.workers,
                         controller_config=args.config, models_dir=args.models, oracle=not args.no_oracle)
-    cases = grid_cases(GridSpec()) if args.cases == "grid" else sample_cases(SampleSpec(), args.n_cases, args.seed)
+    cases = grid_cases(spec) if isinstance(spec, GridSpec) else sample_cases(spec, args.n_cases, args.seed)
     if args.limit is not None:
         cases = cases[: args.limit]
-    label = "grid (GridSpec defaults)" if args.cases == "grid" else f"random sample, seed {args.seed}"
+    label = "grid" if args.cases == "grid" else f"random sample, seed {args.seed}"
+    label += f", spec {args.spec.name}" if args.spec is not None else (" (GridSpec defaults)" if args.cases == "grid" else "")
     load_start = " ".join(f"{x:.2f}" for x in os.getloadavg())
     t0, c0 = time.perf_counter(), _cpu_s()
     rows = list(run_cases(cases, cfg, progress=not args.quiet))
     meta = {"label": label, "cases": args.cases, "seed": args.seed, "n": len(cases), "duration_s": args.duration,
-            "workers": args.workers, "wall_s": time.perf_counter() - t0,
+            "workers": args.workers, "spec": spec.model_dump(mode="json"), "wall_s": time.perf_counter() - t0,
             "cpu_s": _cpu_s() - c0 + sum(r.get("cpu_s", 0.0) for r in rows),
             "load_start": load_start, "load_end": " ".join(f"{x:.2f}" for x in os.getloadavg()),
             "action_sources": list(args.action_source), "models": models.hashes(),

@@ -74,11 +74,12 @@ def arm_metrics(result: Any, vh_fn: Any, friction_mu: float) -> dict[str, Any]:
     """Per-arm numbers of a run (docs/shared_control.md, Metrics); friction_mu: the case's, the
     networks' friction input (as the simulated ESC sends it)."""
     from controller.geometry import vh_features
+    from tools.vsim.summary import event_window
 
     s, tr = result.summary, result.trace
     o = s["outcome"]
     t_event = o["t_event_s"]
-    after = tr.t_s >= t_event - 1e-9 if t_event is not None else np.zeros(tr.steps, dtype=bool)
+    after = event_window(tr.t_s, o)  # the summary's own window: the event to the end or the collision
     delta_d = tr.u_d[:, 0]
     delta_f = np.where(tr.following, tr.delta_cmd_rad, delta_d)
     # paper-style M.N.S.A.D.: per engaged tick |d_f - d_d| / (|d_f| + |d_d|), in [0, 1], averaged

@@ -55,8 +55,20 @@ def _quantiles_us(x: np.ndarray) -> dict[str, float | None]:
             "max_us": float(np.max(x) * 1e6)}  # fmt: skip
 
 
+def event_window(t_s: np.ndarray, outcome: dict[str, Any]) -> np.ndarray:
+    """The ticks the after-event figures are taken over: from the event to the end of the run, or
+    to the collision (its tick included). An episode ends at its first collision, as M.F.D. and the
+    lateral deviation do (training.sim.episode); the simulator has no contact model, so whatever
+    is steered afterwards (through the obstacle) is no part of the case."""
+    t_event, t_hit = outcome.get("t_event_s"), outcome.get("t_collision_s")
+    if t_event is None:
+        return np.zeros(t_s.shape, dtype=bool)
+    window = t_s >= t_event - 1e-9
+    return window & (t_s <= t_hit + 1e-9) if t_hit is not None else window
+
+
 def machine_change(tr: Trace, after: np.ndarray) -> dict[str, float | None]:
-    """How much the machine changed the steering over the ticks `after` (the event to the end):
+    """How much the machine changed the steering over the ticks `after` (`event_window`):
     M.N.S.A.D. = sum |delta_f - delta_d| / sum |delta_d| = mean |delta_f - delta_d| / mean |delta_d|,
     delta_f the angle the steer-by-wire was told to hold (the controller's command while it follows
     one, else the driver's angle) and delta_d the driver's angle of the same tick. 0: the machine
@@ -81,8 +93,7 @@ def summarise(stats: RunStats, tr: Trace, outcome: dict[str, Any]) -> dict[str, 
     n = tr.steps
     t = tr.t_s
     following = tr.following
-    t_event = outcome.get("t_event_s")
-    after = t >= t_event if t_event is not None else np.zeros(n, dtype=bool)
+    after = event_window(t, outcome)
     rate = np.diff(tr.delta_actual_rad) / stats.period_s if n > 1 else np.zeros(0)
     seen = tr.ctrl_mode >= 0
     bits = 0
