@@ -1,9 +1,10 @@
 """The shipped V_h against the rollout oracle on the validation's static, friction and turning
-slices (`reachsteer validate-reach --config full`: the same slices and oracle, without the grid VI,
-the lead slices and the richer check library, so a few minutes instead of half an hour), with its
-safety margin and with the margin taken off again (training/reach/supervise.py, margin_alpha).
+slices, and with --lead its lead-car slices (`reachsteer validate-reach --config full`: the same
+slices and oracle, without the grid VI and the richer check library, so minutes instead of most of
+an hour), with its safety margin and with the margin taken off again (training/reach/supervise.py,
+margin_alpha).
 
-    PYTHONPATH=$PWD python benchmarks/measure_vh_margin.py [--models models] [--margins 0 0.02 0.05]
+    PYTHONPATH=$PWD python benchmarks/measure_vh_margin.py [--models models] [--margins 0 0.02 0.05] [--lead]
 
 Per slice family: false-safe pooled / worst, false-unsafe worst, IoU mean / worst, IoU over h < 0,
 P95 boundary distance (training/reach/validate.py definitions), for V_h - margin + m at each m asked
@@ -31,6 +32,8 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--models", type=Path, default=Path("models"))
     ap.add_argument("--margins", type=float, nargs="*", help="margins m to compare (default: 0 and the recorded one)")
+    ap.add_argument("--lead", action="store_true", help="also the lead-car slices (cruising, same speed, braking)")
+    ap.add_argument("--only-lead", action="store_true", help="only the lead-car slices")
     args = ap.parse_args()
     recorded = float(load_manifest(args.models / "manifest.json").vh.training.validation.get("margin", 0.0))
     margins = args.margins if args.margins else [0.0, recorded]
@@ -40,7 +43,15 @@ def main() -> int:
     learned = load_learned_vh(args.models)
     xs, ys = _axis(*cfg.window_x_m, cfg.step_m), _axis(*cfg.window_y_m, cfg.step_m)
     slices: list[tuple[str, RolloutOracle, Slice]] = []
-    for a, b in cfg.ellipses_m:
+    if args.lead or args.only_lead:
+        lead_ob = Ellipse(*cfg.lead_ellipse_m)
+        for case in cfg.lead_cases:
+            for m in cfg.lead_mus:
+                for vx in cfg.lead_speeds_mps:
+                    lead = case.lead(vx, m, params.gravity_mps2)
+                    o = RolloutOracle(lead_ob, params, mu=m, config=cfg.oracle, lead=lead)
+                    slices.append((f"{case.label}, mu {m:g}", o, Slice(lead_ob, vx, 0.0, xs, ys, m, lead.v0_mps)))
+    for a, b in cfg.ellipses_m if not args.only_lead else ():
         ob = Ellipse(a, b)
         for m in (mu0, *cfg.mu_sensitivity):
             o = RolloutOracle(ob, params, mu=m, config=cfg.oracle)
@@ -49,7 +60,7 @@ def main() -> int:
                     slices.append((f"{ob.label}, mu {m:g}", o, Slice(ob, vx, yaw, xs, ys, m)))
     ob = Ellipse(*cfg.ellipses_m[0])
     o = RolloutOracle(ob, params, mu=mu0, config=cfg.oracle)
-    for vy, r in cfg.body_rates:
+    for vy, r in cfg.body_rates if not args.only_lead else ():
         for vx in cfg.speeds_mps:
             slices.append((f"{ob.label}, vy {vy:g} m/s, r {r:g} rad/s", o, Slice(ob, vx, 0.0, xs, ys, mu0, vy_mps=vy,
                                                                                  yaw_rate_radps=r)))  # fmt: skip

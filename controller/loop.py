@@ -175,6 +175,7 @@ class Controller:
         # The reachability action and the policy fallback: the shield's grid argmin, own buffers.
         self._argmin = CarsShield(config.safety.shield.build())
         self.inference = Inference(models, self._argmin.batch_size)
+        self._size_floor_m = models.obstacle_size_floor_m()
         if self.safety.shield_batch_size not in (None, self._argmin.batch_size):
             raise ValueError("the shield and the action grid must have the same size")
         self.events = EventLog(logger if logger is not None else _NullLogger(), config.logging.rate_limit_s)
@@ -389,7 +390,9 @@ class Controller:
         ox, oy, oyaw, a, b = self._obstacle  # type: ignore[misc]
         vx = motion["vx_mps"]
         x = (pose["x_m"], pose["y_m"], motion["yaw_rad"], vx, motion["vy_mps"], motion["yaw_rate_radps"])
-        state = state_features(x, (ox, oy), oyaw, a, b, self._obstacle_vel_mps, self._friction_mu(), out=self._state)
+        a_floor_m, b_floor_m = self._size_floor_m  # never smaller than the networks' data: a containing ellipse
+        state = state_features(x, (ox, oy), oyaw, max(a, a_floor_m), max(b, b_floor_m), self._obstacle_vel_mps,
+                               self._friction_mu(), out=self._state)  # fmt: skip
         delta_d, torque_d = driver["delta_d_rad"], driver["torque_d_nm"]
         inf = self.inference
         nan = math.nan

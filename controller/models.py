@@ -196,6 +196,22 @@ class Models:
     def hashes(self) -> dict[str, str]:
         return {n.role: n.sha256 for n in (self.vh, self.qh, self.policy) if n is not None}
 
+    def obstacle_size_floor_m(self) -> tuple[float, float]:
+        """The smallest semi-axes (a, b) of any obstacle V_h and Q_h were trained on, from the label
+        ranges their manifest records (training.config.supervise.labels.a_m / b_m); (0, 0) where it
+        records none. The loop asks the networks about an obstacle no smaller than this: the ellipse
+        with its semi-axes raised to it contains the real one, so its CARS contains the real CARS and
+        an escape from it is an escape from the real obstacle, where the networks below their data
+        only extrapolate (docs/shared_control.md, "Small obstacles")."""
+        floor = [0.0, 0.0]
+        for net in (self.vh, self.qh):
+            labels = net.entry.training.config.get("supervise", {}).get("labels", {})
+            for i, key in enumerate(("a_m", "b_m")):
+                rng = labels.get(key)
+                if isinstance(rng, (list, tuple)) and rng and isinstance(rng[0], (int, float)) and math.isfinite(rng[0]):
+                    floor[i] = max(floor[i], float(rng[0]))
+        return floor[0], floor[1]
+
     def uses(self, feature: str) -> bool:
         """Whether any loaded network takes this input (the loop then needs its source)."""
         return any(feature in n.features for n in (self.vh, self.qh, self.policy) if n is not None)

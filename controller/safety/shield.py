@@ -4,8 +4,10 @@ The paper enforces "never enter the CARS" only through training rewards. Here, e
 ACTIVE tick, Q_h is evaluated in one batch at the blended target (clipped into the
 envelope, as the shaper will clip it) and at a steering grid spanning the admissible
 angles at the current speed. If Q_h(x, u_f) exceeds the
-margin, the target becomes the least-unsafe grid angle (argmin Q_h; ties go to the
-angle nearest the blended target), unless the blended target is itself no worse.
+margin, the target becomes the grid angle nearest the blended target among the least unsafe
+ones (those within `q_tie` of the grid's smallest Q_h), unless the blended target is itself
+among them: differences of Q_h below the networks' resolution say nothing about which angle is
+safer, and acting on them steered a standing car into full lock against the driver.
 """
 
 from __future__ import annotations
@@ -31,6 +33,12 @@ class ShieldConfig(BaseModel):
     q_margin: float = Field(
         0.0, le=0.0, allow_inf_nan=False, description="act when Q_h(x, u_f) > q_margin; below 0 adds a buffer"
     )
+    q_tie: float = Field(
+        0.03, ge=0.0, le=0.5, allow_inf_nan=False, description="Q_h values within q_tie of the grid's smallest are "
+        "equally least unsafe: the shield keeps a blend among them and otherwise takes the nearest of them. 0.03: "
+        "below the shipped Q_h's held-out mean error near the CARS boundary (0.033, models/manifest.json); "
+        "0 gives the plain argmin"
+    )
     grid_points: int = Field(41, ge=3, le=1001, description="steering candidates over [-bound, bound]; odd")
 
     @field_validator("grid_points")
@@ -48,6 +56,7 @@ class ShieldConfig(BaseModel):
 class ShieldParams:
     enabled: bool
     q_margin: float
+    q_tie: float
     grid_points: int
 
     def __post_init__(self) -> None:
@@ -117,7 +126,15 @@ class CarsShield:
 
     def apply(self, target_rad: float, bound_rad: float, q_h: QhBatch) -> ShieldResult:
         """One batched Q_h call; bound_rad is the envelope's angle bound at the current speed."""
-        best = self.least_unsafe(target_rad, bound_rad, q_h)
-        if best.error or best.q_target <= self.params.q_margin or best.q_best >= best.q_target:
-            return ShieldResult(target_rad, False, best.error, best.q_target, best.q_best)
-        return ShieldResult(best.target_rad, True, False, best.q_target, best.q_best)
+        got = self.evaluate(target_rad, bound_rad, q_h)
+        if got is None:
+            return ShieldResult(target_rad, False, True, float("nan"), float("nan"))
+        q = got[1]
+        q_target, grid_q = float(q[0]), q[1:]
+        q_best = float(grid_q.min())
+        level = q_best + self.params.q_tie  # the least unsafe: within the networks' resolution of the best
+        if q_target <= self.params.q_margin or q_target <= level:
+            return ShieldResult(target_rad, False, False, q_target, q_best)
+        near_best = (grid_q <= level).nonzero()[0]
+        i = int(near_best[np.argmin(np.abs(self._grid[near_best] - target_rad))])
+        return ShieldResult(float(self._grid[i]), True, False, q_target, q_best)

@@ -116,8 +116,9 @@ TRAINING = Training(config={"fixture": True}, seed=0, git_commit="unknown", vali
 
 
 def write_models(directory: str | Path, vh: onnx.ModelProto, qh: onnx.ModelProto,
-                 policy: onnx.ModelProto | None = None) -> Path:
-    """Save the networks and a manifest that matches them; returns the folder."""
+                 policy: onnx.ModelProto | None = None, training: Training = TRAINING) -> Path:
+    """Save the networks and a manifest that matches them (each with `training` as its provenance);
+    returns the folder."""
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
     entries = {}
@@ -128,7 +129,7 @@ def write_models(directory: str | Path, vh: onnx.ModelProto, qh: onnx.ModelProto
         onnx.save(model, path)
         meta = {p.key: p.value for p in model.metadata_props}
         features = tuple(json.loads(meta[FEATURES_METADATA_KEY])) if FEATURES_METADATA_KEY in meta else None
-        entries[role] = network_entry(role, path, model.graph.input[0].name, model.graph.output[0].name, TRAINING,
+        entries[role] = network_entry(role, path, model.graph.input[0].name, model.graph.output[0].name, training,
                                       features)  # fmt: skip
     write_manifest(Manifest(created_utc="2026-01-01T00:00:00Z", reachsteer_version="test", **entries), directory)
     return directory

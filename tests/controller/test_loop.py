@@ -486,6 +486,34 @@ def test_with_a_release_margin_a_driver_who_steers_clear_is_handed_back(models, 
         r.close()
 
 
+def test_the_networks_are_asked_about_an_obstacle_no_smaller_than_their_data(tmp_path) -> None:
+    """Networks whose manifest records label sizes a >= 4 m, b >= 2.5 m are given a 3 x 1.5 m obstacle
+    as 4 x 2.5 m (an ellipse that contains it), a 6 x 3 m one as it is; the held path keeps the real
+    shape. The fixture V_h is linear in a and b, so the V_h the loop reports shows what it asked."""
+    from controller.manifest import Training
+
+    w = om.W_VH.copy()
+    w[VH_FEATURES.index("obstacle_a_m")], w[VH_FEATURES.index("obstacle_b_m")] = 0.2, 0.5
+    labels = Training(config={"supervise": {"labels": {"a_m": [4.0, 10.0], "b_m": [2.5, 6.0]}}}, seed=0,
+                      git_commit="unknown", validation={})  # fmt: skip
+    d = om.write_models(tmp_path, om.vh_linear(w, om.C_VH), om.qh_quadratic(w, om.C_VH, om.W_OPT, om.K_DELTA),
+                        training=labels)  # fmt: skip
+    models = load_models(d, require_policy=False)
+    assert models.obstacle_size_floor_m() == (4.0, 2.5)
+    for (a, b), (a_net, b_net) in (((3.0, 1.5), (4.0, 2.5)), ((6.0, 3.0), (6.0, 3.0)), ((3.0, 4.0), (4.0, 4.0))):
+        r = make_rig(models, models={"action_source": "reachability"})
+        try:
+            v = r.vehicle.values
+            v["PERCEPTION_ObstacleShape"]["obstacle_a_m"], v["PERCEPTION_ObstacleShape"]["obstacle_b_m"] = a, b
+            out = r.run(RECOVERY + 3)[-1]
+            ref = reference(v, r.ctl.config.authority)  # om.W_VH: the same weights, none on a and b
+            assert out.vh == pytest.approx(ref["vh"] + 0.2 * a_net + 0.5 * b_net, abs=1e-5)
+            assert r.ctl._obstacle[3:] == pytest.approx((a, b))  # the real shape, for the held path
+        finally:
+            r.close()
+    assert load_models(om.write_default_models(tmp_path / "plain"), False).obstacle_size_floor_m() == (0.0, 0.0)
+
+
 # -- intervention trigger (hysteresis) and hand-back, end to end ------------------------------
 
 
@@ -720,7 +748,13 @@ def test_shield_replaces_a_blend_that_enters_the_cars(models) -> None:
         u_f = np.clip(ref["gamma"] * ref["u_m_policy"] + (1 - ref["gamma"]) * 0.45, -bound, bound)
         assert ref["vh"] + om.K_DELTA * (u_f - ref["d_opt"]) ** 2 > 0  # the blend would enter the CARS
         assert out.mode is Mode.ACTIVE and out.faults & FaultFlags.SHIELD_ACTIVE
-        assert abs(out.target_angle_rad - np.clip(ref["d_opt"], -bound, bound)) < 0.01  # the least-unsafe angle
+        # the least-unsafe grid angle nearest the blend: Q_h within q_tie of the grid's best (the best itself, the
+        # bound nearest delta* = -0.16, with q_tie = 0)
+        grid = np.linspace(-bound, bound, r.ctl.config.safety.shield.grid_points)
+        q_grid = ref["vh"] + om.K_DELTA * (grid - ref["d_opt"]) ** 2
+        expected = grid[q_grid <= q_grid.min() + r.ctl.config.safety.shield.q_tie].max()  # the blend lies right of all
+        assert abs(out.target_angle_rad - expected) < 1e-6
+        assert abs(expected - np.clip(ref["d_opt"], -bound, bound)) < 0.02  # near the least-unsafe angle
         assert r.decoded("REACHSTEER_Status")[-1]["shield_active"] == 1
     finally:
         r.close()

@@ -307,3 +307,11 @@ def test_the_driver_engagement_is_a_time_on_the_calibrated_scale(models_dir: Pat
 
     assert m.filter(FilterConfig(margin_lead_s=0.25)).q_margin == pytest.approx(-1.0)
     assert m.filter(FilterConfig(margin_lead_s=0.25, q_margin=-0.3)).q_margin == -0.3
+
+
+def test_the_shipped_networks_size_floor_is_their_label_ranges_lower_end() -> None:
+    from controller.resources import models_dir
+
+    m = load_models(models_dir(), require_policy=False)
+    labels = m.vh.entry.training.config["supervise"]["labels"]
+    assert m.obstacle_size_floor_m() == (labels["a_m"][0], labels["b_m"][0]) == (4.0, 2.5)

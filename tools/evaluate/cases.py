@@ -180,8 +180,9 @@ def grid_cases(spec: GridSpec) -> list[Case]:
     return cases
 
 
-def _no_danger(case_id: int, kind: str, rng: np.random.Generator, v0: float, cai: float, t_m: float, seed: int) -> Case:
-    a, b = float(rng.uniform(5.0, 8.0)), float(rng.uniform(3.5, 5.0))
+def _no_danger(case_id: int, kind: str, rng: np.random.Generator, v0: float, cai: float, t_m: float, seed: int,
+               a_m: tuple[float, float] = (5.0, 8.0), b_m: tuple[float, float] = (3.5, 5.0)) -> Case:
+    a, b = float(rng.uniform(*a_m)), float(rng.uniform(*b_m))
     side = float(rng.choice([-1.0, 1.0]))
     clearance = float(rng.uniform(1.0, 3.0) if kind == "obstacle_passed" else rng.uniform(5.0, 10.0))
     return Case(case_id=case_id, kind=kind, obstacle_a_m=a, obstacle_b_m=b,  # type: ignore[arg-type]
@@ -203,7 +204,7 @@ def sample_cases(spec: SampleSpec, n: int, seed: int) -> list[Case]:
                   "k_lambda": u(spec.k_lambda), "seed": int(rng.integers(0, 2**31 - 1))}  # fmt: skip
         if draw < spec.share_no_danger:
             kind = NO_DANGER_KINDS[int(rng.integers(len(NO_DANGER_KINDS)))]
-            c = _no_danger(i, kind, rng, common["v0_mps"], cai, common["t_m_s"], common["seed"])
+            c = _no_danger(i, kind, rng, common["v0_mps"], cai, common["t_m_s"], common["seed"], spec.a_m, spec.b_m)
             cases.append(c.model_copy(update={"mu": common["mu"], "k_lambda": common["k_lambda"]}))
         elif draw < spec.share_no_danger + spec.share_lead_braking:
             cases.append(Case(kind="lead_braking", gap_m=u(spec.gap_m), lead_decel_mps2=u(spec.lead_decel_mps2), **common))

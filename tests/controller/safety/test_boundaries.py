@@ -13,7 +13,7 @@ from controller.safety import ShieldParams, SteerLimitsConfig
 from controller.safety.limits import ANGLE_TOL_RAD, LAT_ACCEL_RTOL, lat_accel_angle_limit_rad
 
 UP, DOWN = math.inf, -math.inf
-NO_SHIELD = ShieldParams(enabled=False, q_margin=0.0, grid_points=3)
+NO_SHIELD = ShieldParams(enabled=False, q_margin=0.0, q_tie=0.0, grid_points=3)
 # max_rate 0.125 rad/s at a 0.0625 s period: one step is 2^-7 rad exactly
 EXACT = Envelope(SteerLimitsConfig(max_rate_radps=0.125).build(), 0.0625)
 STEP = EXACT.max_step_rad

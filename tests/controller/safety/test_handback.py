@@ -24,7 +24,7 @@ from controller.safety import (
 )
 
 N = 3  # recovery_ticks
-NO_SHIELD = ShieldParams(enabled=False, q_margin=0.0, grid_points=3)
+NO_SHIELD = ShieldParams(enabled=False, q_margin=0.0, q_tie=0.0, grid_points=3)
 
 
 class Car:
@@ -197,7 +197,7 @@ def _bowl(center_rad: float):
 
 def test_the_shield_still_guards_the_handback() -> None:
     layer = SafetyLayer(Envelope(SteerLimitsConfig().build(), 0.01), ModeConfig(recovery_ticks=N).build(),
-                        ShieldParams(enabled=True, q_margin=0.0, grid_points=41))  # fmt: skip
+                        ShieldParams(enabled=True, q_margin=0.0, q_tie=0.0, grid_points=41))  # fmt: skip
     kw = dict(armed=True, faults=FaultFlags.NONE, measured_angle_rad=0.0, vx_mps=12.5)
     for _ in range(N + 5):
         out = layer.update(intervene=True, target_angle_rad=0.04, q_h=_bowl(0.04), **kw)

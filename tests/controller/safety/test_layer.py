@@ -26,8 +26,8 @@ N = 4  # recovery_ticks
 PERIOD_S = 0.01
 LIMITS = SteerLimitsConfig().build()
 STEP = LIMITS.max_rate_radps * PERIOD_S
-NO_SHIELD = ShieldParams(enabled=False, q_margin=0.0, grid_points=3)
-SHIELD = ShieldParams(enabled=True, q_margin=0.0, grid_points=41)
+NO_SHIELD = ShieldParams(enabled=False, q_margin=0.0, q_tie=0.0, grid_points=3)
+SHIELD = ShieldParams(enabled=True, q_margin=0.0, q_tie=0.0, grid_points=41)
 
 
 def bound_rad(vx: float) -> float:

@@ -54,7 +54,7 @@ TABLE = read_table()
 def make_layer() -> SafetyLayer:
     env = Envelope(SteerLimitsConfig().build(), 0.01)
     modes = ModeConfig(recovery_ticks=N, handback_max_ticks=HANDBACK_MAX).build()
-    return SafetyLayer(env, modes, ShieldParams(enabled=False, q_margin=0.0, grid_points=3))
+    return SafetyLayer(env, modes, ShieldParams(enabled=False, q_margin=0.0, q_tie=0.0, grid_points=3))
 
 
 def tick(

@@ -21,7 +21,7 @@ from controller.safety.limits import ANGLE_TOL_RAD
 
 Q = CanCodec().spec("REACHSTEER_Command").signals["delta_f_cmd_rad"].scale
 ENV = Envelope(SteerLimitsConfig().build(), 0.01)
-NO_SHIELD = ShieldParams(enabled=False, q_margin=0.0, grid_points=3)
+NO_SHIELD = ShieldParams(enabled=False, q_margin=0.0, q_tie=0.0, grid_points=3)
 
 
 @pytest.mark.parametrize("cls", [SafetyConfig, SteerLimitsConfig, ModeConfig, ShieldConfig, MonitorConfig, AuthorityParams],
@@ -47,7 +47,7 @@ def test_parameter_dataclasses_validate_themselves() -> None:
     with pytest.raises(ValidationError):
         ModeParams(recovery_ticks=0, handback_tolerance_rad=0.008, handback_max_ticks=50)
     with pytest.raises(ValidationError):
-        ShieldParams(enabled=True, q_margin=0.0, grid_points=4)
+        ShieldParams(enabled=True, q_margin=0.0, q_tie=0.0, grid_points=4)
 
 
 def _layer(recovery_ticks: int = 1) -> SafetyLayer:
@@ -123,7 +123,7 @@ def test_a_handback_tolerance_of_exactly_one_step_plus_the_rounding_allowance_is
 
 
 def test_shield_error_results_never_claim_a_replacement() -> None:
-    shield = CarsShield(ShieldParams(enabled=True, q_margin=0.0, grid_points=5))
+    shield = CarsShield(ShieldParams(enabled=True, q_margin=0.0, q_tie=0.0, grid_points=5))
 
     def broken(angles):
         raise RuntimeError("ORT")
@@ -138,7 +138,7 @@ def test_shield_error_results_never_claim_a_replacement() -> None:
 
 
 def test_shield_without_ties_takes_the_grid_minimum_whatever_the_target() -> None:
-    shield = CarsShield(ShieldParams(enabled=True, q_margin=0.0, grid_points=5))  # grid -0.2 -0.1 0 0.1 0.2
+    shield = CarsShield(ShieldParams(enabled=True, q_margin=0.0, q_tie=0.0, grid_points=5))  # grid -0.2 -0.1 0 0.1 0.2
     q = lambda a: [5.0, 3.0, 1.0, 2.0, 4.0, 6.0]  # noqa: E731  row 0 the target; minimum at grid -0.1
     for target in (0.2, -0.2, 0.0):
         assert shield.least_unsafe(target, 0.2, q).target_rad == pytest.approx(-0.1, abs=1e-15)

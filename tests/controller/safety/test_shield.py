@@ -45,7 +45,7 @@ class ShieldCase(abc.ABC):
     kept_targets: tuple[float, ...]  # blended targets it must keep
 
     def shield(self) -> CarsShield:
-        return CarsShield(ShieldParams(enabled=True, q_margin=self.margin, grid_points=N))
+        return CarsShield(ShieldParams(enabled=True, q_margin=self.margin, q_tie=0.0, grid_points=N))
 
     def grid(self) -> NDArray[np.float64]:
         return np.linspace(-BOUND, BOUND, N)
@@ -61,6 +61,8 @@ class ShieldCase(abc.ABC):
             assert result.target_rad == pytest.approx(self.best_angle(target), abs=1e-12)
             assert result.q_target == pytest.approx(float(self.q_h(np.array([target]))[0]))
             assert result.q_best <= result.q_target
+            best = shield.least_unsafe(target, BOUND, CountingQh(self.q_h))  # the plain argmin, its Q_h beside it
+            assert (best.q_target, best.q_best) == (result.q_target, result.q_best) and not best.replaced
 
     def test_keeps_a_target_that_is_safe_or_already_least_unsafe(self) -> None:
         shield = self.shield()
@@ -155,14 +157,14 @@ class TestNegativeMargin(ShieldCase):
     ],
 )
 def test_a_broken_q_h_is_an_error_not_a_decision(fn, why: str) -> None:
-    shield = CarsShield(ShieldParams(enabled=True, q_margin=0.0, grid_points=N))
+    shield = CarsShield(ShieldParams(enabled=True, q_margin=0.0, q_tie=0.0, grid_points=N))
     result = shield.apply(0.05, BOUND, fn)
     assert result.error, why
     assert not result.replaced and result.target_rad == 0.05
 
 
 def test_q_h_never_sees_an_angle_outside_the_envelope() -> None:
-    shield = CarsShield(ShieldParams(enabled=True, q_margin=0.0, grid_points=N))
+    shield = CarsShield(ShieldParams(enabled=True, q_margin=0.0, q_tie=0.0, grid_points=N))
     q = CountingQh(lambda a: (a - 0.1) ** 2 + 0.1)
     result = shield.apply(1e300, BOUND, q)  # an absurd but finite blended target
     assert np.all(np.abs(q.seen[0]) <= BOUND) and q.seen[0][0] == BOUND
@@ -171,7 +173,7 @@ def test_q_h_never_sees_an_angle_outside_the_envelope() -> None:
 
 
 def test_column_output_of_an_onnx_model_is_accepted() -> None:
-    shield = CarsShield(ShieldParams(enabled=True, q_margin=0.0, grid_points=N))
+    shield = CarsShield(ShieldParams(enabled=True, q_margin=0.0, q_tie=0.0, grid_points=N))
     result = shield.apply(0.0, BOUND, lambda a: ((a - 0.1) ** 2 + 0.1)[:, None])  # shape [n, 1]
     assert result.replaced and not result.error
     assert result.target_rad == pytest.approx(0.1)
@@ -181,7 +183,7 @@ def test_column_output_of_an_onnx_model_is_accepted() -> None:
 def test_a_two_way_tie_goes_to_the_angle_nearest_the_target(target: float) -> None:
     """Obstacle dead ahead: Q_h symmetric, its grid minimum a tie at +-0.1 rad (both exactly on the
     41-point grid over +-0.2). A target of +0.08 must steer to +0.1, never across to -0.1."""
-    shield = CarsShield(ShieldParams(enabled=True, q_margin=0.0, grid_points=N))
+    shield = CarsShield(ShieldParams(enabled=True, q_margin=0.0, q_tie=0.0, grid_points=N))
 
     def dead_ahead(angles):  # the minimum only at +-0.1 (both 0.0), everything else above it
         a = np.abs(np.asarray(angles))
@@ -196,7 +198,7 @@ def test_a_two_way_tie_goes_to_the_angle_nearest_the_target(target: float) -> No
 
 @pytest.mark.parametrize("margin", [0.0, -0.5])
 def test_q_h_equal_to_the_margin_keeps_the_target_one_step_above_replaces_it(margin: float) -> None:
-    shield = CarsShield(ShieldParams(enabled=True, q_margin=margin, grid_points=N))
+    shield = CarsShield(ShieldParams(enabled=True, q_margin=margin, q_tie=0.0, grid_points=N))
     target = 0.05
 
     def q_at(q_target: float):
@@ -210,3 +212,67 @@ def test_q_h_equal_to_the_margin_keeps_the_target_one_step_above_replaces_it(mar
     assert not shield.apply(target, BOUND, q_at(math.nextafter(margin, -math.inf))).replaced
     above = shield.apply(target, BOUND, q_at(math.nextafter(margin, math.inf)))
     assert above.replaced and above.target_rad == pytest.approx(-0.1, abs=1e-15)
+
+
+def _tied(q_tie: float) -> CarsShield:
+    return CarsShield(ShieldParams(enabled=True, q_margin=0.0, q_tie=q_tie, grid_points=N))
+
+
+def _ramp(angles):
+    """Everything inside the CARS, Q_h rising to the left by 0.1 per rad: the best is the right bound (0.05 at -0.2)."""
+    return 0.07 + 0.1 * np.asarray(angles)
+
+
+def test_a_blend_within_q_tie_of_the_best_is_kept():
+    # the blend at +0.1: Q 0.08, the best 0.05: 0.03 apart, within a tie of 0.03 (the traced case: a standing
+    # car beside the obstacle, every angle 0.006-0.035 and the plain argmin at full lock against the driver)
+    kept = _tied(0.031).apply(0.1, BOUND, _ramp)
+    assert not kept.replaced and kept.target_rad == 0.1 and kept.q_best == pytest.approx(0.05)
+    plain = _tied(0.0).apply(0.1, BOUND, _ramp)
+    assert plain.replaced and plain.target_rad == pytest.approx(-BOUND)
+
+
+def test_beyond_q_tie_the_shield_takes_the_nearest_of_the_least_unsafe():
+    # tie 0.01: the least unsafe are Q <= 0.06, the grid angles <= -0.1; the nearest to a +0.15 blend is -0.1
+    result = _tied(0.01).apply(0.15, BOUND, _ramp)
+    assert result.replaced and result.target_rad == pytest.approx(-0.1, abs=1e-12)
+    # a wider tie reaches further towards the blend: Q <= 0.07 is every angle <= 0
+    assert _tied(0.02).apply(0.15, BOUND, _ramp).target_rad == pytest.approx(0.0, abs=1e-12)
+
+
+@pytest.mark.parametrize("tie", [0.012, 0.045])
+def test_q_h_exactly_q_tie_above_the_best_keeps_the_blend_one_step_above_replaces_it(tie: float):
+    shield = _tied(tie)
+
+    def q_at(q_target: float):
+        def q_h(angles):
+            out = 0.2 + (np.asarray(angles) + 0.1) ** 2  # all inside the CARS, the best 0.2 at -0.1
+            out[0] = q_target
+            return out
+        return q_h
+
+    level = 0.2 + tie
+    assert not shield.apply(0.15, BOUND, q_at(level)).replaced
+    above = shield.apply(0.15, BOUND, q_at(math.nextafter(level, math.inf)))
+    # the least unsafe grid angles are (a + 0.1)^2 <= tie; the nearest to the blend at 0.15 is the largest of them
+    grid = np.linspace(-BOUND, BOUND, N)
+    expected = grid[grid <= math.sqrt(tie) - 0.1].max()  # 0.0 for 0.012, 0.11 for 0.045
+    assert above.replaced and above.target_rad == pytest.approx(expected, abs=1e-12)
+
+
+def test_the_shipped_q_tie_stays_below_the_shipped_q_h_error():
+    """The tie is the networks' resolution: retrained networks whose held-out error near the boundary falls
+    below the configured tie would let the shield ignore differences they do resolve."""
+    import json
+
+    import tomllib
+
+    from controller.resources import models_dir
+    from controller.safety.shield import ShieldConfig
+
+    manifest = json.loads((models_dir() / "manifest.json").read_text(encoding="utf-8"))
+    mae = manifest["qh"]["training"]["validation"]["qh_val_mae_near_boundary"]
+    from pathlib import Path
+
+    deployed = tomllib.loads((Path(__file__).resolve().parents[3] / "deploy" / "controller.toml").read_text(encoding="utf-8"))
+    assert 0.0 < ShieldConfig().q_tie <= mae and deployed["safety"]["shield"]["q_tie"] == ShieldConfig().q_tie

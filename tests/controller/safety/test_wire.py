@@ -27,7 +27,7 @@ Q_EXACT = Fraction(str(Q))  # the DBC's "0.0001", exactly
 PERIOD_S = 0.01
 ENV = Envelope(SteerLimitsConfig().build(), PERIOD_S)
 STEP_RAW = 80  # 0.8 rad/s x 10 ms / 1e-4 rad
-NO_SHIELD = ShieldParams(enabled=False, q_margin=0.0, grid_points=3)
+NO_SHIELD = ShieldParams(enabled=False, q_margin=0.0, q_tie=0.0, grid_points=3)
 
 
 def layer() -> SafetyLayer:
