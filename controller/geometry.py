@@ -8,6 +8,8 @@ with the opposite sign; h here is its negation, so that V_h > 0 is the CARS.
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
@@ -108,6 +110,34 @@ def to_obstacle_frame(
     out[..., 2] = wrap_angle(x[..., 2] - psi)
     out[..., 3:6] = x[..., 3:6]
     return out
+
+
+class ObstacleFrame(NamedTuple):
+    """One description of an ellipse obstacle: the heading of its x axis, the semi-axes along and
+    across it, and its velocity over the ground in that frame."""
+
+    yaw_rad: float
+    a_m: float
+    b_m: float
+    vel_mps: tuple[float, float]
+
+
+def nearest_frame(vehicle_yaw_rad: float, frame: ObstacleFrame) -> ObstacleFrame:
+    """The same ellipse and velocity in the one of its four equivalent frames (the heading turned by
+    k quarter turns, the semi-axes swapped for odd k) whose x axis lies nearest the vehicle's heading:
+    |yaw_rel| <= pi/4. An ellipse is symmetric under a half turn and, with its axes swapped, under a
+    quarter turn, so nothing about the obstacle changes; but the networks' data have the obstacle's x
+    axis along the car's heading (yaw_rel within 0.35 rad), and a perception stack may report the
+    heading of the major axis across the lane (pi/2) or of an oncoming car (pi). The frame as given
+    where it already is the nearest (k = 0)."""
+    k = round(float(wrap_angle(vehicle_yaw_rad - frame.yaw_rad)) / (0.5 * np.pi))
+    if k == 0 or not np.isfinite(frame.yaw_rad):
+        return frame
+    vx, vy = frame.vel_mps
+    # components in a frame turned by +k quarter turns: R(-k pi/2) applied to (vx, vy)
+    vel = {1: (vy, -vx), 2: (-vx, -vy), -1: (-vy, vx), -2: (-vx, -vy)}[k]
+    a, b = (frame.b_m, frame.a_m) if k % 2 else (frame.a_m, frame.b_m)
+    return ObstacleFrame(float(wrap_angle(frame.yaw_rad + k * 0.5 * np.pi)), a, b, vel)
 
 
 def h_ellipse(x_rel_m: ArrayLike, y_rel_m: ArrayLike, a_m: ArrayLike, b_m: ArrayLike) -> NDArray[np.float64]:

@@ -33,7 +33,7 @@ from controller.can.errors import DbcContractError, RxFault
 from controller.can.monitor import InputMonitor
 from controller.config import ControllerConfig
 from controller.filter import LEFT, RIGHT, LeastRestrictiveFilter, safe_level
-from controller.geometry import STATE_FEATURES, state_features
+from controller.geometry import STATE_FEATURES, ObstacleFrame, nearest_frame, state_features
 from controller.logs import EventLog
 from controller.models import Inference, Models
 from controller.recorder import BusRecorder
@@ -390,8 +390,11 @@ class Controller:
         ox, oy, oyaw, a, b = self._obstacle  # type: ignore[misc]
         vx = motion["vx_mps"]
         x = (pose["x_m"], pose["y_m"], motion["yaw_rad"], vx, motion["vy_mps"], motion["yaw_rate_radps"])
-        a_floor_m, b_floor_m = self._size_floor_m  # never smaller than the networks' data: a containing ellipse
-        state = state_features(x, (ox, oy), oyaw, max(a, a_floor_m), max(b, b_floor_m), self._obstacle_vel_mps,
+        # the networks' view: the obstacle's frame nearest the car's heading (their data's), and never smaller
+        # than their data (a containing ellipse); the held path keeps the obstacle as reported
+        net = nearest_frame(x[2], ObstacleFrame(oyaw, a, b, self._obstacle_vel_mps))
+        a_floor_m, b_floor_m = self._size_floor_m
+        state = state_features(x, (ox, oy), net.yaw_rad, max(net.a_m, a_floor_m), max(net.b_m, b_floor_m), net.vel_mps,
                                self._friction_mu(), out=self._state)  # fmt: skip
         delta_d, torque_d = driver["delta_d_rad"], driver["torque_d_nm"]
         inf = self.inference

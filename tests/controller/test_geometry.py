@@ -86,3 +86,36 @@ def test_h_rate_matches_a_finite_difference():
     dt = 1e-6
     numeric = (h_ellipse(x + vx * dt, y + vy * dt, 8.0, 5.0) - h_ellipse(x - vx * dt, y - vy * dt, 8.0, 5.0)) / (2 * dt)
     np.testing.assert_allclose(h_ellipse_rate(x, y, vx, vy, 8.0, 5.0), numeric, rtol=1e-6, atol=1e-8)
+
+
+def test_the_nearest_frame_describes_the_same_obstacle_with_its_x_axis_along_the_car():
+    """Four descriptions of one ellipse (the heading turned by quarter turns, the semi-axes swapped for
+    odd ones): the nearest to the car's heading gives the same h everywhere and the same velocity over
+    the ground, with the relative yaw within a quarter of a half turn."""
+    import math
+
+    from controller.geometry import ObstacleFrame, nearest_frame
+
+    rng = np.random.default_rng(7)
+    for _ in range(500):
+        psi, yaw_o = rng.uniform(-math.pi, math.pi, 2)
+        a, b = rng.uniform(1.0, 9.0, 2)
+        vel = tuple(rng.uniform(-12.0, 12.0, 2))
+        x = np.array([*rng.uniform(-25.0, 25.0, 2), psi, 11.0, 0.2, 0.1])
+        centre = tuple(rng.uniform(-5.0, 5.0, 2))
+        got = nearest_frame(psi, ObstacleFrame(yaw_o, a, b, vel))
+        before, after = (state_features(x, centre, f.yaw_rad, f.a_m, f.b_m, f.vel_mps, 0.8)
+                         for f in (ObstacleFrame(yaw_o, a, b, vel), got))  # fmt: skip
+        assert abs(after[2]) <= math.pi / 4 + 1e-12
+        assert h_ellipse(after[0], after[1], got.a_m, got.b_m) == pytest.approx(h_ellipse(before[0], before[1], a, b), abs=1e-9)
+        ground = [obstacle_frame_velocity(*f.vel_mps, -f.yaw_rad) for f in (ObstacleFrame(yaw_o, a, b, vel), got)]
+        np.testing.assert_allclose(np.ravel(ground[0]), np.ravel(ground[1]), atol=1e-9)
+        assert sorted((got.a_m, got.b_m)) == sorted((a, b))
+    # an oncoming car reported along its own heading: the same car, x along ours, driving at us (vx < 0)
+    oncoming = nearest_frame(0.0, ObstacleFrame(math.pi, 2.5, 1.2, (10.0, 0.0)))
+    assert oncoming.yaw_rad == pytest.approx(0.0, abs=1e-12) and oncoming.vel_mps == (-10.0, -0.0)
+    # a truck across the lane, its heading the major axis: the lane-aligned description, axes swapped
+    across = nearest_frame(0.0, ObstacleFrame(math.pi / 2, 8.0, 3.0, (0.0, 0.0)))
+    assert across.yaw_rad == pytest.approx(0.0, abs=1e-12) and (across.a_m, across.b_m) == (3.0, 8.0)
+    aligned = ObstacleFrame(0.2, 8.0, 5.0, (1.0, 0.0))
+    assert nearest_frame(0.1, aligned) is aligned  # already the nearest: as given

@@ -514,6 +514,27 @@ def test_the_networks_are_asked_about_an_obstacle_no_smaller_than_their_data(tmp
     assert load_models(om.write_default_models(tmp_path / "plain"), False).obstacle_size_floor_m() == (0.0, 0.0)
 
 
+def test_an_obstacle_reported_along_another_of_its_axes_reads_the_same(models) -> None:
+    """The same standing ellipse reported with its heading turned by a half turn, or by a quarter turn with
+    the semi-axes swapped: the networks see the description nearest the car's heading (their data's), so
+    V_h and Q_h(x, u_d) are those of the lane-aligned report (up to the DBC's 1e-4 rad heading step)."""
+    import math
+
+    outs = []
+    for yaw, swap in ((0.0, False), (math.pi, False), (math.pi / 2, True), (-math.pi / 2, True)):
+        r = make_rig(models)
+        try:
+            shape = r.vehicle.values["PERCEPTION_ObstacleShape"]
+            if swap:
+                shape["obstacle_a_m"], shape["obstacle_b_m"] = shape["obstacle_b_m"], shape["obstacle_a_m"]
+            shape["obstacle_yaw_rad"] = round(yaw, 4) if abs(yaw) < 3.1416 else math.copysign(3.1416, yaw)
+            outs.append(r.run(RECOVERY + 3)[-1])
+        finally:
+            r.close()
+    for out in outs[1:]:
+        assert out.vh == pytest.approx(outs[0].vh, abs=1e-3) and out.qh_driver == pytest.approx(outs[0].qh_driver, abs=1e-3)
+
+
 # -- intervention trigger (hysteresis) and hand-back, end to end ------------------------------
 
 

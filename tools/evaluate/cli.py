@@ -67,7 +67,8 @@ def main(args: argparse.Namespace) -> int:
     rows = list(run_cases(cases, cfg, progress=not args.quiet))
     meta = {"label": label, "cases": args.cases, "seed": args.seed, "n": len(cases), "duration_s": args.duration,
             "workers": args.workers, "spec": spec.model_dump(mode="json"), "wall_s": time.perf_counter() - t0,
-            "cpu_s": _cpu_s() - c0 + sum(r.get("cpu_s", 0.0) for r in rows),
+            # with one worker the cases ran in this process, whose own time already holds them
+            "cpu_s": _cpu_s() - c0 + (sum(r.get("cpu_s", 0.0) for r in rows) if args.workers > 1 else 0.0),
             "load_start": load_start, "load_end": " ".join(f"{x:.2f}" for x in os.getloadavg()),
             "action_sources": list(args.action_source), "models": models.hashes(),
             "authority": models.authority(config.authority).model_dump()}  # as the controller uses it: calibrated  # fmt: skip
