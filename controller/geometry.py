@@ -8,6 +8,7 @@ with the opposite sign; h here is its negation, so that V_h > 0 is the CARS.
 
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import numpy as np
@@ -130,8 +131,10 @@ def nearest_frame(vehicle_yaw_rad: float, frame: ObstacleFrame) -> ObstacleFrame
     axis along the car's heading (yaw_rel within 0.35 rad), and a perception stack may report the
     heading of the major axis across the lane (pi/2) or of an oncoming car (pi). The frame as given
     where it already is the nearest (k = 0)."""
-    k = round(float(wrap_angle(vehicle_yaw_rad - frame.yaw_rad)) / (0.5 * np.pi))
-    if k == 0 or not np.isfinite(frame.yaw_rad):
+    if not (math.isfinite(vehicle_yaw_rad) and math.isfinite(frame.yaw_rad)):
+        return frame  # round() cannot take NaN; the networks' inputs reject it downstream anyway
+    k = round(math.remainder(vehicle_yaw_rad - frame.yaw_rad, 2.0 * math.pi) / (0.5 * math.pi))  # the tick's path: floats
+    if k == 0:
         return frame
     vx, vy = frame.vel_mps
     # components in a frame turned by +k quarter turns: R(-k pi/2) applied to (vx, vy)

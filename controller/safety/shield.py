@@ -113,13 +113,15 @@ class CarsShield:
             return ShieldResult(target_rad, False, True, float("nan"), float("nan"))
         return self.pick(got[1], target_rad)
 
-    def pick(self, q: NDArray, target_rad: float) -> ShieldResult:
-        """least_unsafe on the Q_h of the last `evaluate` (row 0 the target, then the grid)."""
+    def pick(self, q: NDArray, target_rad: float, tie: float = 0.0) -> ShieldResult:
+        """least_unsafe on the Q_h of the last `evaluate` (row 0 the target, then the grid): of the grid
+        angles within `tie` of the smallest Q_h, the one nearest target_rad (tie 0: the argmin, exact
+        ties to the nearest)."""
         grid_q = q[1:]
         i = int(grid_q.argmin())
         q_best = float(grid_q[i])
-        is_best = grid_q == grid_q[i]
-        if np.count_nonzero(is_best) > 1:  # ties: rare, so looked for only when there are some
+        is_best = grid_q <= q_best + tie
+        if np.count_nonzero(is_best) > 1:  # several: rare without a tie, so looked for only when there are some
             ties = is_best.nonzero()[0]
             i = int(ties[np.argmin(np.abs(self._grid[ties] - target_rad))])
         return ShieldResult(float(self._grid[i]), False, False, float(q[0]), q_best)
@@ -129,12 +131,8 @@ class CarsShield:
         got = self.evaluate(target_rad, bound_rad, q_h)
         if got is None:
             return ShieldResult(target_rad, False, True, float("nan"), float("nan"))
-        q = got[1]
-        q_target, grid_q = float(q[0]), q[1:]
-        q_best = float(grid_q.min())
-        level = q_best + self.params.q_tie  # the least unsafe: within the networks' resolution of the best
-        if q_target <= self.params.q_margin or q_target <= level:
-            return ShieldResult(target_rad, False, False, q_target, q_best)
-        near_best = (grid_q <= level).nonzero()[0]
-        i = int(near_best[np.argmin(np.abs(self._grid[near_best] - target_rad))])
-        return ShieldResult(float(self._grid[i]), True, False, q_target, q_best)
+        tie = self.params.q_tie  # the least unsafe: within the networks' resolution of the best
+        best = self.pick(got[1], target_rad, tie)
+        if best.q_target <= self.params.q_margin or best.q_target <= best.q_best + tie:
+            return ShieldResult(target_rad, False, False, best.q_target, best.q_best)
+        return best._replace(replaced=True)

@@ -119,3 +119,4 @@ def test_the_nearest_frame_describes_the_same_obstacle_with_its_x_axis_along_the
     assert across.yaw_rad == pytest.approx(0.0, abs=1e-12) and (across.a_m, across.b_m) == (3.0, 8.0)
     aligned = ObstacleFrame(0.2, 8.0, 5.0, (1.0, 0.0))
     assert nearest_frame(0.1, aligned) is aligned  # already the nearest: as given
+    assert nearest_frame(math.nan, aligned) is aligned and nearest_frame(3.0, aligned._replace(yaw_rad=math.inf)).a_m == 8.0
