@@ -38,7 +38,7 @@ from controller.logs import EventLog
 from controller.models import Inference, Models
 from controller.recorder import BusRecorder
 from controller.safety import INFORMATIONAL, CarsShield, FaultFlags, Mode, SafetyLayer, finite_or_zero
-from controller.simclock import SimulationClock
+from controller.simclock import TIME_TOLERANCE_S, SimulationClock
 from controller.threat import (PathScene, clearer_than, held_path, linear_angle_rad, path_escape, path_floor,
                               turning_away)
 
@@ -663,7 +663,9 @@ class Controller:
                 clock.sleep_until(deadline)
                 self.step()
                 done = clock.now()
-                if done > deadline + period:
+                # ending on the next deadline is on time: on the simulation clock it is where the simulator, its
+                # command taken, already stepped on; floats put it a few 1e-12 s either side (a false overrun)
+                if done > deadline + period + TIME_TOLERANCE_S:
                     self.overruns += 1
                     self._pending |= _DEADLINE_OVERRUN
                     self.events.add("warning", "deadline_overrun", done, late_s=done - deadline - period)

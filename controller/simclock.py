@@ -29,7 +29,9 @@ from pathlib import Path
 
 _LAYOUT = struct.Struct("<Qd")
 _POLL_S = 0.0002  # the simulator's tick takes 1-2 ms: 0.2 ms polls cost little and add at most that
-_TOL_S = 1e-6  # deadlines and published times are sums of the same period: compare with slack
+# deadlines and published times are sums of the same period in floats: compared with this slack (here and in the
+# loop's overrun check), so that a time which lands on a deadline counts as on it whatever the rounding
+TIME_TOLERANCE_S = 1e-6
 HOLD_S = 1.0  # a simulator tick never takes this long but in a host freeze, which stops us too
 
 
@@ -116,7 +118,7 @@ class SimulationClock:
     def sleep_until(self, deadline_s: float) -> None:
         while True:
             if self.simulated:
-                if self.now() >= deadline_s - _TOL_S:
+                if self.now() >= deadline_s - TIME_TOLERANCE_S:
                     return
             elif self._take():  # the simulation's first tick: it meets this deadline
                 self._offset_s = max(deadline_s, self.now()) - self._t_pub_s

@@ -1065,6 +1065,33 @@ class _ClockedBus(can.BusABC):
         return None, False
 
 
+@pytest.mark.parametrize(("late_s", "overruns"), [(3e-12, 0), (1e-6, 0), (2e-6, 1)])
+def test_a_tick_that_ends_on_the_next_deadline_is_on_time(models, late_s: float, overruns: int) -> None:
+    """Seen in a fresh-clone HIL run on the simulation clock: the simulator, the command taken, stepped on while
+    the controller finished its tick; the time then read was the next deadline as a different sum of periods,
+    9e-12 s after it, and counted as an overrun (FAULT). Within the clock's tolerance it is on time; beyond it
+    an overrun as before."""
+    from controller.simclock import TIME_TOLERANCE_S
+
+    clock = FakeClock(100.0)
+    ctl: Controller | None = None
+
+    class EndsLate(_ClockedBus):
+        def send(self, msg, timeout=None):
+            super().send(msg, timeout)
+            if msg.arbitration_id == 0x301 and self.tick == 4:  # tick 3 ends at the next deadline, plus late_s
+                self.clock.t_s = ctl.last_deadline_s + ctl.period_s + late_s  # type: ignore[union-attr]
+
+    bus = EndsLate(clock, slow_ticks=set())
+    ctl = Controller(config(), models, bus, clock=clock)
+    ticks: list[float] = []
+    try:
+        ctl.run(should_stop=lambda: len(ticks) >= 6, on_slack=lambda: ticks.append(ctl.last_start_s))
+    finally:
+        bus.shutdown()
+    assert TIME_TOLERANCE_S == 1e-6 and ctl.overruns == overruns
+
+
 def test_run_ticks_on_absolute_deadlines_and_skips_after_an_overrun(models) -> None:
     clock = FakeClock(100.0)
     bus = _ClockedBus(clock, slow_ticks={5})
